@@ -1,0 +1,1 @@
+"""sitl: a lightweight PX4-compatible MAVLink simulator for N quadrotors."""
