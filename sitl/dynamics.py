@@ -73,6 +73,8 @@ class Quad:
     wind : list of 3 floats, air velocity (NED, m/s) for the drag term
     on_ground : bool
     impact_speed : float, downward speed (m/s) at the last touchdown
+    specific_force : list of 3 floats, what an accelerometer feels (body FRD,
+        m/s^2): non-gravitational force over mass; [0, 0, -g] at rest
     """
 
     def __init__(self, params: QuadParams = QuadParams(), motor_tau: float = 0.02,
@@ -97,6 +99,7 @@ class Quad:
         self.wind = [0.0, 0.0, 0.0]
         self.on_ground = self.pos[2] >= 0.0
         self.impact_speed = 0.0
+        self.specific_force = [0.0, 0.0, -params.g]
         self._lag_dt = None
         self._lag = 0.0
 
@@ -213,6 +216,18 @@ class Quad:
             self._ground_contact()
         else:
             self.on_ground = False
+            # Accelerometer: (thrust + drag + external) / m, in the body frame.
+            q0, q1, q2, q3 = self.q
+            vx, vy, vz = self.vel
+            ax, ay, az = fx * im - cd * vx, fy * im - cd * vy, fz * im - cd * vz
+            r00, r01, r02 = 1 - 2 * (q2 * q2 + q3 * q3), 2 * (q1 * q2 - q0 * q3), 2 * (q1 * q3 + q0 * q2)
+            r10, r11, r12 = 2 * (q1 * q2 + q0 * q3), 1 - 2 * (q1 * q1 + q3 * q3), 2 * (q2 * q3 - q0 * q1)
+            r20, r21, r22 = 2 * (q1 * q3 - q0 * q2), 2 * (q2 * q3 + q0 * q1), 1 - 2 * (q1 * q1 + q2 * q2)
+            self.specific_force = [
+                r00 * ax + r10 * ay + r20 * az,
+                r01 * ax + r11 * ay + r21 * az,
+                r02 * ax + r12 * ay + r22 * az - u1[3] * im,
+            ]
 
     def _ground_contact(self) -> None:
         if self.vel[2] > 0.0:
@@ -225,6 +240,7 @@ class Quad:
         self.vel = [0.0, 0.0, 0.0]
         self.omega = [0.0, 0.0, 0.0]
         self.on_ground = True
+        self.specific_force = [0.0, 0.0, -self.params.g]
 
 
 class QuadBatch:
