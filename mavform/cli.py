@@ -17,6 +17,7 @@ from . import __version__
 #: Sub-command modules, in the order ``mavform --help`` lists them.
 COMMAND_MODULES = (
     "mavform.cmd_gains",
+    "mavform.cmd_sitl",
 )
 
 

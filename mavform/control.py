@@ -288,12 +288,13 @@ class Mixer:
         Mi = self._Mi
         t1, t2, t3, T = u[0], u[1], u[2], u[3]
         lo, hi = self._lo, self._hi
-        base = [Mi[i][3] * T for i in range(4)]
-        rp = [Mi[i][0] * t1 + Mi[i][1] * t2 for i in range(4)]
-        yw = [Mi[i][2] * t3 for i in range(4)]
+        m0, m1, m2, m3 = Mi
+        rp = [m0[0] * t1 + m0[1] * t2, m1[0] * t1 + m1[1] * t2,
+              m2[0] * t1 + m2[1] * t2, m3[0] * t1 + m3[1] * t2]
+        yw = [m0[2] * t3, m1[2] * t3, m2[2] * t3, m3[2] * t3]
         sat = False
         # Thrust share per motor is equal (the mixer is symmetric); clamp it first.
-        b = base[0]
+        b = m0[3] * T
         if b < lo:
             b, sat = lo, True
         elif b > hi:
@@ -454,6 +455,8 @@ class LQRController:
         self.has_integral = gains.integral
         self.tilt_compensation = tilt_compensation
         self._K = [[float(v) for v in row] for row in gains.K]
+        # The gain matrix is sparse (the paper's has 4 non-zeros a row): keep only those.
+        self._Ksparse = [[(j, k) for j, k in enumerate(row) if k != 0.0] for row in self._K]
         self._gate = GATE_AXES[self.integral_cfg.gate_axis]
         self.reset()
 
@@ -504,13 +507,11 @@ class LQRController:
             self._integrate(ex, ey, ez)
             ix, iy = c * self.integ[0] + s * self.integ[1], -s * self.integ[0] + c * self.integ[1]
             xc.extend((ix, iy, self.integ[2]))
-        K = self._K
         u = [0.0, 0.0, 0.0, thrust_ff]
-        for i in range(4):
-            row = K[i]
+        for i, row in enumerate(self._Ksparse):
             acc = 0.0
-            for j in range(len(xc)):
-                acc += row[j] * xc[j]
+            for j, k in row:
+                acc += k * xc[j]
             u[i] -= acc
         if self.tilt_compensation:
             ct_ = math.cos(x[4]) * math.cos(x[5])

@@ -213,7 +213,7 @@ class Quad:
         self.vel = y[7:10]
         self.omega = y[10:13]
         if self.pos[2] >= 0.0:
-            self._ground_contact()
+            self._ground_contact(dt, vx, vy, vz)
         else:
             self.on_ground = False
             # Accelerometer: (thrust + drag + external) / m, in the body frame.
@@ -229,10 +229,13 @@ class Quad:
                 r02 * ax + r12 * ay + r22 * az - u1[3] * im,
             ]
 
-    def _ground_contact(self) -> None:
+    def _ground_contact(self, dt: float, vx: float, vy: float, vz: float) -> None:
+        """Floor contact; (vx, vy, vz) is the velocity at the start of the step."""
         if self.vel[2] > 0.0:
             if not self.on_ground:
                 self.impact_speed = self.vel[2]
+        # The floor stops the vehicle within this step: the accelerometer feels that
+        # deceleration (-v/dt) on top of the normal force that cancels gravity.
         self.pos[2] = 0.0
         # Resting on the ground: no sliding, no tipping, no sinking; keep the heading.
         yaw = euler_from_quat(*self.q)[0]
@@ -240,7 +243,9 @@ class Quad:
         self.vel = [0.0, 0.0, 0.0]
         self.omega = [0.0, 0.0, 0.0]
         self.on_ground = True
-        self.specific_force = [0.0, 0.0, -self.params.g]
+        c, s = math.cos(yaw), math.sin(yaw)
+        ax, ay, az = -vx / dt, -vy / dt, -vz / dt - self.params.g
+        self.specific_force = [c * ax + s * ay, -s * ax + c * ay, az]
 
 
 class QuadBatch:

@@ -1,0 +1,144 @@
+"""``mavform sitl`` (also ``python -m sitl``): N simulated PX4-like quadrotors over UDP."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+
+from .cli import CliError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vehicles", "-n", type=int, default=1, metavar="N",
+                   help="number of vehicles (system ids 1..N)")
+    p.add_argument("--speed", type=float, default=1.0, metavar="F",
+                   help="run F times faster than real time (as PX4_SIM_SPEED_FACTOR)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S simulated seconds")
+    p.add_argument("--seed", type=int, default=0, help="seed of every noise source")
+    p.add_argument("--vision", choices=("internal", "external"), default="internal",
+                   help="position source: the vehicle's own sensor (fly with no ground station), "
+                        "or only the VISION_POSITION_ESTIMATE/ODOMETRY it receives (MOCAP-only PX4)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind and send to (loopback)")
+    p.add_argument("--api-port", type=int, default=14540,
+                   help="vehicle i's API link sends to this port + i (MAVSDK udpin)")
+    p.add_argument("--api-local-port", type=int, default=14580,
+                   help="vehicle i's API link binds this port + i")
+    p.add_argument("--gcs-port", type=int, default=14550, help="GCS link sends here (QGroundControl)")
+    p.add_argument("--gcs-local-port", type=int, default=18570,
+                   help="vehicle i's GCS link binds this port + i")
+    p.add_argument("--no-gcs", action="store_true", help="no GCS link")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="parameter override for every vehicle (repeatable), e.g. MFM_CTRL_INT=1")
+    p.add_argument("--mass-error", type=float, default=0.0, metavar="FRAC",
+                   help="real mass = model mass x (1 + FRAC), e.g. 0.1")
+    p.add_argument("--json", action="store_true", help="print the exit summary as JSON on stdout")
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "sitl",
+        help="run N simulated PX4-like quadrotors that MAVSDK, pymavlink and QGC can fly",
+        description=(
+            "Simulate N quadrotors that speak MAVLink 2 like PX4 SITL: system id i+1, "
+            "API link to 127.0.0.1:14540+i (connect MAVSDK with udpin://0.0.0.0:14540), "
+            "GCS link to 127.0.0.1:14550 (QGroundControl). Each flies the paper's LQR at 1 kHz "
+            "on its own estimate (IMU + position source)."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def parse_params(items: list[str]) -> dict:
+    from sitl.params import ParamStore
+
+    out = {}
+    store = ParamStore()
+    for item in items:
+        if "=" not in item:
+            raise CliError(f"--param expects NAME=VALUE, got {item!r}", 2)
+        name, _, value = item.partition("=")
+        name = name.strip().upper()
+        if name not in store:
+            raise CliError(f"--param: unknown parameter {name!r}", 2)
+        try:
+            out[name] = float(value)
+            store.set(name, out[name])
+        except ValueError as exc:
+            raise CliError(f"--param {name}: {exc}", 2) from None
+    return out
+
+
+def build_world(args):
+    from mavform.model import QuadParams
+    from sitl.vehicle import VehicleConfig
+    from sitl.world import World, WorldConfig, default_starts
+
+    if not 1 <= args.vehicles <= 250:
+        raise CliError(f"--vehicles must be in 1..250, got {args.vehicles}", 2)
+    if not args.speed > 0:
+        raise CliError(f"--speed must be > 0, got {args.speed}", 2)
+    if args.duration is not None and not args.duration > 0:
+        raise CliError(f"--duration must be > 0 s, got {args.duration}", 2)
+    if not -0.5 < args.mass_error < 1.0:
+        raise CliError(f"--mass-error must be in (-0.5, 1), got {args.mass_error}", 2)
+    params = parse_params(args.param)
+    model = QuadParams()
+    true = model.with_(m=model.m * (1 + args.mass_error)) if args.mass_error else None
+    starts = default_starts(args.vehicles)
+    vcs = [VehicleConfig(sysid=i + 1, start=starts[i], vision=args.vision, params=dict(params),
+                         model=model, true_params=true) for i in range(args.vehicles)]
+    return World(WorldConfig(n=args.vehicles, seed=args.seed, vision=args.vision, vehicles=vcs))
+
+
+def run(args) -> int:
+    from rich.console import Console
+
+    from sitl.server import PortInUse, Ports, Server
+
+    err = Console(stderr=True)
+    world = build_world(args)
+    ports = Ports(host=args.host, api_remote=args.api_port, api_local=args.api_local_port,
+                  gcs_remote=args.gcs_port, gcs_local=args.gcs_local_port, gcs=not args.no_gcs)
+    try:
+        server = Server(world, ports, speed=args.speed)
+    except PortInUse as exc:
+        raise CliError(f"{exc} (another simulator running? pick other ports)") from None
+    err.print(f"[bold]mavform sitl[/]: {args.vehicles} vehicle(s), vision {args.vision}, "
+              f"speed x{args.speed:g}, seed {args.seed}")
+    for line in server.endpoints():
+        err.print("  " + line)
+    signal.signal(signal.SIGTERM, lambda *_: server.stop())
+    wall0 = time.monotonic()
+    try:
+        server.run(args.duration)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+    wall = time.monotonic() - wall0
+    summary = world.summary()
+    summary.update({"wall_s": wall, "udp": server.stats})
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        err.print(f"simulated {summary['sim_s']:.1f} s in {wall:.1f} s wall; "
+                  f"{server.stats['rx']} datagrams in, {server.stats['tx']} out")
+        for v in summary["vehicles"]:
+            err.print(f"  sysid {v['sysid']}: {v['mode']}, {'armed' if v['armed'] else 'disarmed'}, "
+                      f"{'CRASHED' if v['crashed'] else ('landed' if v['landed'] else 'in air')}, "
+                      f"at {v['pos']}, battery {v['battery'] * 100:.0f} %")
+        for c in summary["crashes"]:
+            err.print(f"  [red]crash[/] t={c['t']} s sysid {c['sysid']}: {c['why']}")
+    return 0
+
+
+def main(argv=None) -> int:
+    """``python -m sitl``: the same as ``mavform sitl``."""
+    from .cli import main as cli_main
+
+    return cli_main(["sitl", *(sys.argv[1:] if argv is None else argv)])

@@ -1,0 +1,202 @@
+"""MAVLink for ground stations and scripts: URLs, message builders, transports.
+
+Every byte goes through pymavlink (MAVLink 2, the ``common`` dialect). A
+:class:`MemoryLink` collects encoded datagrams in memory (the fast
+co-simulation hands them to the simulator), :func:`open_link` opens a real
+connection from a PX4-style URL through ``pymavlink.mavutil``. Both expose a
+pymavlink ``MAVLink`` object as ``.mav``, so the builders below serve both.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Iterable
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+GCS_SYSID = 245        # as MAVSDK; QGroundControl uses 255
+GCS_COMPID = 190       # MAV_COMP_ID_MISSIONPLANNER
+
+# SET_POSITION_TARGET_LOCAL_NED type_mask bits (ignore flags).
+IGNORE_POS = 1 | 2 | 4
+IGNORE_VEL = 8 | 16 | 32
+IGNORE_ACC = 64 | 128 | 256
+IGNORE_YAW = 1024
+IGNORE_YAW_RATE = 2048
+
+PX4_MODES = {  # name -> (main, sub)
+    "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "OFFBOARD": (6, 0),
+    "STABILIZED": (7, 0), "ACRO": (5, 0), "TAKEOFF": (4, 2), "HOLD": (4, 3), "LOITER": (4, 3),
+    "MISSION": (4, 4), "RTL": (4, 5), "LAND": (4, 6),
+}
+_MODE_NAMES = {(1, 0): "MANUAL", (2, 0): "ALTCTL", (3, 0): "POSCTL", (6, 0): "OFFBOARD",
+               (7, 0): "STABILIZED", (5, 0): "ACRO", (4, 2): "TAKEOFF", (4, 3): "HOLD",
+               (4, 4): "MISSION", (4, 5): "RTL", (4, 6): "LAND", (4, 1): "READY", (3, 1): "ORBIT"}
+
+
+def px4_mode_name(custom_mode: int) -> str:
+    """Decode a PX4 HEARTBEAT custom_mode to a name such as OFFBOARD or HOLD."""
+    main = (custom_mode >> 16) & 0xFF
+    sub = (custom_mode >> 24) & 0xFF
+    if main != 4:
+        sub = 0 if main != 3 else sub
+    return _MODE_NAMES.get((main, sub), f"MODE({main},{sub})")
+
+
+def normalise_url(url: str) -> str:
+    """PX4/MAVSDK-style URL -> pymavlink connection string.
+
+    ``udpin://0.0.0.0:14540`` -> ``udpin:0.0.0.0:14540``; ``udpout://h:p`` -> ``udpout:h:p``;
+    ``udp://:14540`` (MAVSDK's older form) -> ``udpin:0.0.0.0:14540``;
+    ``serial:///dev/ttyUSB0:921600`` -> ``/dev/ttyUSB0,921600``. pymavlink forms
+    (``udpin:...``) pass through.
+    """
+    if not isinstance(url, str) or not url:
+        raise ValueError(f"MAVLink URL must be a non-empty string, got {url!r}")
+    if "://" not in url:
+        if url.split(":", 1)[0] in ("udpin", "udpout", "udp", "tcp", "tcpin"):
+            return url
+        raise ValueError(f"unsupported MAVLink URL {url!r} (use udpin://HOST:PORT, "
+                         "udpout://HOST:PORT or serial:///dev/DEVICE:BAUD)")
+    scheme, rest = url.split("://", 1)
+    if scheme in ("udpin", "udpout", "tcp", "tcpin"):
+        host, sep, port = rest.rpartition(":")
+        if not sep or not port.isdigit():
+            raise ValueError(f"MAVLink URL {url!r} needs HOST:PORT")
+        return f"{scheme}:{host or '0.0.0.0'}:{port}"
+    if scheme == "udp":
+        host, sep, port = rest.rpartition(":")
+        if not sep or not port.isdigit():
+            raise ValueError(f"MAVLink URL {url!r} needs HOST:PORT")
+        return f"udpin:{host or '0.0.0.0'}:{port}"
+    if scheme == "serial":
+        dev, sep, baud = rest.rpartition(":")
+        if not sep or not baud.isdigit():
+            dev, baud = rest, "57600"
+        return f"{dev},{baud}"
+    raise ValueError(f"unsupported MAVLink URL scheme {scheme!r} in {url!r}")
+
+
+class _Sink:
+    """File-like object collecting each written datagram."""
+
+    def __init__(self):
+        self.out: list[bytes] = []
+
+    def write(self, data: bytes) -> None:
+        self.out.append(bytes(data))
+
+
+class MemoryLink:
+    """An in-memory MAVLink endpoint: ``mav`` encodes into :meth:`take`, :meth:`feed` decodes."""
+
+    def __init__(self, sysid: int = GCS_SYSID, compid: int = GCS_COMPID):
+        self._sink = _Sink()
+        self.mav = mavlink2.MAVLink(self._sink, srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        self.bad = 0
+
+    def take(self) -> list[bytes]:
+        out, self._sink.out = self._sink.out, []
+        return out
+
+    def feed(self, data: bytes) -> list:
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception:  # a corrupt datagram never stops the station
+            self.bad += 1
+            return []
+        return [m for m in msgs if m.get_type() != "BAD_DATA"]
+
+
+def open_link(url: str, sysid: int = GCS_SYSID, compid: int = GCS_COMPID):
+    """Open a real MAVLink connection (pymavlink mavutil) from a PX4-style URL."""
+    from pymavlink import mavutil
+
+    conn = normalise_url(url)
+    try:
+        m = mavutil.mavlink_connection(conn, source_system=sysid, source_component=compid,
+                                       dialect="common", autoreconnect=True)
+    except OSError as exc:
+        raise ValueError(f"cannot open MAVLink {url}: {exc.strerror or exc}") from None
+    return m
+
+
+# ----------------------------------------------------------------- builders
+def heartbeat(mav) -> None:
+    mav.heartbeat_send(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+                       mavlink2.MAV_STATE_ACTIVE)
+
+
+def command_long(mav, target: int, command: int, params: Iterable[float] = (),
+                 confirmation: int = 0, target_comp: int = 1) -> None:
+    p = list(params) + [math.nan] * (7 - len(list(params)))
+    mav.command_long_send(target, target_comp, command, confirmation, *p[:7])
+
+
+def arm(mav, target: int, arm: bool = True, force: bool = False) -> None:
+    command_long(mav, target, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
+                 [1.0 if arm else 0.0, 21196.0 if force else 0.0])
+
+
+def set_mode(mav, target: int, name: str, armed: bool = False) -> None:
+    """DO_SET_MODE with PX4 main/sub modes (as MAVSDK sends it)."""
+    main, sub = PX4_MODES[name.upper()]
+    base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (128 if armed else 0)
+    command_long(mav, target, mavlink2.MAV_CMD_DO_SET_MODE, [base, main, sub])
+
+
+def land(mav, target: int) -> None:
+    command_long(mav, target, mavlink2.MAV_CMD_NAV_LAND, [0, 0, 0, math.nan, math.nan, math.nan,
+                                                          math.nan])
+
+
+def set_message_interval(mav, target: int, msg_id: int, interval_us: float) -> None:
+    command_long(mav, target, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, interval_us])
+
+
+def position_target(mav, target: int, time_ms: int, pos=None, vel=None, acc=None,
+                    yaw: float | None = None, yaw_rate: float | None = None) -> int:
+    """SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED; returns the type_mask sent.
+
+    Groups given as None are ignored (their bits set), as MAVSDK does.
+    """
+    mask = 0
+    if pos is None:
+        mask |= IGNORE_POS
+        pos = (0.0, 0.0, 0.0)
+    if vel is None:
+        mask |= IGNORE_VEL
+        vel = (0.0, 0.0, 0.0)
+    if acc is None:
+        mask |= IGNORE_ACC
+        acc = (0.0, 0.0, 0.0)
+    if yaw is None:
+        mask |= IGNORE_YAW
+        yaw = 0.0
+    if yaw_rate is None:
+        mask |= IGNORE_YAW_RATE
+        yaw_rate = 0.0
+    mav.set_position_target_local_ned_send(
+        int(time_ms) & 0xFFFFFFFF, target, 1, mavlink2.MAV_FRAME_LOCAL_NED, mask,
+        pos[0], pos[1], pos[2], vel[0], vel[1], vel[2], acc[0], acc[1], acc[2], yaw, yaw_rate)
+    return mask
+
+
+def vision_position_estimate(mav, usec: int, pos, rpy, pos_sigma: float, att_sigma: float,
+                             reset_counter: int = 0) -> None:
+    """VISION_POSITION_ESTIMATE (NED) with a diagonal covariance from the MOCAP accuracy.
+
+    The 21 floats are the upper triangle of the 6x6 covariance of (x, y, z, roll,
+    pitch, yaw), row-major: the variances sit at indices 0, 6, 11, 15, 18, 20.
+    """
+    cov = [0.0] * 21
+    pv = pos_sigma * pos_sigma
+    av = att_sigma * att_sigma
+    cov[0] = cov[6] = cov[11] = pv
+    cov[15] = cov[18] = cov[20] = av
+    mav.vision_position_estimate_send(int(usec), pos[0], pos[1], pos[2], rpy[0], rpy[1], rpy[2],
+                                      cov, reset_counter)

@@ -1,0 +1,5 @@
+import sys
+
+from mavform.cmd_sitl import main
+
+sys.exit(main())

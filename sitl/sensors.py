@@ -1,0 +1,537 @@
+"""Simulated sensors: a 1 kHz MEMS IMU, a motion-capture system and an on-board
+position source.
+
+* :class:`Imu` -- gyro and accelerometer of one vehicle (body FRD), white noise,
+  constant turn-on biases and an optional bias random walk.
+* :class:`MocapSystem` -- an OptiTrack/Vicon stand-in for rigid bodies 1..N: frames
+  at a fixed rate, per-sample noise, a constant latency, a capture volume, random
+  dropouts, and fault hooks (freeze, drop, jump, swap) for the failsafe tests.
+* :class:`PositionSensor` -- the vehicle's own MOCAP-quality position source when no
+  ground station feeds it (the role GPS plays in PX4 SITL); a one-body
+  :class:`MocapSystem` underneath, so noise and latency are modelled once.
+
+Conventions: NED world frame, body FRD, SI units, radians inside (degrees only in
+``att_noise_deg``), quaternions body-to-NED ``(w, x, y, z)``. No I/O and no clocks:
+time ``t`` (s) is passed in by the simulation loop. All randomness comes from the
+:class:`numpy.random.Generator` given to the constructor, drawn in blocks, so a
+seeded run is repeatable sample for sample.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from mavform.frames import MocapFrame, RigidBody
+
+from .api import VisionMeasurement
+
+NAN = float("nan")
+#: Time tolerance (s) for schedule and latency comparisons (float round-off of t).
+T_EPS = 1e-9
+#: The paper's capture volume: x, y in [-1.5, 2.5] m, z in [-3, 0] m (NED).
+PAPER_VOLUME = ((-1.5, 2.5), (-1.5, 2.5), (-3.0, 0.0))
+
+PoseFn = Callable[[], tuple]
+
+
+class _Block:
+    """Random numbers drawn ``size`` at a time from a Generator, served as floats.
+
+    ``kind`` is "normal" (standard normal) or "uniform" ([0, 1)).
+    """
+
+    __slots__ = ("rng", "size", "kind", "buf", "i")
+
+    def __init__(self, rng: np.random.Generator, size: int = 3000, kind: str = "normal"):
+        self.rng = rng
+        self.size = int(size)
+        self.kind = kind
+        self.buf: list[float] = []
+        self.i = 0
+
+    def refill(self) -> None:
+        if self.kind == "normal":
+            self.buf = self.rng.standard_normal(self.size).tolist()
+        else:
+            self.buf = self.rng.random(self.size).tolist()
+        self.i = 0
+
+    def take(self, n: int) -> int:
+        """Reserve ``n`` numbers; returns the start index into :attr:`buf`."""
+        i = self.i
+        if i + n > len(self.buf):
+            self.refill()
+            i = 0
+        self.i = i + n
+        return i
+
+    def one(self) -> float:
+        i = self.take(1)
+        return self.buf[i]
+
+
+def _check_rng(rng) -> np.random.Generator:
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    return rng
+
+
+def _nonneg(name: str, v) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {v!r}") from None
+    if not (math.isfinite(f) and f >= 0.0):
+        raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+    return f
+
+
+def _positive(name: str, v) -> float:
+    f = _nonneg(name, v)
+    if f <= 0.0:
+        raise ValueError(f"{name} must be > 0, got {v!r}")
+    return f
+
+
+def _vec3(name: str, v) -> tuple[float, float, float]:
+    try:
+        vals = tuple(float(x) for x in v)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be 3 numbers, got {v!r}") from None
+    if len(vals) != 3 or not all(math.isfinite(x) for x in vals):
+        raise ValueError(f"{name} must be 3 finite numbers, got {v!r}")
+    return vals  # type: ignore[return-value]
+
+
+def quat_mul(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float, float]:
+    """Hamilton product ``a * b`` of quaternions ``(w, x, y, z)``."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
+def quat_exp(rx: float, ry: float, rz: float) -> tuple[float, float, float, float]:
+    """Unit quaternion of the rotation vector ``(rx, ry, rz)`` (rad)."""
+    a = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if a < 1e-12:
+        return (1.0, 0.5 * rx, 0.5 * ry, 0.5 * rz)
+    s = math.sin(0.5 * a) / a
+    return (math.cos(0.5 * a), s * rx, s * ry, s * rz)
+
+
+# ---------------------------------------------------------------------------- IMU
+class Imu:
+    """A 1 kHz MEMS gyro + accelerometer of one vehicle, body FRD.
+
+    ``gyro = omega + b_g + n_g`` and ``accel = f + b_a + n_a``, with ``omega`` the
+    true body rates (rad/s) and ``f`` the true specific force (m/s^2; ``[0, 0, -g]``
+    at rest, see :attr:`sitl.dynamics.Quad.specific_force`).
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+        Source of all randomness (turn-on biases, noise, walk).
+    gyro_noise : float
+        White-noise standard deviation per sample (rad/s), default 0.004 (a small
+        MEMS gyro at 1 kHz: ~1.3e-4 rad/s/sqrt(Hz)).
+    accel_noise : float
+        White-noise standard deviation per sample (m/s^2), default 0.03
+        (~9.5e-4 m/s^2/sqrt(Hz) at 1 kHz).
+    gyro_bias : float or 3 floats
+        A float is the 1-sigma (rad/s) of a constant turn-on bias drawn from ``rng``
+        per axis (default 0.003); three floats set the bias exactly.
+    accel_bias : float or 3 floats
+        Same for the accelerometer (m/s^2), default sigma 0.05.
+    bias_walk : (float, float)
+        Bias random-walk intensities ``(gyro rad/s/sqrt(s), accel m/s^2/sqrt(s))``;
+        each sample the biases move by ``walk * sqrt(1 / rate_hz)`` times a standard
+        normal. Default ``(0, 0)``: constant biases.
+    rate_hz : float
+        Sample rate (Hz) assumed by the walk, default 1000.
+
+    Attributes
+    ----------
+    gyro_bias, accel_bias : list of 3 floats
+        The current true biases (rad/s, m/s^2), body FRD.
+    gyro, accel : tuple of 3 floats
+        The last sample (rad/s, m/s^2), body FRD.
+    count : int
+        Samples taken.
+    """
+
+    def __init__(self, rng: np.random.Generator, gyro_noise: float = 0.004,
+                 accel_noise: float = 0.03, gyro_bias: float | Sequence[float] = 0.003,
+                 accel_bias: float | Sequence[float] = 0.05,
+                 bias_walk: Sequence[float] = (0.0, 0.0), rate_hz: float = 1000.0):
+        self.rng = _check_rng(rng)
+        self.gyro_noise = _nonneg("gyro_noise", gyro_noise)
+        self.accel_noise = _nonneg("accel_noise", accel_noise)
+        self.rate_hz = _positive("rate_hz", rate_hz)
+        try:
+            gw, aw = bias_walk
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"bias_walk must be (gyro, accel) intensities, got {bias_walk!r}") from None
+        self.bias_walk = (_nonneg("bias_walk[0] (gyro)", gw), _nonneg("bias_walk[1] (accel)", aw))
+        self.gyro_bias = self._turn_on("gyro_bias", gyro_bias)
+        self.accel_bias = self._turn_on("accel_bias", accel_bias)
+        sq = math.sqrt(1.0 / self.rate_hz)
+        self._walk = (self.bias_walk[0] * sq, self.bias_walk[1] * sq)
+        self._noise = _Block(self.rng, 6000)
+        self.gyro: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.accel: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.count = 0
+
+    def _turn_on(self, name: str, spec) -> list[float]:
+        if isinstance(spec, (int, float)):
+            sigma = _nonneg(name, spec)
+            return [sigma * float(v) for v in self.rng.standard_normal(3)]
+        return list(_vec3(name, spec))
+
+    def measure(self, omega: Sequence[float], specific_force: Sequence[float]
+                ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """One sample from true body rates (rad/s) and specific force (m/s^2), FRD."""
+        nb = self._noise
+        i = nb.take(6)
+        n = nb.buf
+        bg, ba = self.gyro_bias, self.accel_bias
+        sg, sa = self.gyro_noise, self.accel_noise
+        gyro = (omega[0] + bg[0] + sg * n[i], omega[1] + bg[1] + sg * n[i + 1],
+                omega[2] + bg[2] + sg * n[i + 2])
+        accel = (specific_force[0] + ba[0] + sa * n[i + 3],
+                 specific_force[1] + ba[1] + sa * n[i + 4],
+                 specific_force[2] + ba[2] + sa * n[i + 5])
+        wg, wa = self._walk
+        if wg > 0.0 or wa > 0.0:
+            j = nb.take(6)
+            n = nb.buf
+            for k in range(3):
+                bg[k] += wg * n[j + k]
+                ba[k] += wa * n[j + 3 + k]
+        self.gyro, self.accel = gyro, accel
+        self.count += 1
+        return gyro, accel
+
+    def sample(self, quad) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """Sample ``quad`` (a :class:`sitl.dynamics.Quad`): ``(gyro(3), accel(3))``, FRD.
+
+        Reads ``quad.omega`` (rad/s) and ``quad.specific_force`` (m/s^2).
+        """
+        return self.measure(quad.omega, quad.specific_force)
+
+
+# ------------------------------------------------------------------------- MOCAP
+class _Body:
+    __slots__ = ("id", "pose_fn", "label", "last", "freeze_until", "frozen", "frozen_pose",
+                 "drop_until", "dropped", "offset")
+
+    def __init__(self, body_id: int, pose_fn: PoseFn):
+        self.id = body_id
+        self.pose_fn = pose_fn
+        self.label = body_id            # id it is reported under (swap exchanges labels)
+        self.last: tuple | None = None  # last tracked report (pos, quat)
+        self.frozen = False
+        self.freeze_until: float | None = None
+        self.frozen_pose: tuple | None = None
+        self.dropped = False
+        self.drop_until: float | None = None
+        self.offset = (0.0, 0.0, 0.0)
+
+
+class MocapSystem:
+    """A simulated motion-capture system for rigid bodies 1..N.
+
+    Call :meth:`step` every simulation step (1 kHz). At each capture instant (every
+    ``1 / rate_hz`` s from the first call) it reads the true pose of every body,
+    adds noise, stamps the frame with the capture time and queues it; frames come
+    out of :meth:`step` once ``t_capture + latency <= t``, with ``t_received = t``.
+
+    What is reported for a body each frame:
+
+    * inside the volume: ``tracked=True``, noisy pose;
+    * outside the volume, or lost to a random dropout: ``tracked=False``, and the
+      pose is the last tracked report of that body (stale; NaN if never tracked),
+      as :class:`mavform.frames.RigidBody` documents;
+    * :meth:`drop`-ped: omitted from the frame altogether (the body id is absent
+      from ``frame.bodies``), like a rigid body disabled in the MOCAP software.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+    rate_hz : float
+        Capture rate (Hz), default 50.
+    pos_noise : float
+        Position noise, 1 sigma per axis (m), default 0.0005.
+    att_noise_deg : float
+        Attitude noise, 1 sigma per axis of a small body-frame rotation (deg),
+        default 0.1.
+    latency : float
+        Capture to release (s), default 0.010.
+    dropout : float
+        Probability in [0, 1] that a body is not tracked in a frame, default 0.
+    volume : ((xmin, xmax), (ymin, ymax), (zmin, zmax)) or None
+        Capture volume (NED, m), default the paper's; None = unbounded.
+    """
+
+    def __init__(self, rng: np.random.Generator, rate_hz: float = 50.0,
+                 pos_noise: float = 0.0005, att_noise_deg: float = 0.1,
+                 latency: float = 0.010, dropout: float = 0.0,
+                 volume: Sequence[Sequence[float]] | None = PAPER_VOLUME):
+        self.rng = _check_rng(rng)
+        self.rate_hz = _positive("rate_hz", rate_hz)
+        self.period = 1.0 / self.rate_hz
+        self.pos_noise = _nonneg("pos_noise", pos_noise)
+        self.att_noise_deg = _nonneg("att_noise_deg", att_noise_deg)
+        self.att_noise = math.radians(self.att_noise_deg)
+        self.latency = _nonneg("latency", latency)
+        self.dropout = _nonneg("dropout", dropout)
+        if self.dropout > 1.0:
+            raise ValueError(f"dropout must be a probability in [0, 1], got {dropout!r}")
+        self.volume = self._check_volume(volume)
+        self._bodies: dict[int, _Body] = {}
+        self._normal = _Block(self.rng, 3000)
+        self._uniform = _Block(self.rng, 1000, kind="uniform")
+        self._queue: deque = deque()
+        self._t_first: float | None = None
+        self._n_next = 0
+        self._t_last: float | None = None
+        self.seq = 0
+
+    @staticmethod
+    def _check_volume(volume):
+        if volume is None:
+            return None
+        try:
+            vol = tuple((float(lo), float(hi)) for lo, hi in volume)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"volume must be ((xmin, xmax), (ymin, ymax), (zmin, zmax)), got {volume!r}"
+            ) from None
+        if len(vol) != 3 or not all(
+                math.isfinite(lo) and math.isfinite(hi) and lo < hi for lo, hi in vol):
+            raise ValueError(f"volume must be 3 finite (min < max) ranges, got {volume!r}")
+        return vol
+
+    # -- configuration -----------------------------------------------------------
+    def add_body(self, body_id: int, pose_fn: PoseFn) -> None:
+        """Track rigid body ``body_id`` (int >= 1).
+
+        ``pose_fn() -> (pos(3), quat(4))`` returns the *true* pose at the moment of
+        the call: NED position (m) and body-to-NED quaternion ``(w, x, y, z)``.
+        """
+        if isinstance(body_id, bool) or not isinstance(body_id, (int, np.integer)) or body_id < 1:
+            raise ValueError(f"body_id must be an integer >= 1, got {body_id!r}")
+        body_id = int(body_id)
+        if body_id in self._bodies:
+            raise ValueError(f"body_id {body_id} is already tracked")
+        if not callable(pose_fn):
+            raise ValueError("pose_fn must be callable: pose_fn() -> (pos(3), quat(4))")
+        self._bodies[body_id] = _Body(body_id, pose_fn)
+
+    @property
+    def body_ids(self) -> list[int]:
+        """The tracked body ids, in the order they were added."""
+        return list(self._bodies)
+
+    def _body(self, body_id: int) -> _Body:
+        b = self._bodies.get(body_id)
+        if b is None:
+            raise ValueError(f"body_id {body_id!r} is not tracked (have {self.body_ids})")
+        return b
+
+    @staticmethod
+    def _until(until) -> float | None:
+        if until is None:
+            return None
+        u = float(until)
+        if not math.isfinite(u):
+            raise ValueError(f"until must be a finite time (s) or None, got {until!r}")
+        return u
+
+    # -- faults --------------------------------------------------------------------
+    def freeze(self, body_id: int, until: float | None = None) -> None:
+        """Report ``body_id``'s last reported pose again and again (``tracked=True``),
+        as a stuck solver does, for captures before ``until`` (s, the clock of
+        :meth:`step`; None = for good). With no earlier report, the first capture's
+        pose is the one frozen."""
+        b = self._body(body_id)
+        b.freeze_until = self._until(until)
+        b.frozen = True
+        b.frozen_pose = b.last
+
+    def drop(self, body_id: int, until: float | None = None) -> None:
+        """Omit ``body_id`` from frames captured before ``until`` (None = for good)."""
+        b = self._body(body_id)
+        b.drop_until = self._until(until)
+        b.dropped = True
+
+    def jump(self, body_id: int, offset: Sequence[float]) -> None:
+        """Add ``offset`` (3, NED, m) to ``body_id``'s reported position from the next
+        capture on (cumulative; a wrong calibration, a re-zeroed origin)."""
+        b = self._body(body_id)
+        o = _vec3("offset", offset)
+        b.offset = (b.offset[0] + o[0], b.offset[1] + o[1], b.offset[2] + o[2])
+
+    def swap(self, a: int, b: int) -> None:
+        """Exchange the ids bodies ``a`` and ``b`` are reported under (a mislabelled
+        pair of rigid bodies). Calling it again swaps them back."""
+        ba, bb = self._body(a), self._body(b)
+        if ba is bb:
+            raise ValueError(f"swap needs two different bodies, got {a!r} twice")
+        ba.label, bb.label = bb.label, ba.label
+
+    def clear(self, body_id: int | None = None) -> None:
+        """Remove every fault (freeze, drop, jump, swap) of one body, or of all."""
+        bodies = self._bodies.values() if body_id is None else [self._body(body_id)]
+        for b in bodies:
+            b.frozen = b.dropped = False
+            b.freeze_until = b.drop_until = None
+            b.frozen_pose = None
+            b.offset = (0.0, 0.0, 0.0)
+            if b.label != b.id:
+                other = next(o for o in self._bodies.values() if o.label == b.id)
+                other.label, b.label = b.label, b.id
+
+    # -- stepping ------------------------------------------------------------------
+    def _noisy(self, pos, quat) -> tuple[tuple, tuple]:
+        nb = self._normal
+        i = nb.take(6)
+        n = nb.buf
+        sp, sa = self.pos_noise, self.att_noise
+        p = (float(pos[0]) + sp * n[i], float(pos[1]) + sp * n[i + 1],
+             float(pos[2]) + sp * n[i + 2])
+        q = quat_mul((float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])),
+                     quat_exp(sa * n[i + 3], sa * n[i + 4], sa * n[i + 5]))
+        k = 1.0 / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        return p, (q[0] * k, q[1] * k, q[2] * k, q[3] * k)
+
+    def _inside(self, pos) -> bool:
+        vol = self.volume
+        if vol is None:
+            return True
+        return (vol[0][0] <= pos[0] <= vol[0][1] and vol[1][0] <= pos[1] <= vol[1][1]
+                and vol[2][0] <= pos[2] <= vol[2][1])
+
+    def capture(self, t: float) -> dict[int, RigidBody]:
+        """Sample all bodies now (time ``t``, s): the bodies of one frame, by reported id."""
+        out: dict[int, RigidBody] = {}
+        for b in self._bodies.values():
+            if b.dropped:
+                if b.drop_until is None or t < b.drop_until - T_EPS:
+                    continue
+                b.dropped, b.drop_until = False, None
+            if b.frozen and b.freeze_until is not None and t >= b.freeze_until - T_EPS:
+                b.frozen, b.freeze_until, b.frozen_pose = False, None, None
+            if b.frozen and b.frozen_pose is not None:
+                pos, quat = b.frozen_pose
+                out[b.label] = RigidBody(b.label, pos, quat, True)
+                continue
+            pos, quat = b.pose_fn()
+            tracked = self._inside(pos)
+            if tracked and self.dropout > 0.0:
+                tracked = self._uniform.one() >= self.dropout
+            if tracked:
+                p, q = self._noisy(pos, quat)
+                o = b.offset
+                p = (p[0] + o[0], p[1] + o[1], p[2] + o[2])
+                b.last = (p, q)
+                if b.frozen:
+                    b.frozen_pose = b.last
+                out[b.label] = RigidBody(b.label, p, q, True)
+            else:
+                p, q = b.last if b.last is not None else ((NAN, NAN, NAN), (NAN, NAN, NAN, NAN))
+                out[b.label] = RigidBody(b.label, p, q, False)
+        return out
+
+    def step(self, t: float) -> list[MocapFrame]:
+        """Advance to time ``t`` (s); returns the frames released at ``t``.
+
+        At most one capture happens per call (the true pose is only known now);
+        capture instants missed by a coarse caller are skipped, not back-filled.
+        """
+        t = float(t)
+        if not math.isfinite(t):
+            raise ValueError(f"t must be finite, got {t!r}")
+        if self._t_last is not None and t < self._t_last - T_EPS:
+            raise ValueError(f"t must not go backwards ({t!r} < {self._t_last!r})")
+        self._t_last = t
+        if self._t_first is None:
+            self._t_first = t
+        t_next = self._t_first + self._n_next * self.period
+        if t >= t_next - T_EPS:
+            self._queue.append((t + self.latency, self.seq, t, self.capture(t)))
+            self.seq += 1
+            # Next grid instant strictly after t.
+            self._n_next = math.floor((t - self._t_first) / self.period + T_EPS) + 1
+        q = self._queue
+        if not q or q[0][0] > t + T_EPS:
+            return []
+        out = []
+        while q and q[0][0] <= t + T_EPS:
+            _, seq, tc, bodies = q.popleft()
+            out.append(MocapFrame(seq=seq, t_capture=tc, bodies=bodies, t_received=t))
+        return out
+
+
+# --------------------------------------------------------------- on-board position
+class PositionSensor:
+    """The vehicle's own position/attitude source (MOCAP quality, no ground station).
+
+    A one-body :class:`MocapSystem` without a capture volume; each released frame
+    becomes a :class:`sitl.api.VisionMeasurement` stamped with its capture time
+    (``t_sample``) and the sensor's noise as ``pos_var`` / ``att_var``. Untracked
+    samples (``dropout``) and faults (``sensor.mocap.freeze(1)``, ``drop``, ``jump``)
+    yield no measurement or a faulty one, as the MOCAP system would.
+
+    Parameters are those of :class:`MocapSystem` (``volume`` default None here).
+    """
+
+    BODY_ID = 1
+
+    def __init__(self, rng: np.random.Generator, rate_hz: float = 50.0,
+                 pos_noise: float = 0.0005, att_noise_deg: float = 0.1,
+                 latency: float = 0.010, dropout: float = 0.0,
+                 volume: Sequence[Sequence[float]] | None = None):
+        self.mocap = MocapSystem(rng, rate_hz=rate_hz, pos_noise=pos_noise,
+                                 att_noise_deg=att_noise_deg, latency=latency,
+                                 dropout=dropout, volume=volume)
+        self._quad = None
+        self.mocap.add_body(self.BODY_ID, self._pose)
+        pv = self.mocap.pos_noise ** 2
+        av = self.mocap.att_noise ** 2
+        self.pos_var = (pv, pv, pv)
+        self.att_var = (av, av, av)
+
+    def _pose(self):
+        q = self._quad
+        return q.pos, q.q
+
+    @property
+    def latency(self) -> float:
+        """Capture to delivery (s)."""
+        return self.mocap.latency
+
+    def step(self, t: float, quad) -> list[VisionMeasurement]:
+        """Advance to ``t`` (s) sampling ``quad`` (uses ``quad.pos``, ``quad.q``);
+        returns the measurements due now (usually none, one every 1/rate_hz s)."""
+        self._quad = quad
+        frames = self.mocap.step(t)
+        if not frames:
+            return []
+        out = []
+        for f in frames:
+            b = f.bodies.get(self.BODY_ID)
+            if b is None or not b.tracked:
+                continue
+            out.append(VisionMeasurement(t_sample=f.t_capture, pos=b.pos, quat=b.quat,
+                                         pos_var=self.pos_var, att_var=self.att_var))
+        return out

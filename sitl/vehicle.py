@@ -1,0 +1,671 @@
+"""One simulated vehicle: airframe, sensors, estimator, commander and controllers.
+
+This is the firmware side of :class:`sitl.api.VehicleAPI`: everything a PX4
+quadrotor does between its MAVLink link and its motors, as a plain object that
+is stepped at 1 kHz and never looks at a wall clock.
+
+* **Airframe**: :class:`sitl.dynamics.Quad` with the *true* parameters (which may
+  differ from the controller's model, e.g. a heavier vehicle).
+* **Sensors and estimate**: a 1 kHz IMU and the :class:`sitl.estimator.Estimator`
+  fusing it with the position source -- the on-board position sensor by default
+  (like PX4 SITL's GPS, at MOCAP quality) or only the external vision messages
+  with ``vision="external"``. The controllers fly on the estimate, never on the
+  true state.
+* **Commander**: arming checks, PX4 modes (OFFBOARD, POSCTL, AUTO.LOITER,
+  AUTO.TAKEOFF, AUTO.LAND, AUTO.RTL), land detector, auto-disarm and failsafes
+  (offboard loss, position loss, low battery, external-control loss, crash).
+* **Control**: setpoints shaped by :class:`mavform.shaping.ReferenceShaper` into a
+  reference for the paper's LQR at 1 kHz (with integral action when MFM_CTRL_INT
+  is 1); body-rate setpoints flown by the LQR's own rate gains; direct motor
+  commands from a companion (SET_ACTUATOR_CONTROL_TARGET, a documented non-PX4
+  extension) with a fallback to the on-board controller when they stop.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mavform.control import GainSet, IntegralConfig, LQRController, Reference, design_gains
+from mavform.model import QuadParams
+
+from .api import (
+    ActuatorSetpoint, AutoSub, LandedState, MainMode, PositionSetpoint, RateSetpoint, Result,
+    Severity, VehicleStatus, VisionMeasurement,
+)
+from .dynamics import Quad
+from .estimator import Estimator
+from .params import ParamStore
+from .sensors import Imu, PositionSensor
+from mavform.shaping import ReferenceShaper, ShapingLimits
+
+# Navigation states (what the commander flies); their PX4 main/sub mode.
+NAV_MODES = {
+    "POSCTL": (MainMode.POSCTL, 0),
+    "OFFBOARD": (MainMode.OFFBOARD, 0),
+    "LOITER": (MainMode.AUTO, AutoSub.LOITER),
+    "TAKEOFF": (MainMode.AUTO, AutoSub.TAKEOFF),
+    "LAND": (MainMode.AUTO, AutoSub.LAND),
+    "RTL": (MainMode.AUTO, AutoSub.RTL),
+    "DESCEND": (MainMode.AUTO, AutoSub.LAND),  # landing without a position: PX4 shows AUTO.LAND
+    "TERMINATION": (MainMode.MANUAL, 0),
+}
+_MODE_BY_PX4 = {
+    (int(MainMode.POSCTL), 0): "POSCTL",
+    (int(MainMode.OFFBOARD), 0): "OFFBOARD",
+    (int(MainMode.AUTO), int(AutoSub.LOITER)): "LOITER",
+    (int(MainMode.AUTO), int(AutoSub.TAKEOFF)): "TAKEOFF",
+    (int(MainMode.AUTO), int(AutoSub.LAND)): "LAND",
+    (int(MainMode.AUTO), int(AutoSub.RTL)): "RTL",
+}
+POSITION_MODES = ("POSCTL", "OFFBOARD", "LOITER", "TAKEOFF", "RTL")
+
+COMMANDER_EVERY = 10          # commander runs every 10 control steps (100 Hz)
+BATTERY_CELLS = 4
+
+
+@dataclass
+class VehicleConfig:
+    """How to build one simulated vehicle.
+
+    Attributes
+    ----------
+    sysid : int
+        MAVLink system id (MAV_SYS_ID), 1..250.
+    start : (3,) floats
+        Start position, NED (m); z = 0 is on the floor.
+    yaw : float
+        Start heading (rad).
+    model : QuadParams
+        What the controller believes (mass for the thrust trim, mixer).
+    true_params : QuadParams or None
+        The real airframe; default the model. A heavier real vehicle shows the
+        paper's z offset, which integral action removes.
+    vision : str
+        "internal": the vehicle's own position sensor (fly with no ground station);
+        "external": only VISION_POSITION_ESTIMATE / ODOMETRY it receives.
+    gains, gains_integral : GainSet or None
+        Plain and integral gain sets; default designed from ``model``.
+    params : dict
+        Parameter overrides (PX4 names), e.g. {"MFM_CTRL_INT": 1}.
+    motor_tau, drag : float
+        Motor time constant (s) and linear drag (N s/m) of the airframe.
+    sensor_rate_hz, sensor_latency : float
+        On-board position sensor rate (Hz) and latency (s) in "internal" mode.
+    imu : dict
+        Keyword overrides for :class:`sitl.sensors.Imu`.
+    """
+
+    sysid: int = 1
+    start: tuple = (0.0, 0.0, 0.0)
+    yaw: float = 0.0
+    model: QuadParams = field(default_factory=QuadParams)
+    true_params: QuadParams | None = None
+    vision: str = "internal"
+    gains: GainSet | None = None
+    gains_integral: GainSet | None = None
+    params: dict = field(default_factory=dict)
+    motor_tau: float = 0.02
+    drag: float = 0.0
+    sensor_rate_hz: float = 50.0
+    sensor_latency: float = 0.010
+    imu: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not (1 <= int(self.sysid) <= 250):
+            raise ValueError(f"sysid must be in 1..250, got {self.sysid!r}")
+        if self.vision not in ("internal", "external"):
+            raise ValueError(f"vision must be 'internal' or 'external', got {self.vision!r}")
+        if len(self.start) != 3 or not all(math.isfinite(v) for v in self.start):
+            raise ValueError(f"start must be 3 finite numbers, got {self.start!r}")
+        if self.start[2] > 0:
+            raise ValueError(f"start must not be below the floor (z = {self.start[2]} > 0)")
+
+
+class Vehicle:
+    """A simulated PX4-like quadrotor; implements :class:`sitl.api.VehicleAPI`."""
+
+    def __init__(self, cfg: VehicleConfig, rng: np.random.Generator | None = None,
+                 dt: float = 0.001):
+        self.cfg = cfg
+        self.sysid = int(cfg.sysid)
+        self.dt = float(dt)
+        self.rng = rng if rng is not None else np.random.default_rng(self.sysid)
+        self.params = ParamStore({"MAV_SYS_ID": self.sysid, **cfg.params})
+        self.model = cfg.model
+        truth = cfg.true_params or cfg.model
+        self.quad = Quad(truth, motor_tau=cfg.motor_tau, drag=cfg.drag, position=cfg.start,
+                         yaw=cfg.yaw)
+        self.imu = Imu(self.rng, **cfg.imu)
+        self.est = Estimator(timeout=self.params["EKF2_EV_TOUT"])
+        self.est.reset(cfg.start, cfg.yaw)
+        self.sensor = None
+        if cfg.vision == "internal":
+            self.sensor = PositionSensor(self.rng, rate_hz=cfg.sensor_rate_hz,
+                                         latency=cfg.sensor_latency)
+        gains = cfg.gains or design_gains(self.model)
+        gains_i = cfg.gains_integral or design_gains(self.model, integral=True)
+        self.ctrl_plain = LQRController(gains, params=self.model, dt=self.dt,
+                                        dither=bool(self.params["MFM_DITHER"]))
+        self.ctrl_int = LQRController(
+            gains_i, params=self.model, dt=self.dt,
+            integral=IntegralConfig(gate_threshold=self.params["MFM_INT_GATE"]),
+            dither=bool(self.params["MFM_DITHER"]))
+        self.ctrl = self.ctrl_int if self.params["MFM_CTRL_INT"] else self.ctrl_plain
+        self.shaper = ReferenceShaper(ShapingLimits.from_params(self.params))
+        self.shaper.reset(cfg.start, yaw=cfg.yaw)
+        self.params.on_change(self._param_changed)
+        # Rate gains (N m per rad/s) from the LQR's body-rate columns.
+        K = gains.K
+        self._rate_gain = (float(K[0, 9]), float(K[1, 10]), float(K[2, 11]))
+
+        # Commander state.
+        self.t = 0.0
+        self._tick = 0
+        self.armed = False
+        self.nav = "POSCTL"
+        self.failsafe: str | None = None
+        self._failsafe_t = 0.0
+        self.landed = True
+        self._land_t0: float | None = None
+        self._landed_since = 0.0
+        self._armed_t = 0.0
+        self._took_off = False
+        self.crashed = False
+        self.home = tuple(cfg.start)
+        self._home_set = False
+        self._events: list[tuple[int, str]] = []
+        self._hold_target = tuple(cfg.start)
+        self._takeoff_target = None
+        self._rtl_phase = 0
+        self._pos_lost_t: float | None = None
+        # Offboard inputs.
+        self._sp_pos: PositionSetpoint | None = None
+        self._sp_rates: RateSetpoint | None = None
+        self._sp_act: ActuatorSetpoint | None = None
+        self._sp_times = [-1e9, -1e9, -1e9]   # last three proof-of-life times
+        self._t_pos = self._t_rates = self._t_act = -1e9
+        self._ext_active = False
+        # Outputs.
+        self.mu = [0, 0, 0, 0]
+        self.ref = Reference(pos=cfg.start, yaw=cfg.yaw)
+        self.control_mode = "idle"
+        # Battery.
+        self._bat_used_mah = 0.0
+        self._bat_current = 0.0
+        self._bat_warned = 0
+        self.last_gyro = (0.0, 0.0, 0.0)
+        self.last_accel = (0.0, 0.0, -9.81)
+
+    # ------------------------------------------------------------------ helpers
+    def _say(self, severity: Severity, text: str) -> None:
+        self._events.append((int(severity), text))
+
+    def _param_changed(self, name: str, value: float) -> None:
+        if name.startswith("MPC_"):
+            self.shaper.limits = ShapingLimits.from_params(self.params)
+        elif name == "MFM_CTRL_INT":
+            self.ctrl = self.ctrl_int if value else self.ctrl_plain
+            self.ctrl.reset()
+        elif name == "EKF2_EV_TOUT":
+            self.est.timeout = float(value)
+
+    @property
+    def est_state(self) -> list[float]:
+        return self.est.state12()
+
+    def _pos_valid(self) -> bool:
+        return self.est.pos_valid(self.t)
+
+    def _set_nav(self, nav: str, why: str | None = None) -> None:
+        if nav == self.nav:
+            return
+        self.nav = nav
+        x = self.est_state
+        if nav in ("LOITER", "POSCTL"):
+            self._hold_target = (x[0], x[1], x[2]) if not self.landed else tuple(x[0:3])
+            self.shaper.hold(self.t, self._hold_target, x[3])
+        elif nav == "LAND":
+            self._land_xy = (x[0], x[1])
+        elif nav == "RTL":
+            self._rtl_phase = 0
+        if why:
+            self._say(Severity.INFO, why)
+
+    # ------------------------------------------------------------ VehicleAPI
+    def status(self) -> VehicleStatus:
+        x = self.est_state
+        main, sub = NAV_MODES[self.nav]
+        if self.crashed:
+            ls = LandedState.ON_GROUND
+        elif self.landed:
+            ls = LandedState.ON_GROUND
+        elif self.nav in ("LAND", "DESCEND"):
+            ls = LandedState.LANDING
+        elif self.nav == "TAKEOFF":
+            ls = LandedState.TAKEOFF
+        else:
+            ls = LandedState.IN_AIR
+        rem = self.battery_remaining
+        sp = self._sp_pos if self.nav == "OFFBOARD" and self._sp_pos is not None else None
+        r = self.ref
+        target = sp or PositionSetpoint(pos=r.pos, vel=r.vel, acc=r.acc, yaw=r.yaw,
+                                        yaw_rate=r.yaw_rate)
+        return VehicleStatus(
+            t=self.t, armed=self.armed, main_mode=int(main), sub_mode=int(sub),
+            system_status=5 if (self.failsafe or self.crashed) else (4 if self.armed else 3),
+            landed_state=int(ls), failsafe=self.failsafe is not None,
+            pos=(x[0], x[1], x[2]), vel=(x[6], x[7], x[8]), quat=tuple(self.est.quat),
+            euler=(x[3], x[4], x[5]), rates=(x[9], x[10], x[11]),
+            pos_valid=self._pos_valid(), att_valid=self.est.att_valid,
+            gyro=self.last_gyro, accel=self.last_accel,
+            battery_voltage=self.battery_voltage, battery_current=self._bat_current,
+            battery_remaining=rem, battery_consumed_mah=self._bat_used_mah,
+            target=target, home=self.home, motors=tuple(self.mu),
+            sensors_healthy=not self.crashed, crashed=self.crashed,
+        )
+
+    def arm(self, t: float, force: bool = False) -> tuple[Result, str]:
+        if self.armed:
+            return Result.ACCEPTED, ""
+        if self.crashed:
+            return Result.TEMPORARILY_REJECTED, "Arming denied: vehicle crashed"
+        if not force:
+            reason = self.arming_check()
+            if reason:
+                return Result.TEMPORARILY_REJECTED, reason
+        x = self.est_state
+        self.armed = True
+        self._armed_t = self.t
+        self._took_off = False
+        self.landed = True
+        self._landed_since = self.t
+        self.home = (x[0], x[1], x[2])
+        self._home_set = True
+        self.ctrl.reset()
+        self.shaper.reset(x[0:3], yaw=x[3])
+        if self.nav in ("LOITER", "POSCTL"):
+            self._hold_target = (x[0], x[1], x[2])
+            self.shaper.hold(self.t, self._hold_target, x[3])
+        elif self.nav == "TAKEOFF":
+            self._start_takeoff(None)
+        self._say(Severity.INFO, "Armed by external command")
+        return Result.ACCEPTED, ""
+
+    def arming_check(self) -> str:
+        """Why arming would be refused now ('' when armable)."""
+        if self.crashed:
+            return "Arming denied: vehicle crashed"
+        if not self.est.att_valid:
+            return "Arming denied: attitude estimate not valid"
+        if not self._pos_valid():
+            return "Arming denied: no valid local position (vision/position source missing)"
+        if self.nav == "OFFBOARD" and not self._offboard_alive():
+            return "Arming denied: offboard signal lost"
+        if self.battery_remaining < self.params["BAT_CRIT_THR"]:
+            return "Arming denied: battery critically low"
+        return ""
+
+    def disarm(self, t: float, force: bool = False) -> tuple[Result, str]:
+        if not self.armed:
+            return Result.ACCEPTED, ""
+        if not self.landed and not force:
+            return Result.TEMPORARILY_REJECTED, "Disarming denied: not landed"
+        self._disarm("Disarmed by external command" if not force else "Disarmed (forced)")
+        return Result.ACCEPTED, ""
+
+    def _disarm(self, why: str) -> None:
+        self.armed = False
+        self.mu = [0, 0, 0, 0]
+        self.failsafe = None
+        self._say(Severity.INFO, why)
+
+    def takeoff(self, t: float, altitude: float | None = None) -> tuple[Result, str]:
+        if self.crashed:
+            return Result.TEMPORARILY_REJECTED, "Takeoff denied: vehicle crashed"
+        if not self._pos_valid():
+            return Result.TEMPORARILY_REJECTED, "Takeoff denied: no valid local position"
+        self.nav = "TAKEOFF"
+        self.failsafe = None
+        self._start_takeoff(altitude)
+        return Result.ACCEPTED, ""
+
+    def _start_takeoff(self, altitude: float | None) -> None:
+        alt = self.params["MIS_TAKEOFF_ALT"] if altitude is None or not math.isfinite(altitude) \
+            else float(altitude)
+        x = self.est_state
+        base = self.home[2] if self._home_set else x[2]
+        self._takeoff_target = (x[0], x[1], base - alt)
+        self.shaper.hold(self.t, self._takeoff_target, x[3])
+
+    def land(self, t: float) -> tuple[Result, str]:
+        self._set_nav("LAND" if self._pos_valid() else "DESCEND")
+        return Result.ACCEPTED, ""
+
+    def set_mode(self, t: float, main: int, sub: int) -> tuple[Result, str]:
+        nav = _MODE_BY_PX4.get((int(main), int(sub)))
+        if nav is None:
+            if int(main) == MainMode.AUTO and int(sub) == AutoSub.MISSION:
+                return Result.TEMPORARILY_REJECTED, "Mode denied: no mission uploaded"
+            return Result.TEMPORARILY_REJECTED, (
+                f"Mode denied: main {main} sub {sub} needs a pilot (no RC on this vehicle)")
+        if self.crashed:
+            return Result.TEMPORARILY_REJECTED, "Mode denied: vehicle crashed"
+        if nav == "LAND":
+            return self.land(t)
+        if nav == "TAKEOFF":
+            return self.takeoff(t, None)
+        if not self._pos_valid():
+            return Result.TEMPORARILY_REJECTED, f"Mode denied: {nav} needs a valid local position"
+        if nav == "OFFBOARD":
+            if not self._offboard_ready():
+                return Result.TEMPORARILY_REJECTED, (
+                    "Switching to Offboard denied: no setpoint stream (send setpoints > 2 Hz first)")
+            self.failsafe = None
+            x = self.est_state
+            self.shaper.reset(x[0:3], x[6:9], x[3])
+            self.nav = "OFFBOARD"
+            self._apply_offboard_setpoint()
+            return Result.ACCEPTED, ""
+        self.failsafe = None
+        self._set_nav(nav)
+        return Result.ACCEPTED, ""
+
+    def offboard_position(self, t: float, sp: PositionSetpoint) -> None:
+        self._sp_pos = sp
+        self._t_pos = self.t
+        self._proof_of_life()
+        if self.nav == "OFFBOARD":
+            self._apply_offboard_setpoint()
+
+    def offboard_rates(self, t: float, sp: RateSetpoint) -> None:
+        self._sp_rates = sp
+        self._t_rates = self.t
+        self._proof_of_life()
+
+    def offboard_actuators(self, t: float, sp: ActuatorSetpoint) -> None:
+        if not self.params["MFM_EXT_CTRL"]:
+            return
+        self._sp_act = sp
+        self._t_act = self.t
+        self._proof_of_life()
+
+    def vision(self, t: float, meas: VisionMeasurement) -> None:
+        if self.params["EKF2_EV_CTRL"] == 0:
+            return
+        self.est.fuse(self.t, meas)
+
+    def pop_events(self) -> list[tuple[int, str]]:
+        ev, self._events = self._events, []
+        return ev
+
+    # ------------------------------------------------------------- offboard
+    def _proof_of_life(self) -> None:
+        s = self._sp_times
+        s[0], s[1], s[2] = s[1], s[2], self.t
+
+    def _offboard_alive(self) -> bool:
+        return self.t - self._sp_times[2] <= self.params["COM_OF_LOSS_T"]
+
+    def _offboard_ready(self) -> bool:
+        """The setpoint stream must be up before OFFBOARD is allowed: a setpoint within
+        the last 0.5 s (a stream faster than 2 Hz) and within COM_OF_LOSS_T. PX4 itself
+        only checks the loss timeout; MAVSDK's ``set_*`` then ``start()`` passes both."""
+        return self._offboard_alive() and self.t - self._sp_times[2] <= 0.5
+
+    def _apply_offboard_setpoint(self) -> None:
+        sp = self._sp_pos
+        if sp is None:
+            return
+        self.shaper.set_target(self.t, sp.pos, sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
+
+    # -------------------------------------------------------------- battery
+    @property
+    def battery_remaining(self) -> float:
+        cap = self.params["BAT_CAPACITY"]
+        return max(0.0, 1.0 - self._bat_used_mah / cap)
+
+    @property
+    def battery_voltage(self) -> float:
+        soc = self.battery_remaining
+        cell = 3.5 + 0.7 * soc - 0.004 * self._bat_current  # internal resistance sag
+        return BATTERY_CELLS * max(cell, 3.0)
+
+    def _battery(self, dt: float) -> None:
+        if self.armed:
+            # Electrical current ~ proportional to thrust^1.5 (momentum theory), 10 A at hover.
+            T = sum(self.quad.forces(self.quad.sigma)[3:4])
+            ratio = max(T / self.model.hover_thrust, 0.0)
+            self._bat_current = 0.4 + 10.0 * ratio**1.5
+        else:
+            self._bat_current = 0.4
+        self._bat_used_mah += self._bat_current * dt / 3.6
+
+    # ------------------------------------------------------------ commander
+    def _commander(self) -> None:
+        t = self.t
+        p = self.params
+        x = self.est_state
+        pos_ok = self._pos_valid()
+        # Position loss: hold on the IMU briefly, then land without a position.
+        if self.armed and not self.landed:
+            if not pos_ok:
+                if self._pos_lost_t is None:
+                    self._pos_lost_t = t
+                    self._say(Severity.CRITICAL, "Failsafe: local position lost, holding on IMU")
+                    self.failsafe = "position lost"
+                elif t - self._pos_lost_t > p["COM_POS_FS_DELAY"] and self.nav != "DESCEND":
+                    self._say(Severity.CRITICAL, "Failsafe: no position, descending")
+                    self._set_nav("DESCEND")
+            elif self._pos_lost_t is not None:
+                self._pos_lost_t = None
+                self._say(Severity.INFO, "Local position regained")
+                if self.nav == "DESCEND":
+                    self._set_nav("LAND")
+                elif self.failsafe == "position lost":
+                    self.failsafe = None
+        else:
+            self._pos_lost_t = None
+        # Offboard loss.
+        if self.nav == "OFFBOARD" and not self._offboard_alive():
+            act = p["COM_OBL_RC_ACT"]
+            self.failsafe = "offboard lost"
+            self._failsafe_t = t
+            if self.landed or not self.armed:
+                self._set_nav("LOITER", None)
+                self._say(Severity.WARNING, "Failsafe: offboard signal lost")
+            elif act in (3,):
+                self._say(Severity.CRITICAL, "Failsafe: offboard signal lost, returning")
+                self._set_nav("RTL")
+            elif act == 4:
+                self._say(Severity.CRITICAL, "Failsafe: offboard signal lost, landing")
+                self._set_nav("LAND")
+            elif act == 6:
+                self._say(Severity.EMERGENCY, "Failsafe: offboard signal lost, terminating")
+                self._set_nav("TERMINATION")
+                self._disarm("Flight terminated")
+            elif act == 7:
+                self._say(Severity.CRITICAL, "Failsafe: offboard signal lost, disarming")
+                self._disarm("Disarmed by failsafe")
+            else:
+                self._say(Severity.CRITICAL, "Failsafe: offboard signal lost, holding")
+                self._set_nav("LOITER")
+        # A failsafe hold lasts COM_FAIL_HOLD_T, then the vehicle lands.
+        if self.failsafe == "offboard lost" and self.nav == "LOITER" and self.armed \
+                and not self.landed and t - self._failsafe_t > p["COM_FAIL_HOLD_T"]:
+            self._say(Severity.CRITICAL, "Failsafe: hold timed out, landing")
+            self._set_nav("LAND")
+        # External (companion) motor control lost.
+        if self._ext_active and t - self._t_act > p["MFM_EXT_TOUT"]:
+            self._ext_active = False
+            if self.nav == "OFFBOARD" and self.armed:
+                self._say(Severity.CRITICAL, "External control lost: on-board controller holds")
+                self.failsafe = "offboard lost"
+                self._failsafe_t = t
+                self.ctrl.reset()
+                self.shaper.reset(x[0:3], x[6:9], x[3])
+                self._set_nav("LOITER")
+        # Battery.
+        rem = self.battery_remaining
+        if self.armed and rem < p["BAT_CRIT_THR"] and self._bat_warned < 2:
+            self._bat_warned = 2
+            act = p["COM_LOW_BAT_ACT"]
+            self._say(Severity.CRITICAL, f"Battery critical ({rem * 100:.0f} %)")
+            if act == 3 and not self.landed:
+                self._set_nav("RTL")
+            elif act in (2, 3) and not self.landed:
+                self._set_nav("LAND")
+        elif self.armed and rem < p["BAT_LOW_THR"] and self._bat_warned < 1:
+            self._bat_warned = 1
+            self._say(Severity.WARNING, f"Battery low ({rem * 100:.0f} %)")
+        # Flight tasks.
+        if self.nav == "TAKEOFF" and self.armed and self._takeoff_target is not None:
+            if abs(x[2] - self._takeoff_target[2]) < 0.1:
+                self._set_nav("LOITER", "Takeoff complete")
+                self._hold_target = self._takeoff_target
+                self.shaper.hold(t, self._hold_target, x[3])
+        elif self.nav == "RTL" and self.armed:
+            if self._rtl_phase == 0:
+                self.shaper.hold(t, (self.home[0], self.home[1], x[2]), x[3])
+                self._rtl_phase = 1
+            elif self._rtl_phase == 1 and math.hypot(x[0] - self.home[0], x[1] - self.home[1]) < 0.1:
+                self._set_nav("LAND", "Return: at home, landing")
+        self._land_detector(x)
+        # Auto-disarm.
+        if self.armed and self.landed:
+            if not self._took_off:
+                lim = p["COM_DISARM_PRFLT"]
+                if lim > 0 and t - self._armed_t > lim:
+                    self._disarm("Auto-disarmed: no takeoff")
+            else:
+                lim = p["COM_DISARM_LAND"]
+                if lim > 0 and t - self._landed_since > lim:
+                    self._disarm("Auto-disarmed after landing")
+                    if self.nav in ("LAND", "DESCEND", "RTL"):
+                        self.nav = "LOITER"
+
+    def _land_detector(self, x) -> None:
+        t = self.t
+        if not self.armed:
+            self.landed = True
+            self._land_t0 = None
+            return
+        height = self.home[2] - x[2]
+        if self.landed:
+            if height > 0.10:
+                self.landed = False
+                self._took_off = True
+                self._say(Severity.INFO, "Takeoff detected")
+            return
+        speed = math.sqrt(x[6] * x[6] + x[7] * x[7] + x[8] * x[8])
+        low_thrust = self.ctrl.u[3] < 0.85 * self.model.hover_thrust or self.control_mode != "position"
+        wants_down = self.ref.pos[2] > x[2] + 0.05 or self.nav in ("LAND", "DESCEND")
+        if height < 0.08 and speed < 0.2 and low_thrust and wants_down:
+            if self._land_t0 is None:
+                self._land_t0 = t
+            elif t - self._land_t0 > 0.3:
+                self.landed = True
+                self._landed_since = t
+                self._land_t0 = None
+                self._say(Severity.INFO, "Landing detected")
+        else:
+            self._land_t0 = None
+
+    # -------------------------------------------------------------- control
+    def _control(self) -> list[int]:
+        t, dt = self.t, self.dt
+        if not self.armed:
+            self.control_mode = "idle"
+            return [0, 0, 0, 0]
+        x = self.est_state
+        nav = self.nav
+        if nav == "OFFBOARD":
+            if self._sp_act is not None and t - self._t_act <= self.params["MFM_EXT_TOUT"]:
+                self._ext_active = True
+                self.control_mode = "actuators"
+                mx = self.model.mu_max
+                return [min(max(int(round(m * mx)), 0), mx) for m in self._sp_act.motors]
+            if self._sp_rates is not None and self._t_rates >= self._t_pos and \
+                    t - self._t_rates <= self.params["COM_OF_LOSS_T"]:
+                self.control_mode = "rates"
+                return self._rate_control(x, self._sp_rates)
+        if nav == "DESCEND":
+            # No position: level, hold the heading, sink at the landing speed on the IMU.
+            self.control_mode = "position"
+            ref = self.ref
+            ref.pos = (x[0], x[1], x[2])
+            ref.vel = (0.0, 0.0, self.params["MPC_LAND_SPEED"])
+            ref.acc = (0.0, 0.0, 0.0)
+            ref.yaw_rate = 0.0
+            if self.landed:
+                return [0, 0, 0, 0]
+            return self.ctrl.step(x, ref)
+        if nav == "LAND":
+            if not self.landed:
+                lx, ly = getattr(self, "_land_xy", (x[0], x[1]))
+                self.shaper.limits.vel_down = self.params["MPC_LAND_SPEED"]
+                self.shaper.set_target(t, (lx, ly, self.home[2] + 1.0), None, None, self.shaper.yaw)
+        else:
+            self.shaper.limits.vel_down = self.params["MPC_Z_VEL_MAX_DN"]
+        self.control_mode = "position"
+        if self.landed and not self.shaper.wants_climb(x[2]):
+            # On the ground and not asked to climb: idle the motors, keep the reference here.
+            self.shaper.move_to(x[0:3], yaw=x[3])
+            self.ctrl.reset()
+            return [0, 0, 0, 0]
+        ref = self.shaper.step(t, dt)
+        self.ref = ref
+        return self.ctrl.step(x, ref)
+
+    def _rate_control(self, x, sp: RateSetpoint) -> list[int]:
+        kr = self._rate_gain
+        u = [
+            -kr[0] * (x[9] - sp.rates[0]),
+            -kr[1] * (x[10] - sp.rates[1]),
+            -kr[2] * (x[11] - sp.rates[2]),
+            min(max(sp.thrust, 0.0), 1.0) * self.model.max_thrust,
+        ]
+        return self.ctrl.mixer.motor_commands(u)
+
+    # ---------------------------------------------------------------- step
+    def step(self) -> None:
+        """Advance the vehicle by one control period (1 ms)."""
+        self.t += self.dt
+        t = self.t
+        q = self.quad
+        gyro, accel = self.imu.sample(q)
+        self.last_gyro, self.last_accel = gyro, accel
+        self.est.predict(t, gyro, accel)
+        if self.sensor is not None:
+            for m in self.sensor.step(t, q):
+                self.est.fuse(t, m)
+        self._tick += 1
+        if self._tick % COMMANDER_EVERY == 0:
+            self._commander()
+            self._battery(self.dt * COMMANDER_EVERY)
+        if self.crashed:
+            mu = [0, 0, 0, 0]
+            self.armed = False
+        else:
+            mu = self._control()
+        self.mu = mu
+        if self.armed:
+            a, b = self.model.alpha, self.model.beta
+            q.step([a * m + b for m in mu], self.dt)
+        else:
+            q.step((0.0, 0.0, 0.0, 0.0), self.dt)
+
+    def crash(self, why: str) -> None:
+        """End this vehicle's flight (contact, hard impact): motors off, disarmed."""
+        if self.crashed:
+            return
+        self.crashed = True
+        self.armed = False
+        self.mu = [0, 0, 0, 0]
+        self._say(Severity.EMERGENCY, f"Crash: {why}")
+
+    @property
+    def true_state(self) -> list[float]:
+        return self.quad.state

@@ -1,0 +1,192 @@
+"""The simulated world: N vehicles, their MAVLink faces, MOCAP, contacts, one clock.
+
+:class:`World` advances everything by one 1 ms tick with :meth:`World.step`; it
+never sleeps and never touches a socket. Shells decide how time passes: the
+real-time UDP server (:mod:`sitl.server`) steps it against a wall clock, the fast
+co-simulation steps it as fast as the CPU allows. MAVLink leaves through
+:attr:`World.outbox` and enters through :meth:`World.deliver`, as bytes, so every
+message is encoded and decoded by pymavlink in both cases.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mavform.frames import MocapFrame
+
+from .api import Severity
+from .autopilot import Autopilot
+from .sensors import MocapSystem
+from .vehicle import Vehicle, VehicleConfig
+
+#: Rotor-disc radius of the paper's airframe class (8" props on 0.1725 m arms), m.
+VEHICLE_RADIUS = 0.1725 + 0.1016
+#: Touchdown speed above which a ground contact is a crash (m/s).
+HARD_IMPACT = 3.0
+#: MOCAP capture volume of PAPER.md (x, y, z ranges, NED m).
+PAPER_VOLUME = ((-1.5, 2.5), (-1.5, 2.5), (-3.0, 0.0))
+
+
+def default_starts(n: int) -> list[tuple[float, float, float]]:
+    """Start positions on the floor: a row along y, 1.2 m apart, inside the volume."""
+    cols = 4
+    return [(0.5 - 1.2 * (i // cols), -1.0 + 1.2 * (i % cols), 0.0) for i in range(n)]
+
+
+@dataclass
+class MocapConfig:
+    """The simulated MOCAP system (PAPER.md defaults)."""
+
+    rate_hz: float = 50.0
+    pos_noise: float = 0.0005
+    att_noise_deg: float = 0.1
+    latency: float = 0.010
+    dropout: float = 0.0
+    volume: tuple = PAPER_VOLUME
+
+
+@dataclass
+class WorldConfig:
+    """A world of ``n`` vehicles.
+
+    ``vehicles`` may give a :class:`VehicleConfig` per vehicle; missing ones get
+    ``sysid = i + 1`` and a start from :func:`default_starts`.
+    """
+
+    n: int = 1
+    seed: int = 0
+    vision: str = "internal"
+    vehicles: list = field(default_factory=list)
+    mocap: MocapConfig = field(default_factory=MocapConfig)
+    mavlink: bool = True
+    telemetry_every: int = 2          # poll autopilots every N ms
+    contact_radius: float = VEHICLE_RADIUS
+
+
+class World:
+    """Vehicles, MOCAP and contacts on one simulated clock (1 kHz)."""
+
+    dt = 0.001
+
+    def __init__(self, cfg: WorldConfig):
+        if cfg.n < 1:
+            raise ValueError(f"need at least one vehicle, got {cfg.n}")
+        if len(cfg.vehicles) > cfg.n:
+            raise ValueError(f"{len(cfg.vehicles)} vehicle configs for {cfg.n} vehicles")
+        self.cfg = cfg
+        self.rng = np.random.default_rng(cfg.seed)
+        starts = default_starts(cfg.n)
+        self.vehicles: list[Vehicle] = []
+        for i in range(cfg.n):
+            vc = cfg.vehicles[i] if i < len(cfg.vehicles) else VehicleConfig(
+                sysid=i + 1, start=starts[i], vision=cfg.vision)
+            sub = np.random.default_rng([cfg.seed, i + 1])
+            self.vehicles.append(Vehicle(vc, rng=sub, dt=self.dt))
+        ids = [v.sysid for v in self.vehicles]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"system ids must be unique, got {ids}")
+        m = cfg.mocap
+        self.mocap = MocapSystem(np.random.default_rng([cfg.seed, 0]), rate_hz=m.rate_hz,
+                                 pos_noise=m.pos_noise, att_noise_deg=m.att_noise_deg,
+                                 latency=m.latency, dropout=m.dropout, volume=m.volume)
+        for i, v in enumerate(self.vehicles):
+            self.mocap.add_body(i + 1, (lambda q=v.quad: (q.pos, q.q)))
+        self.autopilots = [Autopilot(v) for v in self.vehicles] if cfg.mavlink else []
+        self.outbox: list[tuple[int, str, bytes]] = []
+        self.frames: list[MocapFrame] = []
+        self.t = 0.0
+        self.ticks = 0
+        self.crashes: list[tuple[float, int, str]] = []
+        self.events: list[tuple[float, int, int, str]] = []   # t, sysid, severity, text
+        self.min_separation = math.inf
+        self._contact_every = 10
+
+    # ----------------------------------------------------------------- links
+    def deliver(self, index: int, link: str, data: bytes, sender=None) -> None:
+        """Bytes arriving at vehicle ``index`` on ``link`` ("api" or "gcs")."""
+        if self.autopilots:
+            self.autopilots[index].receive(self.t, link, data, sender)
+
+    def take_outbox(self) -> list[tuple[int, str, bytes]]:
+        out, self.outbox = self.outbox, []
+        return out
+
+    def take_frames(self) -> list[MocapFrame]:
+        """MOCAP frames released since the last call (captured ``latency`` earlier)."""
+        out, self.frames = self.frames, []
+        return out
+
+    # ------------------------------------------------------------------ step
+    def step(self) -> None:
+        """Advance the world by 1 ms."""
+        self.ticks += 1
+        self.t = self.ticks * self.dt
+        for v in self.vehicles:
+            v.step()
+        frames = self.mocap.step(self.t)
+        if frames:
+            self.frames.extend(frames)
+        if self.ticks % self._contact_every == 0:
+            self._contacts()
+        if self.autopilots and self.ticks % self.cfg.telemetry_every == 0:
+            self.poll_links()
+
+    def poll_links(self) -> None:
+        t = self.t
+        for i, ap in enumerate(self.autopilots):
+            for link, data in ap.poll(t):
+                self.outbox.append((i, link, data))
+
+    def run(self, duration: float) -> None:
+        """Step for ``duration`` seconds (MAVLink output accumulates in the outbox)."""
+        for _ in range(int(round(duration / self.dt))):
+            self.step()
+
+    def _contacts(self) -> None:
+        vs = self.vehicles
+        for v in vs:
+            q = v.quad
+            if q.on_ground and q.impact_speed > HARD_IMPACT and not v.crashed:
+                self._crash(v, f"hard ground impact at {q.impact_speed:.1f} m/s")
+            q.impact_speed = 0.0 if q.on_ground else q.impact_speed
+        n = len(vs)
+        if n < 2:
+            return
+        lim = 2.0 * self.cfg.contact_radius
+        for i in range(n):
+            pi = vs[i].quad.pos
+            for j in range(i + 1, n):
+                pj = vs[j].quad.pos
+                d = math.sqrt((pi[0] - pj[0]) ** 2 + (pi[1] - pj[1]) ** 2 + (pi[2] - pj[2]) ** 2)
+                airborne = not (vs[i].quad.on_ground and vs[j].quad.on_ground)
+                if airborne and d < self.min_separation:
+                    self.min_separation = d
+                if d < lim and airborne and not (vs[i].crashed and vs[j].crashed):
+                    why = f"contact between vehicles {vs[i].sysid} and {vs[j].sysid} ({d:.2f} m)"
+                    self._crash(vs[i], why)
+                    self._crash(vs[j], why)
+
+    def _crash(self, v: Vehicle, why: str) -> None:
+        if v.crashed:
+            return
+        v.crash(why)
+        self.crashes.append((self.t, v.sysid, why))
+        self.events.append((self.t, v.sysid, int(Severity.EMERGENCY), f"Crash: {why}"))
+
+    # --------------------------------------------------------------- summary
+    def summary(self) -> dict:
+        """What happened, for the exit summary and tests."""
+        return {
+            "sim_s": self.t,
+            "vehicles": [
+                {"sysid": v.sysid, "armed": v.armed, "mode": v.nav, "landed": v.landed,
+                 "crashed": v.crashed, "pos": [round(c, 3) for c in v.quad.pos],
+                 "battery": round(v.battery_remaining, 3)}
+                for v in self.vehicles
+            ],
+            "crashes": [{"t": round(t, 3), "sysid": s, "why": w} for t, s, w in self.crashes],
+            "min_separation_m": None if math.isinf(self.min_separation) else self.min_separation,
+        }
