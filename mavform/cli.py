@@ -18,6 +18,7 @@ from . import __version__
 COMMAND_MODULES = (
     "mavform.cmd_gains",
     "mavform.cmd_sitl",
+    "mavform.cmd_mocap",
 )
 
 
