@@ -447,7 +447,7 @@ def test_cli_replays_a_log_onto_mqtt(tmp_path, broker):
             got += sub.wait(0.1)
         assert [f.seq for f in got] == list(range(25)) and all(list(f.bodies) == [1] for f in got)
         gaps = np.diff([f.t_capture for f in got])
-        assert gaps == pytest.approx(0.01, abs=1e-6)
+        assert gaps == pytest.approx(0.01, abs=5e-6)  # capture times travel with 1 us resolution
         assert len(read_frame_log(tmp_path / "out.jsonl")[1]) == 25
     finally:
         rx.close()
