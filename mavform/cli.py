@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "mavform.cmd_gains",
     "mavform.cmd_sitl",
     "mavform.cmd_mocap",
+    "mavform.cmd_demo",
 )
 
 

@@ -1,0 +1,550 @@
+"""The ground station of one drone: MOCAP in, vision and setpoints out, over MAVLink.
+
+One :class:`GroundStation` per drone, as in the paper. It knows its own vehicle
+(by MAVLink system id) and what the bus tells it: the MOCAP frames of every
+rigid body, the other stations' vehicle states and fleet commands.
+
+This module is the functional core: no sockets, no files, no clocks. The shell
+(:mod:`mavform.cmd_station` in real time, :mod:`mavform.cosim` in the fast
+co-simulation) calls
+
+* :meth:`GroundStation.on_frame` for each MOCAP frame (forwards the own body to
+  the vehicle as VISION_POSITION_ESTIMATE at once, feeds the planner),
+* :meth:`GroundStation.on_mavlink` for each message from the vehicle,
+* :meth:`GroundStation.on_bus_state` / :meth:`on_bus_command` for bus traffic,
+* :meth:`GroundStation.step` at 50 Hz (planner, safety filters, setpoint stream,
+  flight sequence, failsafes),
+
+and sends what the station wrote to its MAVLink object (``link.mav``).
+
+Flight sequence: ``connect`` (heartbeat) -> ``preflight`` (vehicle armable, own
+body tracked) -> ``arming`` (setpoint stream, OFFBOARD, ARM) -> ``takeoff`` ->
+``mission`` (leader: the plan; follower: leader + offset) -> ``landing`` ->
+``done``. Failsafes: ``hold`` then ``landing``, each with its cause logged.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from . import link as ml
+from .frames import MocapFrame
+from .shaping import ReferenceShaper, ShapingLimits
+
+PHASES = ("connect", "preflight", "arming", "takeoff", "mission", "hold", "landing", "done",
+          "aborted")
+
+
+@dataclass
+class StationConfig:
+    """How one ground station flies its drone.
+
+    Attributes
+    ----------
+    name : str
+        Station / vehicle name (log file names, bus topics).
+    role : str
+        "leader" (flies ``plan``) or "follower" (flies the leader's body + ``offset``).
+    sysid : int
+        MAVLink system id of the vehicle.
+    own_body : int
+        Rigid body of this drone ("the UAV" in the paper).
+    other_bodies : tuple of int
+        The other drones' bodies ("the obstacle"); the follower's leader is
+        ``leader_body`` (default the first other body).
+    plan : object or None
+        Leader: a waypoint plan (:mod:`mavform.plans`).
+    offset : (3,) m, NED
+        Follower: desired = leader + offset (the paper: (-1, 0, 0)).
+    offset_frame : str
+        "world" or "heading" (rotate the offset with the leader's yaw).
+    takeoff_height : float
+        Height of the takeoff point above the floor (m).
+    min_separation : float
+        No setpoint closer than this to another body (m).
+    geofence : mavform.plans.Box or None
+        Setpoints are clamped into it; default the plan's (or the paper's volume
+        less 0.25 m).
+    mocap_timeout : float
+        Own body unseen for this long (s) -> failsafe (land).
+    other_timeout : float
+        Follower: leader unseen for this long (s) -> hold its place.
+    hold_time : float
+        Failsafe hold before landing (s).
+    bus_timeout : float or None
+        Fleet heartbeat silent for this long (s) -> hold, then land. None = not used.
+    telemetry_timeout : float
+        No HEARTBEAT for this long (s) -> vehicle link lost (logged; the vehicle's own
+        offboard-loss failsafe acts).
+    pos_sigma, att_sigma : float
+        MOCAP accuracy stated in the vision covariance (m, rad).
+    """
+
+    name: str = "leader"
+    role: str = "leader"
+    sysid: int = 1
+    own_body: int = 1
+    other_bodies: tuple = (2,)
+    leader_body: int | None = None
+    leader_name: str | None = None
+    plan: object = None
+    offset: tuple = (-1.0, 0.0, 0.0)
+    offset_frame: str = "world"
+    takeoff_height: float = 1.0
+    min_separation: float = 0.6
+    geofence: object = None
+    mocap_timeout: float = 0.25
+    other_timeout: float = 0.5
+    hold_time: float = 3.0
+    bus_timeout: float | None = None
+    telemetry_timeout: float = 3.0
+    pos_sigma: float = 0.001
+    att_sigma: float = 0.005
+    integral: bool | None = None
+    shaping: ShapingLimits = field(default_factory=lambda: ShapingLimits(vel_xy=1.0, vel_up=0.7,
+                                                                          vel_down=0.7, acc_xy=1.0))
+
+    def __post_init__(self) -> None:
+        if self.role not in ("leader", "follower"):
+            raise ValueError(f"role must be 'leader' or 'follower', got {self.role!r}")
+        if not 1 <= int(self.sysid) <= 250:
+            raise ValueError(f"sysid must be in 1..250, got {self.sysid!r}")
+        if self.own_body in self.other_bodies:
+            raise ValueError(f"own body {self.own_body} is also listed among the other bodies")
+        if self.role == "follower" and self.leader_body is None:
+            if not self.other_bodies:
+                raise ValueError("a follower needs a leader body (other_bodies is empty)")
+            self.leader_body = self.other_bodies[0]
+        if self.role == "leader" and self.plan is None:
+            raise ValueError("a leader needs a plan")
+        if len(self.offset) != 3 or not all(math.isfinite(v) for v in self.offset):
+            raise ValueError(f"offset must be 3 finite numbers (m), got {self.offset!r}")
+        if not self.takeoff_height > 0.2:
+            raise ValueError(f"takeoff_height must be > 0.2 m, got {self.takeoff_height!r}")
+
+
+@dataclass
+class Track:
+    """Latest pose of one body as seen in MOCAP."""
+
+    pos: tuple = (math.nan, math.nan, math.nan)
+    yaw: float = math.nan
+    quat: tuple = (1.0, 0.0, 0.0, 0.0)
+    t_capture: float = -math.inf
+    t_received: float = -math.inf
+
+    def fresh(self, t: float, timeout: float) -> bool:
+        return t - self.t_received <= timeout
+
+
+def _rpy(q) -> tuple[float, float, float]:
+    w, x, y, z = q
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    sp = 2.0 * (w * y - x * z)
+    pitch = math.asin(max(-1.0, min(1.0, sp)))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+class GroundStation:
+    """Functional core of one ground station (see the module docstring)."""
+
+    def __init__(self, cfg: StationConfig, mav, log=None):
+        from . import planning
+
+        self.cfg = cfg
+        self.mav = mav
+        self.log = log
+        self.phase = "connect"
+        self.phase_t = 0.0
+        self.t = 0.0
+        self.own = Track()
+        self.others: dict[int, Track] = {b: Track() for b in cfg.other_bodies}
+        self.frames_seen = 0
+        self.vision_sent = 0
+        self.setpoints_sent = 0
+        self.last_latency = math.nan
+        # Vehicle telemetry.
+        self.hb_t = -math.inf
+        self.armed = False
+        self.mode = "?"
+        self.armable = False
+        self.landed_state = 0
+        self.tel_pos = (math.nan,) * 3
+        self.tel_vel = (math.nan,) * 3
+        self.statustext: list[tuple[float, str]] = []
+        self._pending = None      # (command id, args builder, t_sent, tries)
+        self._acks: dict[int, int] = {}
+        self._hb_out_t = -math.inf
+        self._streams_set = False
+        # Planning.
+        from .plans import DEFAULT_GEOFENCE
+
+        self.shaper = ReferenceShaper(cfg.shaping)
+        self.sep = planning.SeparationFilter(min_distance=cfg.min_separation)
+        fence = cfg.geofence or (cfg.plan.fence if cfg.plan is not None else DEFAULT_GEOFENCE)
+        self.fence = planning.Geofence(fence)
+        self.planner = None
+        if cfg.role == "follower":
+            self.planner = planning.FollowerPlanner(offset=cfg.offset,
+                                                    offset_frame=cfg.offset_frame,
+                                                    timeout=cfg.other_timeout)
+        self._planning = planning
+        self._mission_t0 = None
+        self._start = None
+        self.desired = None
+        self.setpoint = None
+        self.failsafe: str | None = None
+        self._hold_until = math.inf
+        self._leader_was_up = False
+        self._leader_down_t = None
+        # Bus.
+        self.bus_hb_t = None
+        self.fleet_cmd_seq = -1
+        self.bus_states: dict = {}
+        self.events: list[tuple[float, str, str]] = []
+
+    # ------------------------------------------------------------- helpers
+    def event(self, kind: str, text: str) -> None:
+        self.events.append((self.t, kind, text))
+        if self.log is not None:
+            self.log.event(self.t, kind, text)
+
+    def _goto(self, phase: str, why: str = "") -> None:
+        if phase == self.phase:
+            return
+        self.event("phase", f"{self.phase} -> {phase}" + (f": {why}" if why else ""))
+        self.phase = phase
+        self.phase_t = self.t
+
+    def _command(self, cmd_id: int, send) -> None:
+        """Send a command now and resend it every 0.5 s until ACKed (5 tries)."""
+        self._acks.pop(cmd_id, None)
+        send()
+        self._pending = (cmd_id, send, self.t, 1)
+
+    def _retry(self) -> None:
+        if self._pending is None:
+            return
+        cmd_id, send, t0, tries = self._pending
+        if cmd_id in self._acks:
+            self._pending = None
+        elif self.t - t0 > 0.5:
+            if tries >= 5:
+                self.event("error", f"command {cmd_id} not acknowledged after 5 tries")
+                self._pending = None
+            else:
+                send()
+                self._pending = (cmd_id, send, self.t, tries + 1)
+
+    # ------------------------------------------------------------- inputs
+    def on_frame(self, t: float, frame: MocapFrame) -> None:
+        """A MOCAP frame: forward the own body as vision at once, update the tracks."""
+        self.t = t
+        self.frames_seen += 1
+        b = frame.body(self.cfg.own_body)
+        if b is not None:
+            tr = self.own
+            tr.pos, tr.quat, tr.yaw = b.pos, b.quat, b.yaw
+            tr.t_capture = frame.t_capture
+            tr.t_received = t
+            self.last_latency = t - frame.t_capture
+            roll, pitch, yaw = _rpy(b.quat)
+            ml.vision_position_estimate(self.mav, int(frame.t_capture * 1e6), b.pos,
+                                        (roll, pitch, yaw), self.cfg.pos_sigma, self.cfg.att_sigma)
+            self.vision_sent += 1
+        for bid, tr in self.others.items():
+            ob = frame.body(bid)
+            if ob is None:
+                continue
+            tr.pos, tr.quat, tr.yaw = ob.pos, ob.quat, ob.yaw
+            tr.t_capture = frame.t_capture
+            tr.t_received = t
+            if self.cfg.role == "follower" and bid == self.cfg.leader_body:
+                self.planner.update_leader(frame.t_capture, ob.pos, ob.yaw)
+        if b is not None and self.cfg.role == "follower":
+            self.planner.update_own(frame.t_capture, b.pos, b.yaw)
+
+    def on_mavlink(self, t: float, msg) -> None:
+        """A message from the vehicle (only its own system id is used)."""
+        self.t = t
+        if msg.get_srcSystem() != self.cfg.sysid:
+            return
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            if msg.get_srcComponent() != 1:
+                return
+            if self.hb_t < t - self.cfg.telemetry_timeout and self.phase != "connect":
+                self.event("link", "vehicle heartbeat back")
+            self.hb_t = t
+            self.armed = bool(msg.base_mode & 128)
+            self.mode = ml.px4_mode_name(msg.custom_mode)
+        elif kind == "SYS_STATUS":
+            self.armable = bool(msg.onboard_control_sensors_health & (1 << 28))
+        elif kind == "LOCAL_POSITION_NED":
+            self.tel_pos = (msg.x, msg.y, msg.z)
+            self.tel_vel = (msg.vx, msg.vy, msg.vz)
+        elif kind == "EXTENDED_SYS_STATE":
+            self.landed_state = msg.landed_state
+        elif kind == "COMMAND_ACK":
+            self._acks[msg.command] = msg.result
+            if msg.result != 0:
+                self.event("refused", f"command {msg.command} refused (result {msg.result})")
+        elif kind == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+            text = text.rstrip("\x00")
+            self.statustext.append((t, text))
+            self.event("vehicle", text)
+
+    def on_bus_state(self, state) -> None:
+        """Another station's vehicle state (used by followers to land with the leader)."""
+        self.bus_states[getattr(state, "name", "?")] = state
+
+    def on_bus_command(self, t: float, command: str, seq: int = 0) -> None:
+        """Fleet command: "land_all", "hold_all" or "resume"."""
+        if seq <= self.fleet_cmd_seq:
+            return
+        self.fleet_cmd_seq = seq
+        self.event("fleet", f"fleet command {command}")
+        if command == "land_all":
+            self._land("fleet command land_all")
+        elif command == "hold_all" and self.phase in ("takeoff", "mission"):
+            self._hold("fleet command hold_all", hold_for=math.inf)
+        elif command == "resume" and self.phase == "hold" and self.failsafe == "fleet command hold_all":
+            self.failsafe = None
+            self._goto("mission", "fleet resume")
+
+    def on_bus_heartbeat(self, t: float) -> None:
+        self.bus_hb_t = t
+
+    # ------------------------------------------------------------ actions
+    def _land(self, why: str) -> None:
+        if self.phase in ("landing", "done", "aborted"):
+            return
+        if self.phase in ("connect", "preflight"):
+            self._goto("aborted", why)
+            return
+        self._goto("landing", why)
+        self._command(21, lambda: ml.land(self.mav, self.cfg.sysid))
+
+    def _hold(self, why: str, hold_for: float | None = None) -> None:
+        if self.phase in ("hold", "landing", "done", "aborted"):
+            return
+        self.failsafe = why
+        self.event("failsafe", f"{why}: holding")
+        self._hold_until = self.t + (self.cfg.hold_time if hold_for is None else hold_for)
+        p = self.own.pos if self.own.fresh(self.t, self.cfg.mocap_timeout) else self.shaper.p
+        self.shaper.hold(self.t, p, self.shaper.yaw)
+        self._goto("hold", why)
+
+    # --------------------------------------------------------------- step
+    def step(self, t: float) -> None:
+        """One 50 Hz cycle."""
+        self.t = t
+        cfg = self.cfg
+        if t - self._hb_out_t >= 1.0:
+            ml.heartbeat(self.mav)
+            self._hb_out_t = t
+        self._retry()
+        own_ok = self.own.fresh(t, cfg.mocap_timeout)
+        link_ok = t - self.hb_t <= cfg.telemetry_timeout
+        ph = self.phase
+
+        # Failsafes common to the flying phases.
+        if ph in ("arming", "takeoff", "mission", "hold"):
+            if not own_ok:
+                self.event("failsafe", "own body lost in MOCAP")
+                self._land("own body lost in MOCAP")
+            elif cfg.bus_timeout is not None and self.bus_hb_t is not None and \
+                    t - self.bus_hb_t > cfg.bus_timeout and ph in ("takeoff", "mission"):
+                self._hold("bus silent (fleet heartbeat lost)")
+            if not link_ok and not getattr(self, "_link_lost_said", False):
+                self._link_lost_said = True
+                self.event("failsafe", "vehicle telemetry lost")
+            elif link_ok:
+                self._link_lost_said = False
+        ph = self.phase
+
+        if ph == "connect":
+            if link_ok:
+                if not self._streams_set:
+                    self._configure_streams()
+                self._goto("preflight", f"vehicle {cfg.sysid} connected")
+        elif ph == "preflight":
+            if own_ok and self.armable and link_ok:
+                self._start = self.own.pos
+                self.shaper.reset(self.own.pos, yaw=self.own.yaw)
+                self._goto("arming")
+        elif ph == "arming":
+            self._stream_hold()
+            age = t - self.phase_t
+            if self.mode != "OFFBOARD":
+                if age > 1.0 and (self._pending is None or self._pending[0] != 176):
+                    self._command(176, lambda: ml.set_mode(self.mav, cfg.sysid, "OFFBOARD"))
+            elif not self.armed:
+                if self._pending is None or self._pending[0] != 400:
+                    self._command(400, lambda: ml.arm(self.mav, cfg.sysid))
+            else:
+                x, y, _ = self._start
+                self._takeoff_target = (x, y, -cfg.takeoff_height)
+                self.shaper.set_target(t, self._takeoff_target, None, None, self.own.yaw)
+                self._goto("takeoff")
+            if age > 15.0:
+                self._goto("aborted", "could not enter OFFBOARD and arm within 15 s")
+        elif ph == "takeoff":
+            self._fly_shaped(t)
+            dz = self.own.pos[2] - self._takeoff_target[2]
+            reached = abs(dz) < 0.05
+            # A vehicle that settles short of the target (a mass error the plain LQR cannot
+            # remove) still flies its mission, as the paper's follower did; say so.
+            if not reached and abs(dz) < 0.4 and self._settled(t):
+                self.event("warning", f"takeoff settled {dz * 100:+.0f} cm from the target height")
+                reached = True
+            if reached:
+                self._mission_t0 = t
+                if cfg.role == "leader":
+                    self.planner = self._planning.WaypointPlanner(
+                        cfg.plan, start=self.shaper.p, start_yaw=self.own.yaw, t0=t)
+                self._goto("mission")
+        elif ph == "mission":
+            self._mission(t)
+        elif ph == "hold":
+            self._fly_shaped(t)
+            if t >= self._hold_until:
+                self._land(f"{self.failsafe}: hold timed out")
+        elif ph == "landing":
+            if not self.armed and t - self.phase_t > 0.5:
+                self._goto("done", "landed and disarmed")
+        self._log_row(t)
+
+    def _settled(self, t: float) -> bool:
+        """Own height steady (within 1 cm) for the last 2 s."""
+        z = self.own.pos[2]
+        hist = getattr(self, "_z_hist", None)
+        if hist is None or not hist or t - hist[-1][0] > 0.5:
+            hist = self._z_hist = []
+        hist.append((t, z))
+        while hist and t - hist[0][0] > 2.0:
+            hist.pop(0)
+        zs = [h[1] for h in hist]
+        return t - self.phase_t > 3.0 and len(zs) > 50 and max(zs) - min(zs) < 0.01
+
+    def _configure_streams(self) -> None:
+        """Ask for what the station uses, at the rates it uses; silence the rest."""
+        mav, s = self.mav, self.cfg.sysid
+        for msg_id, hz in ((32, 50.0), (1, 5.0), (245, 5.0)):
+            ml.set_message_interval(mav, s, msg_id, 1e6 / hz)
+        for msg_id in (30, 31, 33, 105, 331, 85, 147, 24):
+            ml.set_message_interval(mav, s, msg_id, -1)
+        self._streams_set = True
+
+    def _stream_hold(self) -> None:
+        p = self.own.pos
+        self._send_setpoint(p, None, None, self.own.yaw)
+
+    def _fly_shaped(self, t: float) -> None:
+        ref = self.shaper.step(t, 0.02)
+        self._send_setpoint(ref.pos, ref.vel, ref.acc, ref.yaw, filtered=True)
+
+    def _mission(self, t: float) -> None:
+        cfg = self.cfg
+        if cfg.role == "leader":
+            sp = self.planner.step(t)
+            self.desired = sp.pos
+            self.shaper.set_target(t, sp.pos, sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
+            self._fly_shaped(t)
+            if sp.done:
+                self._land("plan complete")
+            return
+        # Follower.
+        sp = self.planner.step(t)
+        if sp.leader_lost:
+            if self.failsafe is None:
+                self._hold("leader lost in MOCAP")
+            return
+        self.desired = sp.pos
+        self.shaper.set_target(t, sp.pos, sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
+        self._fly_shaped(t)
+        self._watch_leader(t)
+
+    def _watch_leader(self, t: float) -> None:
+        """Land with the leader: by its bus state, or when MOCAP shows it back on the floor."""
+        st = self.bus_states.get(self.cfg.leader_name)
+        if st is not None and getattr(st, "phase", "") in ("landing", "done"):
+            self._land(f"leader {st.name} is landing")
+            return
+        tr = self.others.get(self.cfg.leader_body)
+        if tr is None or not tr.fresh(t, self.cfg.other_timeout):
+            return
+        if tr.pos[2] < -0.5:
+            self._leader_was_up = True
+        if self._leader_was_up and tr.pos[2] > -0.15:
+            if self._leader_down_t is None:
+                self._leader_down_t = t
+            elif t - self._leader_down_t > 0.5:
+                self._land("leader landed")
+        else:
+            self._leader_down_t = None
+
+    def _send_setpoint(self, pos, vel, acc, yaw, filtered: bool = False) -> None:
+        """Every flying setpoint passes the separation filter and the geofence."""
+        cfg = self.cfg
+        pos = tuple(pos)
+        if not math.isfinite(yaw):
+            yaw = 0.0
+        if filtered:
+            P = self._planning
+            sp = P.Setpoint(pos=pos, vel=tuple(vel) if vel is not None else (0.0, 0.0, 0.0),
+                            acc=tuple(acc) if acc is not None else (0.0, 0.0, 0.0), yaw=yaw)
+            others = {bid: tr.pos for bid, tr in self.others.items()
+                      if tr.fresh(self.t, cfg.other_timeout)}
+            if self.own.fresh(self.t, cfg.mocap_timeout):
+                sp = self.sep.apply(self.t, sp, self.own.pos, others)
+            sp = self.fence.apply(sp)
+            if sp.avoiding and not getattr(self, "_avoiding", False):
+                self.event("safety", "separation filter active")
+            self._avoiding = sp.avoiding
+            pos, vel, acc = sp.pos, sp.vel, sp.acc
+        self.setpoint = (pos, vel, acc, yaw)
+        ml.position_target(self.mav, self.cfg.sysid, int(self.t * 1000), pos, vel, acc, yaw)
+        self.setpoints_sent += 1
+
+    def _log_row(self, t: float) -> None:
+        if self.log is None:
+            return
+        row = {"t": t, "phase": self.phase, "mode": self.mode, "armed": self.armed,
+               "mocap_t": self.own.t_capture if math.isfinite(self.own.t_capture) else None,
+               "mocap_lat": self.last_latency,
+               "own_ok": self.own.fresh(t, self.cfg.mocap_timeout)}
+        row.update(zip(("own_x", "own_y", "own_z"), self.own.pos))
+        row["own_yaw"] = self.own.yaw
+        other = self.others.get(self.cfg.leader_body) if self.cfg.role == "follower" else None
+        if other is None and self.others:
+            other = next(iter(self.others.values()))
+        if other is not None:
+            row.update(zip(("other_x", "other_y", "other_z"), other.pos))
+            row["other_ok"] = other.fresh(t, self.cfg.other_timeout)
+        if self.desired is not None:
+            row.update(zip(("des_x", "des_y", "des_z"), self.desired))
+        if self.setpoint is not None:
+            pos, vel, acc, yaw = self.setpoint
+            row.update(zip(("sp_x", "sp_y", "sp_z"), pos))
+            if vel is not None:
+                row.update(zip(("sp_vx", "sp_vy", "sp_vz"), vel))
+            if acc is not None:
+                row.update(zip(("sp_ax", "sp_ay", "sp_az"), acc))
+            row["sp_yaw"] = yaw
+        row.update(zip(("tel_x", "tel_y", "tel_z"), self.tel_pos))
+        row.update(zip(("tel_vx", "tel_vy", "tel_vz"), self.tel_vel))
+        if hasattr(self, "truth"):
+            row.update(zip(("true_x", "true_y", "true_z"), self.truth()))
+        self.log.row(row)
+
+    def state_summary(self) -> dict:
+        """For the bus and the terminal."""
+        return {"name": self.cfg.name, "sysid": self.cfg.sysid, "role": self.cfg.role,
+                "phase": self.phase, "mode": self.mode, "armed": self.armed,
+                "pos": self.own.pos, "yaw": self.own.yaw, "failsafe": self.failsafe,
+                "vision_sent": self.vision_sent, "setpoints_sent": self.setpoints_sent,
+                "latency_ms": self.last_latency * 1e3}
