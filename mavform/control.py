@@ -331,8 +331,20 @@ class Mixer:
         a, beta, lo, hi = p.alpha, p.beta, p.mu_min, p.mu_max
         res = self._res
         dither = self.dither
+        # Fast path: the request fits the motors as it is (no desaturation needed).
+        m0, m1, m2, m3 = self._Mi
+        t1, t2, t3, T = u[0], u[1], u[2], u[3]
+        ss = (m0[0] * t1 + m0[1] * t2 + m0[2] * t3 + m0[3] * T,
+              m1[0] * t1 + m1[1] * t2 + m1[2] * t3 + m1[3] * T,
+              m2[0] * t1 + m2[1] * t2 + m2[2] * t3 + m2[3] * T,
+              m3[0] * t1 + m3[1] * t2 + m3[2] * t3 + m3[3] * T)
+        slo, shi = self._lo, self._hi
+        if slo <= min(ss) and max(ss) <= shi:
+            self.saturated = False
+        else:
+            ss = self.spin_squared(u)
         out = []
-        for i, s in enumerate(self.spin_squared(u)):
+        for i, s in enumerate(ss):
             want = (math.sqrt(s) - beta) / a if s > 0.0 else float(lo)
             if dither:
                 want += res[i]

@@ -91,8 +91,11 @@ class CoSim:
                 gs.on_mavlink(t, msg)
 
     def _route_station_output(self, k: int) -> None:
+        sink = self.links[k]
+        if not sink.pending:
+            return
         vi = self.station_vehicle[k]
-        for data in self.links[k].take():
+        for data in sink.take():
             self.world.deliver(vi, "api", data)
 
     def run(self, duration: float, progress: Callable[[float], None] | None = None,
@@ -102,30 +105,38 @@ class CoSim:
         wall0 = time.perf_counter()
         n_ticks = int(round(duration / world.dt))
         bus = self.bus
+        pending_bus = True
+        stations = list(enumerate(self.stations))
         for tick in range(n_ticks):
             world.step()
             t = world.t
             if hooks is not None:
                 hooks(t)
-            frames = world.take_frames()
-            for f in frames:
-                bus.publish_frame(f)
-            self._route_world_output()
+                pending_bus = True
+            if world.frames:
+                for f in world.take_frames():
+                    bus.publish_frame(f)
+                pending_bus = True
+            if world.outbox:
+                self._route_world_output()
             gs_cycle = world.ticks % 20 == 0
-            for k, gs in enumerate(self.stations):
-                for m in self.subs[k].poll(t):
-                    kind = m.kind if hasattr(m, "kind") else None
-                    self._dispatch(gs, t, m)
+            for k, gs in stations:
+                if pending_bus:
+                    for m in self.subs[k].poll(t):
+                        self._dispatch(gs, t, m)
                 if gs_cycle:
                     gs.step(t)
-                    if world.ticks % 100 == 0:
-                        s = gs.state_summary()
-                        bus.publish_state(VehicleState(
-                            name=s["name"], sysid=s["sysid"], t=t, pos=tuple(s["pos"]),
-                            vel=(0.0, 0.0, 0.0), yaw=s["yaw"] if math.isfinite(s["yaw"]) else 0.0,
-                            armed=s["armed"], mode=s["mode"], phase=s["phase"],
-                            failsafe=s["failsafe"]))
                 self._route_station_output(k)
+            pending_bus = False
+            if gs_cycle and world.ticks % 100 == 0:
+                for gs in self.stations:
+                    s = gs.state_summary()
+                    bus.publish_state(VehicleState(
+                        name=s["name"], sysid=s["sysid"], t=t, pos=tuple(s["pos"]),
+                        vel=(0.0, 0.0, 0.0), yaw=s["yaw"] if math.isfinite(s["yaw"]) else 0.0,
+                        armed=s["armed"], mode=s["mode"], phase=s["phase"],
+                        failsafe=s["failsafe"]))
+                pending_bus = True
             if gs_cycle:
                 self._sample(t)
                 if progress is not None and world.ticks % 1000 == 0:

@@ -74,7 +74,7 @@ def build(opts: DemoOptions):
             any(bodies[s] != s for s in bodies):
         raise ValueError("the simulator's MOCAP numbers rigid bodies by system id (body i = sysid i)")
     world = World(WorldConfig(n=len(vcs), seed=opts.seed, vision="external", vehicles=vcs,
-                              mocap=MocapConfig(dropout=opts.mocap_dropout)))
+                              mocap=MocapConfig(dropout=opts.mocap_dropout), links=("api",)))
     return fleet, world, station_configs(fleet)
 
 

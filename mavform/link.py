@@ -99,6 +99,11 @@ class MemoryLink:
         self.mav.robust_parsing = True
         self.bad = 0
 
+    @property
+    def pending(self) -> bool:
+        """True when encoded datagrams wait in :meth:`take`."""
+        return bool(self._sink.out)
+
     def take(self) -> list[bytes]:
         out, self._sink.out = self._sink.out, []
         return out

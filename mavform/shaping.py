@@ -71,8 +71,12 @@ class ReferenceShaper:
     not controlled) and :meth:`step` at every control step.
     """
 
-    def __init__(self, limits: ShapingLimits | None = None):
+    def __init__(self, limits: ShapingLimits | None = None, period: float = 0.004):
         self.limits = limits or ShapingLimits()
+        #: The law runs at most every ``period`` s (250 Hz by default); between its
+        #: updates the reference moves on with its own velocity and acceleration.
+        self.period = float(period)
+        self._t_last: float | None = None
         self.p = [0.0, 0.0, 0.0]
         self.v = [0.0, 0.0, 0.0]
         self.a = [0.0, 0.0, 0.0]
@@ -88,6 +92,7 @@ class ReferenceShaper:
 
     def reset(self, pos, vel=(0.0, 0.0, 0.0), yaw: float = 0.0) -> None:
         """Start the reference at the vehicle's estimate and hold there."""
+        self._t_last = None
         self.p = [float(v) for v in pos]
         self.v = [float(v) for v in vel]
         self.a = [0.0, 0.0, 0.0]
@@ -101,6 +106,7 @@ class ReferenceShaper:
 
     def move_to(self, pos, vel=(0.0, 0.0, 0.0), yaw: float | None = None) -> None:
         """Put the reference state at ``pos``/``vel`` (e.g. the estimate), keeping the target."""
+        self._t_last = None
         self.p = [float(v) for v in pos]
         self.v = [float(v) for v in vel]
         self.a = [0.0, 0.0, 0.0]
@@ -139,8 +145,23 @@ class ReferenceShaper:
 
     def step(self, t: float, dt: float) -> Reference:
         """Advance the reference to ``t`` by ``dt`` (s) and return it."""
+        last = self._t_last
+        if last is not None and t - last < self.period - 1e-9:
+            # Between law updates: extrapolate with the reference's own derivatives.
+            h = t - last
+            p, v, a = self.p, self.v, self.a
+            hh = 0.5 * h * h
+            ref = self.ref
+            ref.pos = (p[0] + v[0] * h + a[0] * hh, p[1] + v[1] * h + a[1] * hh,
+                       p[2] + v[2] * h + a[2] * hh)
+            ref.vel = (v[0] + a[0] * h, v[1] + a[1] * h, v[2] + a[2] * h)
+            return ref
+        if last is not None:
+            dt = t - last
+        self._t_last = t
         L = self.limits
-        h = t - self._sp_t
+        # The law acts over [t - dt, t]: compare the state with the target at the start.
+        h = t - dt - self._sp_t
         if h < 0.0:
             h = 0.0
         elif h > 0.5:

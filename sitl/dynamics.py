@@ -163,29 +163,30 @@ class Quad:
         self.sigma = s_end
 
         p = self.params
-        m, g = p.m, p.g
-        J1, J2, J3 = p.J1, p.J2, p.J3
-        fx = self.ext_force[0] + self.drag * self.wind[0]
-        fy = self.ext_force[1] + self.drag * self.wind[1]
-        fz = self.ext_force[2] + self.drag * self.wind[2]
-        cd = self.drag / m
-        im = 1.0 / m
+        g = p.g
+        im = 1.0 / p.m
+        c1 = (p.J3 - p.J2) / p.J1
+        c2 = (p.J1 - p.J3) / p.J2
+        c3 = (p.J2 - p.J1) / p.J3
+        iJ1, iJ2, iJ3 = 1.0 / p.J1, 1.0 / p.J2, 1.0 / p.J3
+        fx = (self.ext_force[0] + self.drag * self.wind[0]) * im
+        fy = (self.ext_force[1] + self.drag * self.wind[1]) * im
+        fz = (self.ext_force[2] + self.drag * self.wind[2]) * im + g
+        cd = self.drag * im
 
         def f(q0, q1, q2, q3, vx, vy, vz, wx, wy, wz, u):
-            t1, t2, t3, T = u
-            a = -T * im
+            a = -2.0 * u[3] * im
             return (
-                vx, vy, vz,
                 0.5 * (-q1 * wx - q2 * wy - q3 * wz),
                 0.5 * (q0 * wx + q2 * wz - q3 * wy),
                 0.5 * (q0 * wy - q1 * wz + q3 * wx),
                 0.5 * (q0 * wz + q1 * wy - q2 * wx),
-                a * 2.0 * (q1 * q3 + q0 * q2) + fx * im - cd * vx,
-                a * 2.0 * (q2 * q3 - q0 * q1) + fy * im - cd * vy,
-                a * (1.0 - 2.0 * (q1 * q1 + q2 * q2)) + g + fz * im - cd * vz,
-                (t1 - (J3 - J2) * wy * wz) / J1,
-                (t2 - (J1 - J3) * wz * wx) / J2,
-                (t3 - (J2 - J1) * wx * wy) / J3,
+                a * (q1 * q3 + q0 * q2) + fx - cd * vx,
+                a * (q2 * q3 - q0 * q1) + fy - cd * vy,
+                a * (0.5 - q1 * q1 - q2 * q2) + fz - cd * vz,
+                u[0] * iJ1 - c1 * wy * wz,
+                u[1] * iJ2 - c2 * wz * wx,
+                u[2] * iJ3 - c3 * wx * wy,
             )
 
         px, py, pz = self.pos
@@ -194,19 +195,35 @@ class Quad:
         wx, wy, wz = self.omega
         h = dt
         h2 = 0.5 * dt
-        k1 = f(q0, q1, q2, q3, vx, vy, vz, wx, wy, wz, u0)
-        k2 = f(q0 + h2 * k1[3], q1 + h2 * k1[4], q2 + h2 * k1[5], q3 + h2 * k1[6],
-               vx + h2 * k1[7], vy + h2 * k1[8], vz + h2 * k1[9],
-               wx + h2 * k1[10], wy + h2 * k1[11], wz + h2 * k1[12], uh)
-        k3 = f(q0 + h2 * k2[3], q1 + h2 * k2[4], q2 + h2 * k2[5], q3 + h2 * k2[6],
-               vx + h2 * k2[7], vy + h2 * k2[8], vz + h2 * k2[9],
-               wx + h2 * k2[10], wy + h2 * k2[11], wz + h2 * k2[12], uh)
-        k4 = f(q0 + h * k3[3], q1 + h * k3[4], q2 + h * k3[5], q3 + h * k3[6],
-               vx + h * k3[7], vy + h * k3[8], vz + h * k3[9],
-               wx + h * k3[10], wy + h * k3[11], wz + h * k3[12], u1)
+        a1, b1, c1_, d1, e1, f1, g1, h1, i1, j1 = f(q0, q1, q2, q3, vx, vy, vz, wx, wy, wz, u0)
+        vx2, vy2, vz2 = vx + h2 * e1, vy + h2 * f1, vz + h2 * g1
+        a2, b2, c2_, d2, e2, f2, g2, h2_, i2, j2 = f(
+            q0 + h2 * a1, q1 + h2 * b1, q2 + h2 * c1_, q3 + h2 * d1, vx2, vy2, vz2,
+            wx + h2 * h1, wy + h2 * i1, wz + h2 * j1, uh)
+        vx3, vy3, vz3 = vx + h2 * e2, vy + h2 * f2, vz + h2 * g2
+        a3, b3, c3_, d3, e3, f3, g3, h3, i3, j3 = f(
+            q0 + h2 * a2, q1 + h2 * b2, q2 + h2 * c2_, q3 + h2 * d2, vx3, vy3, vz3,
+            wx + h2 * h2_, wy + h2 * i2, wz + h2 * j2, uh)
+        vx4, vy4, vz4 = vx + h * e3, vy + h * f3, vz + h * g3
+        a4, b4, c4_, d4, e4, f4, g4, h4, i4, j4 = f(
+            q0 + h * a3, q1 + h * b3, q2 + h * c3_, q3 + h * d3, vx4, vy4, vz4,
+            wx + h * h3, wy + h * i3, wz + h * j3, u1)
         h6 = dt / 6.0
-        y = [px, py, pz, q0, q1, q2, q3, vx, vy, vz, wx, wy, wz]
-        y = [y[i] + h6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]) for i in range(13)]
+        y = [
+            px + h6 * (vx + 2.0 * (vx2 + vx3) + vx4),
+            py + h6 * (vy + 2.0 * (vy2 + vy3) + vy4),
+            pz + h6 * (vz + 2.0 * (vz2 + vz3) + vz4),
+            q0 + h6 * (a1 + 2.0 * (a2 + a3) + a4),
+            q1 + h6 * (b1 + 2.0 * (b2 + b3) + b4),
+            q2 + h6 * (c1_ + 2.0 * (c2_ + c3_) + c4_),
+            q3 + h6 * (d1 + 2.0 * (d2 + d3) + d4),
+            vx + h6 * (e1 + 2.0 * (e2 + e3) + e4),
+            vy + h6 * (f1 + 2.0 * (f2 + f3) + f4),
+            vz + h6 * (g1 + 2.0 * (g2 + g3) + g4),
+            wx + h6 * (h1 + 2.0 * (h2_ + h3) + h4),
+            wy + h6 * (i1 + 2.0 * (i2 + i3) + i4),
+            wz + h6 * (j1 + 2.0 * (j2 + j3) + j4),
+        ]
         n = 1.0 / math.sqrt(y[3] * y[3] + y[4] * y[4] + y[5] * y[5] + y[6] * y[6])
         self.pos = y[0:3]
         self.q = [y[3] * n, y[4] * n, y[5] * n, y[6] * n]
@@ -219,7 +236,7 @@ class Quad:
             # Accelerometer: (thrust + drag + external) / m, in the body frame.
             q0, q1, q2, q3 = self.q
             vx, vy, vz = self.vel
-            ax, ay, az = fx * im - cd * vx, fy * im - cd * vy, fz * im - cd * vz
+            ax, ay, az = fx - cd * vx, fy - cd * vy, fz - g - cd * vz
             r00, r01, r02 = 1 - 2 * (q2 * q2 + q3 * q3), 2 * (q1 * q2 - q0 * q3), 2 * (q1 * q3 + q0 * q2)
             r10, r11, r12 = 2 * (q1 * q2 + q0 * q3), 1 - 2 * (q1 * q1 + q3 * q3), 2 * (q2 * q3 - q0 * q1)
             r20, r21, r22 = 2 * (q1 * q3 - q0 * q2), 2 * (q2 * q3 + q0 * q1), 1 - 2 * (q1 * q1 + q2 * q2)

@@ -62,6 +62,7 @@ class WorldConfig:
     vehicles: list = field(default_factory=list)
     mocap: MocapConfig = field(default_factory=MocapConfig)
     mavlink: bool = True
+    links: tuple = ("api", "gcs")     # MAVLink links per vehicle (the co-simulation needs "api")
     telemetry_every: int = 2          # poll autopilots every N ms
     contact_radius: float = VEHICLE_RADIUS
 
@@ -94,7 +95,8 @@ class World:
                                  latency=m.latency, dropout=m.dropout, volume=m.volume)
         for i, v in enumerate(self.vehicles):
             self.mocap.add_body(i + 1, (lambda q=v.quad: (q.pos, q.q)))
-        self.autopilots = [Autopilot(v) for v in self.vehicles] if cfg.mavlink else []
+        self.autopilots = [Autopilot(v, links=tuple(cfg.links)) for v in self.vehicles] \
+            if cfg.mavlink else []
         self.outbox: list[tuple[int, str, bytes]] = []
         self.frames: list[MocapFrame] = []
         self.t = 0.0
