@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import sys
 import time
@@ -73,20 +74,50 @@ def parse_params(items: list[str]) -> dict:
     return out
 
 
-def build_world(args):
-    from mavform.model import QuadParams
-    from sitl.vehicle import VehicleConfig
-    from sitl.world import World, WorldConfig, default_starts
-
+def check_args(args) -> dict:
+    """Refuse bad flags (one line, exit 2) before anything heavy is imported or bound;
+    returns the parameter overrides."""
     if not 1 <= args.vehicles <= 250:
         raise CliError(f"--vehicles must be in 1..250, got {args.vehicles}", 2)
-    if not args.speed > 0:
-        raise CliError(f"--speed must be > 0, got {args.speed}", 2)
+    if not 0 < args.speed < math.inf:
+        raise CliError(f"--speed must be a finite number > 0, got {args.speed}", 2)
     if args.duration is not None and not args.duration > 0:
         raise CliError(f"--duration must be > 0 s, got {args.duration}", 2)
     if not -0.5 < args.mass_error < 1.0:
         raise CliError(f"--mass-error must be in (-0.5, 1), got {args.mass_error}", 2)
-    params = parse_params(args.param)
+    if args.seed < 0:
+        raise CliError(f"--seed must be >= 0, got {args.seed}", 2)
+    n = args.vehicles
+    for flag, port, count in (("--api-port", args.api_port, n),
+                              ("--api-local-port", args.api_local_port, n),
+                              ("--gcs-port", args.gcs_port, 1),
+                              ("--gcs-local-port", args.gcs_local_port, n)):
+        if not 1 <= port <= 65535 - (count - 1):
+            raise CliError(f"{flag} must be in 1..{65535 - (count - 1)} for {count} "
+                           f"port(s), got {port}", 2)
+    # A vehicle must never send to a port the simulator itself is bound to (with the
+    # defaults, vehicle 40's API link would feed vehicle 0's), nor bind one port twice.
+    local = [("--api-local-port", range(args.api_local_port, args.api_local_port + n))]
+    if not args.no_gcs:
+        local.append(("--gcs-local-port", range(args.gcs_local_port, args.gcs_local_port + n)))
+    remote = [("--api-port", range(args.api_port, args.api_port + n))]
+    if not args.no_gcs:
+        remote.append(("--gcs-port", range(args.gcs_port, args.gcs_port + 1)))
+    pairs = [(a, b) for i, a in enumerate(local) for b in local[i + 1:]]
+    pairs += [(a, b) for a in remote for b in local]
+    for (fa, ra), (fb, rb) in pairs:
+        if ra.start < rb.stop and rb.start < ra.stop:
+            raise CliError(f"{fa} {ra.start}..{ra.stop - 1} overlaps {fb} {rb.start}..{rb.stop - 1} "
+                           f"for {n} vehicle(s); move one of them", 2)
+    return parse_params(args.param)
+
+
+def build_world(args):
+    params = check_args(args)
+    from mavform.model import QuadParams
+    from sitl.vehicle import VehicleConfig
+    from sitl.world import World, WorldConfig, default_starts
+
     model = QuadParams()
     true = model.with_(m=model.m * (1 + args.mass_error)) if args.mass_error else None
     starts = default_starts(args.vehicles)
@@ -96,6 +127,7 @@ def build_world(args):
 
 
 def run(args) -> int:
+    check_args(args)
     from rich.console import Console
 
     from sitl.server import PortInUse, Ports, Server
@@ -107,7 +139,8 @@ def run(args) -> int:
     try:
         server = Server(world, ports, speed=args.speed)
     except PortInUse as exc:
-        raise CliError(f"{exc} (another simulator running? pick other ports)") from None
+        hint = " (another simulator running? pick other ports)" if "in use" in str(exc) else ""
+        raise CliError(f"{exc}{hint}") from None
     err.print(f"[bold]mavform sitl[/]: {args.vehicles} vehicle(s), vision {args.vision}, "
               f"speed x{args.speed:g}, seed {args.seed}")
     for line in server.endpoints():

@@ -455,9 +455,10 @@ class Autopilot:
         except Exception:  # a vehicle without change callbacks still works
             pass
 
-        # commands: (src, comp, cmd) -> (key bytes, result, t, epoch)
+        # commands: (src, comp, cmd) -> (key bytes, result, t, epoch, refusal state)
         self._dedupe: dict[tuple, tuple] = {}
         self._cmd_epoch = 0
+        self._inputs = 0  # setpoints and vision handed to the vehicle (see _refusal_state)
         # warnings
         self._warn_last: dict[str, float] = {}
         self._warned_once: set[str] = set()
@@ -1278,13 +1279,15 @@ class Autopilot:
             and prev[0] == key
             and 0.0 <= t - prev[2] <= self.dedupe_window
             and prev[3] == self._cmd_epoch
+            and (prev[1] == Result.ACCEPTED or prev[4] == self._refusal_state())
         ):
             self._ack(L, cmd, prev[1], src, comp)
             return
         result, reason = self._vehicle_command(t, cmd, p, frame)
         result = _i(float(result), int(Result.FAILED), 0, 255)
         self._cmd_epoch += 1
-        self._dedupe[dk] = (key, result, t, self._cmd_epoch)
+        state = None if result == Result.ACCEPTED else self._refusal_state()
+        self._dedupe[dk] = (key, result, t, self._cmd_epoch, state)
         if len(self._dedupe) > 64:
             for k in [k for k, v in self._dedupe.items() if t - v[2] > self.dedupe_window]:
                 del self._dedupe[k]
@@ -1293,6 +1296,16 @@ class Autopilot:
             self.refusals += 1
             if reason:
                 self._statustext_all(Severity.CRITICAL, reason)
+
+    def _refusal_state(self) -> tuple:
+        """What a refusal depended on. A repeat of a refused command is re-ACKed with
+        the stored result only while this is unchanged; once setpoints or vision have
+        arrived, or the vehicle's mode, arming, landed or position state has changed,
+        the repeat is executed again (a retry after TEMPORARILY_REJECTED may succeed)."""
+        self._st = None
+        st = self._status()
+        return (self._inputs, st.armed, st.main_mode, st.sub_mode, st.landed_state,
+                st.pos_valid, st.att_valid, st.failsafe, st.crashed, self._armable(st))
 
     def _call(self, fn, *args) -> tuple[int, str]:
         try:
@@ -1433,6 +1446,8 @@ class Autopilot:
         if mid == HEARTBEAT or mid <= 0 or mid not in _M.mavlink_map:
             return Result.FAILED
         iv = p[1]
+        if iv in (math.inf, -math.inf):
+            return Result.DENIED  # an infinite interval is not a rate (NaN = default, below)
         if iv < -0.00001:
             self._set_interval(L, mid, 0.0)
         elif iv > 0.00001:
@@ -1664,6 +1679,7 @@ class Autopilot:
 
     def _offboard_position(self, t, sp: PositionSetpoint) -> None:
         try:
+            self._inputs += 1
             self.vehicle.offboard_position(t, sp)
         except Exception as exc:
             self._error(exc)
@@ -1757,6 +1773,7 @@ class Autopilot:
             return
         thr = 0.0 if thr < 0.0 else min(thr, 1.0)
         try:
+            self._inputs += 1
             self.vehicle.offboard_rates(t, RateSetpoint(rates=(r, p, y), thrust=thr))
         except Exception as exc:
             self._error(exc)
@@ -1788,6 +1805,7 @@ class Autopilot:
                 return
             out.append(0.0 if v < 0.0 else 1.0 if v > 1.0 else float(v))
         try:
+            self._inputs += 1
             self.vehicle.offboard_actuators(t, ActuatorSetpoint(motors=tuple(out)))
         except Exception as exc:
             self._error(exc)
@@ -1796,7 +1814,10 @@ class Autopilot:
 
     def _t_sample(self, t: float, usec: int) -> float:
         ts = usec * 1e-6
-        if abs(ts - t) <= 1.0:
+        # usec 0 means "no time stamp" (common in pymavlink scripts): arrival time, as
+        # PX4 before timesync converges. Taken as given it is up to 1 s old at boot and
+        # every such measurement is rejected as older than the estimator's buffer.
+        if usec > 0 and abs(ts - t) <= 1.0:
             return min(t, ts)
         return t - self._param("EKF2_EV_DELAY", 0.0) / 1000.0
 
@@ -1812,6 +1833,7 @@ class Autopilot:
 
     def _vision(self, t, meas: VisionMeasurement) -> None:
         try:
+            self._inputs += 1
             self.vehicle.vision(t, meas)
         except Exception as exc:
             self._error(exc)

@@ -105,8 +105,11 @@ class Server:
 
     def _send(self) -> None:
         for i, link, data in self.world.take_outbox():
+            sock = self.socks[i].get(link)
+            if sock is None:
+                continue  # a link with no socket (--no-gcs): its frames go nowhere
             try:
-                self.socks[i][link].sendto(data, self.remote[i][link])
+                sock.sendto(data, self.remote[i][link])
                 self.stats["tx"] += 1
             except OSError:
                 self.stats["tx_errors"] += 1  # nobody listening yet: like PX4, keep going
@@ -127,8 +130,13 @@ class Server:
                 except OSError:
                     break
                 self.stats["rx"] += 1
-                self.remote[i][link] = addr  # answer whoever talks to us
                 self.world.deliver(i, link, data, addr)
+                # Answer whoever talks to us -- with a valid MAVLink message: a stray
+                # or malformed datagram must not redirect the vehicle's streams.
+                aps = self.world.autopilots
+                peer = aps[i].peer(link) if aps else addr
+                if peer is not None:
+                    self.remote[i][link] = peer
 
     def run(self, duration: float | None = None) -> None:
         """Run until ``duration`` simulated seconds have passed (or :meth:`stop`)."""
