@@ -9,13 +9,13 @@ controller and the companion-side process.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
-import control as ct
 import numpy as np
 
 from .model import (
@@ -99,6 +99,8 @@ def design_lqr(A, B, Q, R) -> np.ndarray:
                 raise ValueError(
                     f"(A, B) is not stabilisable: the mode at {lam:.3g} is uncontrollable"
                 )
+    import control as ct  # python-control (and its scipy/matplotlib imports) only when designing
+
     try:
         K, _, _ = ct.lqr(A, B, Qm, Rm)
     except Exception as exc:  # python-control raises several types
@@ -247,13 +249,21 @@ def design_gains(
         raise ValueError("Q must be positive semi-definite (no negative weights)")
     if any(v <= 0 for v in r):
         raise ValueError("R must be positive definite (all weights > 0)")
+    K = _design_cached(params, q, r, integral).copy()
+    return GainSet(K=K, Q=q, R=r, integral=integral, params=params, name=name)
+
+
+@functools.lru_cache(maxsize=64)
+def _design_cached(params: QuadParams, q: tuple, r: tuple, integral: bool) -> np.ndarray:
+    """The Riccati solution for one (model, weights) pair; N vehicles design once."""
     x_e, u_e = hover_trim(p=params)
     A, B = linearize(params, x_e, u_e)
     if integral:
         A, B = integral_model(A, B)
     K = design_lqr(A, B, q, r)
     K[np.abs(K) < 1e-10 * np.abs(K).max()] = 0.0  # Riccati round-off on structural zeros
-    return GainSet(K=K, Q=q, R=r, integral=integral, params=params, name=name)
+    K.setflags(write=False)
+    return K
 
 
 class Mixer:
