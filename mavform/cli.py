@@ -20,6 +20,8 @@ COMMAND_MODULES = (
     "mavform.cmd_sitl",
     "mavform.cmd_mocap",
     "mavform.cmd_demo",
+    "mavform.cmd_analyze",
+    "mavform.cmd_station",
 )
 
 

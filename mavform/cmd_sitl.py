@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import math
 import signal
 import sys
@@ -35,6 +36,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="parameter override for every vehicle (repeatable), e.g. MFM_CTRL_INT=1")
     p.add_argument("--mass-error", type=float, default=0.0, metavar="FRAC",
                    help="real mass = model mass x (1 + FRAC), e.g. 0.1")
+    p.add_argument("--start", action="append", default=[], metavar="X,Y",
+                   help="start position on the floor (NED m) of vehicle 1, 2, ... (repeat per "
+                        "vehicle; the rest get the default row)")
+    p.add_argument("--bus", metavar="URL",
+                   help="publish the simulated MOCAP (rigid body i = vehicle sysid i, 50 Hz, "
+                        "capture times in UNIX seconds) onto this bus, e.g. mqtt://127.0.0.1:1883")
+    p.add_argument("--fleet-name", default="default", help="bus namespace (topic prefix)")
     p.add_argument("--json", action="store_true", help="print the exit summary as JSON on stdout")
 
 
@@ -109,6 +117,18 @@ def check_args(args) -> dict:
         if ra.start < rb.stop and rb.start < ra.stop:
             raise CliError(f"{fa} {ra.start}..{ra.stop - 1} overlaps {fb} {rb.start}..{rb.stop - 1} "
                            f"for {n} vehicle(s); move one of them", 2)
+    starts = []
+    for i, item in enumerate(args.start):
+        try:
+            xy = [float(v) for v in item.split(",")]
+        except ValueError:
+            xy = []
+        if len(xy) != 2 or not all(math.isfinite(v) for v in xy):
+            raise CliError(f"--start expects X,Y (m), got {item!r}", 2)
+        starts.append((xy[0], xy[1], 0.0))
+    if len(starts) > n:
+        raise CliError(f"{len(starts)} --start positions for {n} vehicle(s)", 2)
+    args.starts = starts
     return parse_params(args.param)
 
 
@@ -121,6 +141,7 @@ def build_world(args):
     model = QuadParams()
     true = model.with_(m=model.m * (1 + args.mass_error)) if args.mass_error else None
     starts = default_starts(args.vehicles)
+    starts[: len(args.starts)] = args.starts
     vcs = [VehicleConfig(sysid=i + 1, start=starts[i], vision=args.vision, params=dict(params),
                          model=model, true_params=true) for i in range(args.vehicles)]
     return World(WorldConfig(n=args.vehicles, seed=args.seed, vision=args.vision, vehicles=vcs))
@@ -136,9 +157,21 @@ def run(args) -> int:
     world = build_world(args)
     ports = Ports(host=args.host, api_remote=args.api_port, api_local=args.api_local_port,
                   gcs_remote=args.gcs_port, gcs_local=args.gcs_local_port, gcs=not args.no_gcs)
+    bus = None
+    on_frames = None
+    if args.bus:
+        from .bus import BusError, make_bus
+
+        try:
+            bus = make_bus(args.bus, fleet=args.fleet_name, client_id=f"mavform-sitl-{os.getpid()}")
+        except (BusError, ValueError) as exc:
+            raise CliError(f"bus {args.bus}: {exc}") from None
+        on_frames = _mocap_publisher(bus, args.speed)
     try:
-        server = Server(world, ports, speed=args.speed)
+        server = Server(world, ports, speed=args.speed, on_frames=on_frames)
     except PortInUse as exc:
+        if bus is not None:
+            bus.close()
         hint = " (another simulator running? pick other ports)" if "in use" in str(exc) else ""
         raise CliError(f"{exc}{hint}") from None
     err.print(f"[bold]mavform sitl[/]: {args.vehicles} vehicle(s), vision {args.vision}, "
@@ -153,6 +186,8 @@ def run(args) -> int:
         pass
     finally:
         server.close()
+        if bus is not None:
+            bus.close()
     wall = time.monotonic() - wall0
     summary = world.summary()
     summary.update({"wall_s": wall, "udp": server.stats})
@@ -168,6 +203,24 @@ def run(args) -> int:
         for c in summary["crashes"]:
             err.print(f"  [red]crash[/] t={c['t']} s sysid {c['sysid']}: {c['why']}")
     return 0
+
+
+def _mocap_publisher(bus, speed: float):
+    """Frames from simulated time to UNIX time (the clock MOCAP frames carry), onto the bus."""
+    import dataclasses
+
+    state = {"offset": None}
+
+    def publish(frames):
+        now = time.time()
+        for f in frames:
+            if state["offset"] is None:
+                state["offset"] = now - f.t_received / speed
+            off = state["offset"]
+            bus.publish_frame(dataclasses.replace(
+                f, t_capture=off + f.t_capture / speed, t_received=off + f.t_received / speed))
+
+    return publish
 
 
 def main(argv=None) -> int:

@@ -204,6 +204,7 @@ class GroundStation:
         self.fleet_cmd_seq = -1
         self.bus_states: dict = {}
         self.events: list[tuple[float, str, str]] = []
+        self._avoid_t = -math.inf
 
     # ------------------------------------------------------------- helpers
     def event(self, kind: str, text: str) -> None:
@@ -502,9 +503,10 @@ class GroundStation:
             if self.own.fresh(self.t, cfg.mocap_timeout):
                 sp = self.sep.apply(self.t, sp, self.own.pos, others)
             sp = self.fence.apply(sp)
-            if sp.avoiding and not getattr(self, "_avoiding", False):
-                self.event("safety", "separation filter active")
-            self._avoiding = sp.avoiding
+            if sp.avoiding:
+                if self.t - self._avoid_t > 2.0:
+                    self.event("safety", "separation filter active (another body near)")
+                self._avoid_t = self.t
             pos, vel, acc = sp.pos, sp.vel, sp.acc
         self.setpoint = (pos, vel, acc, yaw)
         ml.position_target(self.mav, self.cfg.sysid, int(self.t * 1000), pos, vel, acc, yaw)

@@ -1,0 +1,252 @@
+"""``mavform leader`` / ``mavform follower``: one ground station process per drone.
+
+The real-time shell around :class:`mavform.groundstation.GroundStation`: MAVLink
+through pymavlink (UDP or serial), MOCAP frames and fleet traffic from the bus,
+a 50 Hz cycle on absolute deadlines, a live status line, a flight log flushed
+every second. Times are UNIX seconds (``time.time()``), the time base MOCAP
+frames and bus messages carry between machines (keep the machines on NTP).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+from .cli import CliError, floats
+
+
+def add_common(p: argparse.ArgumentParser, role: str) -> None:
+    own, other = (1, 2) if role == "leader" else (2, 1)
+    p.add_argument("--connect", default=f"udpin://127.0.0.1:{14540 if role == 'leader' else 14541}",
+                   metavar="URL", help="MAVLink URL of the vehicle (udpin://HOST:PORT, "
+                                       "udpout://HOST:PORT, serial:///dev/ttyUSB0:921600)")
+    p.add_argument("--sysid", type=int, default=own, help="the vehicle's MAVLink system id")
+    p.add_argument("--bus", default="mqtt://127.0.0.1:1883", metavar="URL",
+                   help="bus carrying MOCAP frames and fleet traffic (mqtt://HOST:PORT)")
+    p.add_argument("--fleet-name", default="default", help="bus namespace (topic prefix)")
+    p.add_argument("--name", default=role, help="this station's name (logs, bus)")
+    p.add_argument("--body", type=int, default=own, help="own rigid body id ('the UAV')")
+    p.add_argument("--other", default=str(other), metavar="ID[,ID...]",
+                   help="the other drones' rigid bodies ('the obstacle')")
+    p.add_argument("--fleet", metavar="FILE",
+                   help="take name, ids, bodies, offset and plan from this fleet file (with --name)")
+    p.add_argument("--takeoff-height", type=float, metavar="M",
+                   help="takeoff height above the floor (m); default the plan's first waypoint")
+    p.add_argument("--min-separation", type=float, default=0.6, metavar="M",
+                   help="no setpoint closer than this to another body")
+    p.add_argument("--log", default="mavform-logs", metavar="DIR", help="flight-log folder")
+    p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                   help="give up when the vehicle or MOCAP is not heard within S seconds")
+    p.add_argument("--duration", type=float, metavar="S", help="land after S seconds at the latest")
+    p.add_argument("--pos-sigma", type=float, default=0.001, metavar="M",
+                   help="MOCAP position accuracy stated in the vision covariance")
+    p.add_argument("--quiet", action="store_true", help="no live status on the terminal")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at exit")
+
+
+def register(sub) -> None:
+    lp = sub.add_parser(
+        "leader", help="ground station of the leader: MOCAP -> vision, waypoint plan -> setpoints",
+        description=(
+            "Ground station of the leader drone (the paper's 'UAV' = body 1, 'obstacle' = body 2). "
+            "Forwards its rigid body from MOCAP to the vehicle as VISION_POSITION_ESTIMATE, arms, "
+            "takes off in OFFBOARD, flies the plan with shaped setpoints (position, velocity and "
+            "acceleration feed-forward), lands and disarms."),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_common(lp, "leader")
+    lp.add_argument("--plan", default="box", help="hover, box or a plan file (TOML)")
+    lp.set_defaults(func=run, role="leader")
+    fp = sub.add_parser(
+        "follower", help="ground station of a follower: leader's body + offset -> setpoints",
+        description=(
+            "Ground station of a follower drone (own body 2, leader body 1 by default): flies the "
+            "leader's filtered MOCAP track plus an offset (default 1 m behind), with the leader's "
+            "velocity fed forward, a separation filter and a geofence; lands when the leader lands "
+            "and holds its place if the leader is lost."),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_common(fp, "follower")
+    fp.add_argument("--offset", type=floats, default=[-1.0, 0.0, 0.0], metavar="X,Y,Z",
+                    help="desired = leader + offset (NED m)")
+    fp.add_argument("--offset-frame", choices=("world", "heading"), default="world",
+                    help="offset in the world frame or rotating with the leader's heading")
+    fp.add_argument("--leader-name", default="leader", help="the leader station's name on the bus")
+    fp.add_argument("--plan", help="the leader's plan, to check the offset path before flight")
+    fp.set_defaults(func=run, role="follower")
+
+
+def station_config(args):
+    from .groundstation import StationConfig
+    from .plans import load_fleet, load_plan
+
+    if args.fleet:
+        from .formation import station_configs
+
+        fleet = load_fleet(args.fleet)
+        cfgs = {c.name: c for c in station_configs(fleet)}
+        if args.name not in cfgs:
+            raise CliError(f"{args.fleet}: no vehicle named {args.name!r} (have {sorted(cfgs)})", 2)
+        cfg = cfgs[args.name]
+        if cfg.role != args.role:
+            raise CliError(f"{args.fleet}: vehicle {args.name!r} is a {cfg.role}, not a {args.role}", 2)
+        return cfg
+    try:
+        others = tuple(int(v) for v in str(args.other).split(",") if v.strip())
+    except ValueError:
+        raise CliError(f"--other expects rigid-body ids like 2 or 2,3, got {args.other!r}", 2) from None
+    kw = dict(name=args.name, role=args.role, sysid=args.sysid, own_body=args.body,
+              other_bodies=others, min_separation=args.min_separation, pos_sigma=args.pos_sigma)
+    plan = load_plan(args.plan) if getattr(args, "plan", None) else None
+    if args.role == "leader":
+        kw["plan"] = plan
+        kw["takeoff_height"] = args.takeoff_height or -plan.waypoints[0].pos[2]
+    else:
+        if len(args.offset) != 3:
+            raise CliError(f"--offset needs 3 numbers, got {len(args.offset)}", 2)
+        kw.update(offset=tuple(args.offset), offset_frame=args.offset_frame,
+                  leader_name=args.leader_name, leader_body=others[0] if others else None)
+        if args.takeoff_height:
+            kw["takeoff_height"] = args.takeoff_height
+        elif plan is not None:
+            kw["takeoff_height"] = -(plan.waypoints[0].pos[2] + args.offset[2])
+    cfg = StationConfig(**kw)
+    if plan is not None:
+        from .planning import preflight_check
+
+        offsets = [tuple(args.offset)] if args.role == "follower" else []
+        problems = preflight_check(plan, offsets=offsets, offset_frame=getattr(args, "offset_frame", "world"))
+        if problems:
+            raise CliError(f"preflight check failed: {problems[0]}", 2)
+    return cfg
+
+
+def run(args) -> int:
+    from rich.console import Console
+
+    from . import link as ml
+    from .bus import BusError, FleetCommand, FleetHeartbeat, Kind, VehicleState, make_bus
+    from .flightlog import VehicleLogWriter, write_manifest
+    from .frames import MocapFrame
+    from .groundstation import GroundStation
+
+    err = Console(stderr=True)
+    cfg = station_config(args)
+    try:
+        conn = ml.open_link(args.connect)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    try:
+        bus = make_bus(args.bus, fleet=args.fleet_name, client_id=f"mavform-{cfg.name}-{os.getpid()}")
+    except (BusError, ValueError) as exc:
+        raise CliError(f"bus {args.bus}: {exc}") from None
+    sub = bus.subscribe((Kind.FRAME, Kind.STATE, Kind.COMMAND, Kind.HEARTBEAT))
+    folder = Path(args.log)
+    log = VehicleLogWriter(folder, cfg.name)
+    write_manifest(folder, {"source": "real", "vehicles": [{
+        "name": cfg.name, "role": cfg.role, "sysid": cfg.sysid, "body": cfg.own_body,
+        "leader": cfg.leader_name, "offset": list(cfg.offset), "offset_frame": cfg.offset_frame,
+        "csv": f"{cfg.name}.csv", "events": f"{cfg.name}-events.csv"}]})
+    gs = GroundStation(cfg, conn.mav, log=log)
+    stop = {"flag": False}
+    signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
+    t0 = time.time()
+    period = 0.02
+    k = 0
+    last_state = 0.0
+    frames_seen = 0
+    land_sent = False
+    waited: list = []
+    err.print(f"[bold]mavform {cfg.role}[/] {cfg.name}: vehicle sysid {cfg.sysid} on {args.connect}, "
+              f"body {cfg.own_body}, others {list(cfg.other_bodies)}, bus {args.bus}")
+    rc = 0
+    try:
+        while True:
+            now = time.time()
+            # MAVLink in.
+            while True:
+                msg = conn.recv_msg()
+                if msg is None:
+                    break
+                if msg.get_type() != "BAD_DATA":
+                    gs.on_mavlink(now, msg)
+            # Bus in (frames are forwarded as vision at once).
+            inbox = waited + sub.poll()
+            waited = []
+            for m in inbox:
+                if isinstance(m, MocapFrame):
+                    frames_seen += 1
+                    gs.on_frame(time.time(), m)
+                elif isinstance(m, VehicleState):
+                    if m.name != cfg.name:
+                        gs.on_bus_state(m)
+                elif isinstance(m, FleetCommand):
+                    gs.on_bus_command(now, str(m.command), m.seq)
+                elif isinstance(m, FleetHeartbeat):
+                    gs.on_bus_heartbeat(now)
+            deadline = t0 + (k + 1) * period
+            if now >= deadline:
+                k = int((now - t0) / period)
+                gs.step(now)
+                s = gs.state_summary()
+                if now - last_state >= 0.1 and all(math.isfinite(v) for v in s["pos"]):
+                    last_state = now
+                    bus.publish_state(VehicleState(
+                        name=cfg.name, sysid=cfg.sysid, t=now, pos=tuple(s["pos"]),
+                        yaw=s["yaw"] if math.isfinite(s["yaw"]) else 0.0, armed=s["armed"],
+                        mode=s["mode"], phase=s["phase"], failsafe=s["failsafe"]))
+                if not args.quiet and k % 10 == 0:
+                    err.print(_status(gs), end="\r", highlight=False)
+                # Bad input caught before anything arms.
+                age = now - t0
+                if gs.phase == "connect" and age > args.connect_timeout:
+                    raise CliError(f"no HEARTBEAT from system {cfg.sysid} on {args.connect} "
+                                   f"within {args.connect_timeout:g} s")
+                if gs.phase == "preflight" and age > args.connect_timeout:
+                    if not gs.own.fresh(now, 1.0):
+                        raise CliError(f"rigid body {cfg.own_body} not seen in MOCAP on {args.bus} "
+                                       f"({frames_seen} frames received)")
+                    if not gs.armable:
+                        raise CliError(f"vehicle {cfg.sysid} is not armable (no position fused? "
+                                       f"last message: {gs.statustext[-1][1] if gs.statustext else '-'})")
+                if (stop["flag"] or (args.duration and age > args.duration)) and not land_sent:
+                    land_sent = True
+                    gs._land("operator stop" if stop["flag"] else "duration reached")
+                if gs.phase in ("done", "aborted"):
+                    rc = 0 if gs.phase == "done" else 1
+                    break
+            waited = sub.wait(max(0.0, min(deadline - time.time(), 0.005)))
+    except KeyboardInterrupt:
+        if gs.phase not in ("connect", "preflight", "done", "aborted"):
+            ml.land(conn.mav, cfg.sysid)
+            gs.event("operator", "Ctrl-C: LAND sent")
+        rc = 130
+    finally:
+        log.close()
+        bus.close()
+        conn.close()
+    if not args.quiet:
+        err.print()
+    summary = {"name": cfg.name, "phase": gs.phase, "vision_sent": gs.vision_sent,
+               "setpoints_sent": gs.setpoints_sent, "frames": frames_seen,
+               "events": [f"{t - t0:.2f} {k}: {x}" for t, k, x in gs.events[-20:]],
+               "log": str(folder)}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        err.print(f"{cfg.name}: {gs.phase}; {gs.vision_sent} vision messages, "
+                  f"{gs.setpoints_sent} setpoints; log in {folder}/")
+    return rc
+
+
+def _status(gs) -> str:
+    p = gs.own.pos
+    pos = "-" if not all(math.isfinite(v) for v in p) else f"({p[0]:+.2f} {p[1]:+.2f} {p[2]:+.2f})"
+    lat = gs.last_latency * 1e3 if math.isfinite(gs.last_latency) else float("nan")
+    return (f"{gs.cfg.name}: {gs.phase:<9} {gs.mode:<8} {'ARMED' if gs.armed else 'disarmed':<8} "
+            f"pos {pos} mocap {lat:4.1f} ms vision {gs.vision_sent}"
+            f"{' FAILSAFE ' + gs.failsafe if gs.failsafe else ''}")
