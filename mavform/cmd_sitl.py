@@ -166,7 +166,7 @@ def run(args) -> int:
             bus = make_bus(args.bus, fleet=args.fleet_name, client_id=f"mavform-sitl-{os.getpid()}")
         except (BusError, ValueError) as exc:
             raise CliError(f"bus {args.bus}: {exc}") from None
-        on_frames = _mocap_publisher(bus, args.speed)
+        on_frames = _mocap_publisher(bus, lambda t: server.unix_time_of(t))
     try:
         server = Server(world, ports, speed=args.speed, on_frames=on_frames)
     except PortInUse as exc:
@@ -205,20 +205,15 @@ def run(args) -> int:
     return 0
 
 
-def _mocap_publisher(bus, speed: float):
-    """Frames from simulated time to UNIX time (the clock MOCAP frames carry), onto the bus."""
+def _mocap_publisher(bus, clock):
+    """Frames from simulated time to UNIX time (the time base MOCAP frames carry between
+    machines), onto the bus. ``clock`` maps simulated seconds to UNIX seconds."""
     import dataclasses
 
-    state = {"offset": None}
-
     def publish(frames):
-        now = time.time()
         for f in frames:
-            if state["offset"] is None:
-                state["offset"] = now - f.t_received / speed
-            off = state["offset"]
             bus.publish_frame(dataclasses.replace(
-                f, t_capture=off + f.t_capture / speed, t_received=off + f.t_received / speed))
+                f, t_capture=clock(f.t_capture), t_received=clock(f.t_received)))
 
     return publish
 

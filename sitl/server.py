@@ -56,6 +56,7 @@ class Server:
         self._sock_index: dict[socket.socket, tuple[int, str]] = {}
         self.stats = {"rx": 0, "tx": 0, "tx_errors": 0, "max_lag_s": 0.0}
         self._stop = False
+        self._unix0, self._sim0 = time.time(), world.t
         self._open()
 
     def endpoints(self) -> list[str]:
@@ -100,6 +101,10 @@ class Server:
         self.socks = []
         self._sock_index = {}
 
+    def unix_time_of(self, t_sim: float) -> float:
+        """UNIX time (s) at which simulated time ``t_sim`` is due on the wall clock."""
+        return self._unix0 + (t_sim - self._sim0) / self.speed
+
     def stop(self) -> None:
         self._stop = True
 
@@ -143,6 +148,7 @@ class Server:
         world = self.world
         t_wall0 = time.monotonic()
         t_sim0 = world.t
+        self._unix0, self._sim0 = time.time(), t_sim0
         end = None if duration is None else t_sim0 + duration
         while not self._stop:
             now_sim = t_sim0 + (time.monotonic() - t_wall0) * self.speed
