@@ -22,7 +22,6 @@ COMMAND_MODULES = (
     "mavform.cmd_demo",
     "mavform.cmd_analyze",
     "mavform.cmd_station",
-    "mavform.cmd_companion",
 )
 
 
