@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "mavform.cmd_demo",
     "mavform.cmd_analyze",
     "mavform.cmd_station",
+    "mavform.cmd_companion",
 )
 
 

@@ -34,6 +34,14 @@ def register(sub) -> None:
     p.add_argument("--out", default="mavform-demo", metavar="DIR",
                    help="folder for the flight log, figures and results.json")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument("--inject", action="append", default=[], metavar="KIND:KEY=VALUE,...",
+                   help="inject a fault (repeatable), e.g. mocap_drop:body=2,at=20,for=1.5 or "
+                        "station_kill:station=follower,at=20; kinds and keys: docs/safety.md")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing with this 32-byte key on every link "
+                        "(make one: head -c 32 /dev/urandom > FILE)")
+    p.add_argument("--no-deadman", action="store_true",
+                   help="no fleet-commander heartbeat (the stations' dead-man timer)")
     p.add_argument("--json", action="store_true", help="print only one JSON object on stdout")
     p.set_defaults(func=run)
 
@@ -54,9 +62,25 @@ def run(args) -> int:
 
     if args.duration is not None and not args.duration > 0:
         raise CliError(f"--duration must be > 0 s, got {args.duration}", 2)
+    from .faults import parse_fault
+
+    for text in args.inject:
+        try:
+            parse_fault(text)
+        except ValueError as exc:
+            raise CliError(f"--inject: {exc}", 2) from None
+    key = None
+    if args.signing_key:
+        from .link import load_signing_key
+
+        try:
+            key = load_signing_key(args.signing_key)
+        except ValueError as exc:
+            raise CliError(f"--signing-key: {exc}", 2) from None
     opts = DemoOptions(plan=args.plan, fleet=args.fleet, vehicles=args.vehicles,
                        duration=args.duration, integral=args.integral, mass_error=args.mass_error,
-                       seed=args.seed, out=args.out, plots=not args.no_plots)
+                       seed=args.seed, out=args.out, plots=not args.no_plots,
+                       inject=list(args.inject), deadman=not args.no_deadman, signing_key=key)
     err = Console(stderr=True)
     with Progress(TextColumn("[bold]flying[/]"), BarColumn(), TextColumn("{task.description}"),
                   TimeElapsedColumn(), console=err, transient=True, disable=args.json) as prog:
@@ -69,9 +93,10 @@ def run(args) -> int:
             s = run_demo(opts, progress=progress)
         except OSError as exc:
             raise CliError(f"{exc.filename or args.out}: {exc.strerror}") from None
+    rc = 0 if s["collisions"] == 0 and not s["station_errors"] else 1
     if args.json:
         print(json.dumps(s, default=float))
-        return 0 if s["collisions"] == 0 else 1
+        return rc
     out = Console(file=sys.stdout)
     t = Table(title=f"mavform demo: {s['vehicles']} vehicles, plan {args.fleet or args.plan}"
                     f"{', integral action' if args.integral else ''}"
@@ -91,7 +116,19 @@ def run(args) -> int:
     t.add_row("simulated / wall time", f"{s['sim_s']:.1f} s / {s['wall_s']:.1f} s "
                                        f"(x{s['realtime_factor']})", "-")
     out.print(t)
+    if s["faults"] or s["failsafes"]:
+        ft = Table(title="faults injected and failsafes")
+        ft.add_column("t (s)", justify="right")
+        ft.add_column("who")
+        ft.add_column("what")
+        rows = [(f["t"], "[magenta]fault[/]", f["fault"]) for f in s["faults"]]
+        rows += [(e["t"], f"{e['station']} ({e['by']})", e["text"]) for e in s["failsafes"]]
+        for tt, who, what in sorted(rows, key=lambda r: r[0]):
+            ft.add_row(f"{tt:.2f}", who, what)
+        out.print(ft)
+    for name, why in s["station_errors"].items():
+        out.print(f"[red]ground station {name} crashed: {why}[/]")
     if not s["all_landed"]:
         out.print(f"[yellow]not every vehicle landed: {s['stations']}[/]")
     out.print(f"flight log, figures and results.json in {s['out']}/")
-    return 0 if s["collisions"] == 0 else 1
+    return rc

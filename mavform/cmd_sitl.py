@@ -43,6 +43,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="publish the simulated MOCAP (rigid body i = vehicle sysid i, 50 Hz, "
                         "capture times in UNIX seconds) onto this bus, e.g. mqtt://127.0.0.1:1883")
     p.add_argument("--fleet-name", default="default", help="bus namespace (topic prefix)")
+    p.add_argument("--inject", action="append", default=[], metavar="KIND:KEY=VALUE,...",
+                   help="inject a vehicle-side fault at a simulated time (repeatable): mocap_*, "
+                        "link_loss/delay/cut, motor_weak, gust, mass, battery; e.g. "
+                        "link_cut:vehicle=2,at=30,for=3 (docs/safety.md)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing with this 32-byte key: every frame sent is signed, "
+                        "unsigned or wrongly signed commands and setpoints are refused "
+                        "(make one: head -c 32 /dev/urandom > FILE)")
+    p.add_argument("--geofence", metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
+                   help="a geofence box (NED m) for every vehicle; a breach triggers GF_ACTION "
+                        "(GF_MAX_HOR_DIST / GF_MAX_VER_DIST work too, with --param)")
     p.add_argument("--json", action="store_true", help="print the exit summary as JSON on stdout")
 
 
@@ -129,6 +140,33 @@ def check_args(args) -> dict:
     if len(starts) > n:
         raise CliError(f"{len(starts)} --start positions for {n} vehicle(s)", 2)
     args.starts = starts
+    from .faults import parse_fault
+
+    args.faults = []
+    for text in getattr(args, "inject", []) or []:
+        try:
+            args.faults.append(parse_fault(text))
+        except ValueError as exc:
+            raise CliError(f"--inject: {exc}", 2) from None
+    args.key = None
+    if getattr(args, "signing_key", None):
+        from .link import load_signing_key
+
+        try:
+            args.key = load_signing_key(args.signing_key)
+        except ValueError as exc:
+            raise CliError(f"--signing-key: {exc}", 2) from None
+    args.fence = None
+    if getattr(args, "geofence", None):
+        try:
+            v = [float(x) for x in args.geofence.split(",")]
+        except ValueError:
+            v = []
+        if len(v) != 6 or not all(math.isfinite(x) for x in v) or \
+                not all(v[i] < v[i + 3] for i in range(3)):
+            raise CliError("--geofence expects XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX (NED m) with "
+                           f"min < max, got {args.geofence!r}", 2)
+        args.fence = tuple((v[i], v[i + 3]) for i in range(3))
     return parse_params(args.param)
 
 
@@ -143,8 +181,13 @@ def build_world(args):
     starts = default_starts(args.vehicles)
     starts[: len(args.starts)] = args.starts
     vcs = [VehicleConfig(sysid=i + 1, start=starts[i], vision=args.vision, params=dict(params),
-                         model=model, true_params=true) for i in range(args.vehicles)]
-    return World(WorldConfig(n=args.vehicles, seed=args.seed, vision=args.vision, vehicles=vcs))
+                         model=model, true_params=true, geofence=getattr(args, "fence", None))
+           for i in range(args.vehicles)]
+    world = World(WorldConfig(n=args.vehicles, seed=args.seed, vision=args.vision, vehicles=vcs))
+    if getattr(args, "key", None) is not None:
+        for ap in world.autopilots:
+            ap.enable_signing(args.key)
+    return world
 
 
 def run(args) -> int:
@@ -155,6 +198,18 @@ def run(args) -> int:
 
     err = Console(stderr=True)
     world = build_world(args)
+    injector = None
+    if args.faults:
+        from .faults import FaultInjector
+
+        def say(t, text):
+            err.print(f"[magenta]fault[/] t={t:.2f} s: {text}")
+
+        try:
+            injector = FaultInjector(args.faults, world, None, seed=args.seed, say=say)
+        except ValueError as exc:
+            raise CliError(f"--inject: {exc}", 2) from None
+        injector.attach(world)
     ports = Ports(host=args.host, api_remote=args.api_port, api_local=args.api_local_port,
                   gcs_remote=args.gcs_port, gcs_local=args.gcs_local_port, gcs=not args.no_gcs)
     bus = None
@@ -166,7 +221,8 @@ def run(args) -> int:
             bus = make_bus(args.bus, fleet=args.fleet_name, client_id=f"mavform-sitl-{os.getpid()}")
         except (BusError, ValueError) as exc:
             raise CliError(f"bus {args.bus}: {exc}") from None
-        on_frames = _mocap_publisher(bus, lambda t: server.unix_time_of(t))
+        on_frames = _mocap_publisher(bus, lambda t: server.unix_time_of(t),
+                                     injector.filter_frame if injector is not None else None)
     try:
         server = Server(world, ports, speed=args.speed, on_frames=on_frames)
     except PortInUse as exc:
@@ -175,7 +231,8 @@ def run(args) -> int:
         hint = " (another simulator running? pick other ports)" if "in use" in str(exc) else ""
         raise CliError(f"{exc}{hint}") from None
     err.print(f"[bold]mavform sitl[/]: {args.vehicles} vehicle(s), vision {args.vision}, "
-              f"speed x{args.speed:g}, seed {args.seed}")
+              f"speed x{args.speed:g}, seed {args.seed}"
+              f"{', MAVLink signing on' if args.key is not None else ''}")
     for line in server.endpoints():
         err.print("  " + line)
     signal.signal(signal.SIGTERM, lambda *_: server.stop())
@@ -191,6 +248,10 @@ def run(args) -> int:
     wall = time.monotonic() - wall0
     summary = world.summary()
     summary.update({"wall_s": wall, "udp": server.stats})
+    if injector is not None:
+        summary["faults"] = [{"t": round(t, 3), "fault": x} for t, x in injector.applied]
+    if args.key is not None:
+        summary["signing_refused"] = [ap.signing_refused for ap in world.autopilots]
     if args.json:
         print(json.dumps(summary))
     else:
@@ -205,13 +266,16 @@ def run(args) -> int:
     return 0
 
 
-def _mocap_publisher(bus, clock):
+def _mocap_publisher(bus, clock, frame_filter=None):
     """Frames from simulated time to UNIX time (the time base MOCAP frames carry between
-    machines), onto the bus. ``clock`` maps simulated seconds to UNIX seconds."""
+    machines), onto the bus. ``clock`` maps simulated seconds to UNIX seconds;
+    ``frame_filter`` (the fault injector's) may change a frame first."""
     import dataclasses
 
     def publish(frames):
         for f in frames:
+            if frame_filter is not None:
+                f = frame_filter(f)
             bus.publish_frame(dataclasses.replace(
                 f, t_capture=clock(f.t_capture), t_received=clock(f.t_received)))
 

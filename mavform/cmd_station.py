@@ -5,6 +5,12 @@ through pymavlink (UDP or serial), MOCAP frames and fleet traffic from the bus,
 a 50 Hz cycle on absolute deadlines, a live status line, a flight log flushed
 every second. Times are UNIX seconds (``time.time()``), the time base MOCAP
 frames and bus messages carry between machines (keep the machines on NTP).
+
+Every failsafe is printed on the terminal (stderr) as it happens, whatever
+``--quiet`` says, and written to the events CSV. ``--signing-key`` turns on MAVLink 2
+signing; ``--deadman S`` lands (after a hold) when a fleet commander's heartbeat,
+once heard, is silent for S seconds. The ``--json`` summary counts the 50 Hz cycles
+that missed their deadline.
 """
 
 from __future__ import annotations
@@ -46,7 +52,17 @@ def add_common(p: argparse.ArgumentParser, role: str) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="land after S seconds at the latest")
     p.add_argument("--pos-sigma", type=float, default=0.001, metavar="M",
                    help="MOCAP position accuracy stated in the vision covariance")
-    p.add_argument("--quiet", action="store_true", help="no live status on the terminal")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing with this 32-byte key (the vehicle's); unsigned or "
+                        "wrongly signed vehicle messages are refused")
+    p.add_argument("--deadman", type=float, metavar="S",
+                   help="hold, then land, when the fleet commander's heartbeat (once heard) is "
+                        "silent for S seconds")
+    p.add_argument("--all-streams", action="store_true",
+                   help="leave the vehicle's streams at their default (full) rates instead of "
+                        "asking only for what the station uses")
+    p.add_argument("--quiet", action="store_true",
+                   help="no live status on the terminal (failsafes are still printed)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at exit")
 
 
@@ -80,15 +96,27 @@ def register(sub) -> None:
     fp.set_defaults(func=run, role="follower")
 
 
+def _station_overrides(args) -> dict:
+    over = {}
+    if getattr(args, "deadman", None) is not None:
+        if not args.deadman > 0:
+            raise CliError(f"--deadman must be > 0 s, got {args.deadman}", 2)
+        over["bus_timeout"] = args.deadman
+    if getattr(args, "all_streams", False):
+        over["streams"] = "default"
+    return over
+
+
 def station_config(args):
     from .groundstation import StationConfig
-    from .plans import load_fleet, load_plan
+    from .plans import load_plan
 
     if args.fleet:
+        from .faults import load_fleet_with_faults
         from .formation import station_configs
 
-        fleet = load_fleet(args.fleet)
-        cfgs = {c.name: c for c in station_configs(fleet)}
+        fleet, _ = load_fleet_with_faults(args.fleet)      # [faults] is for the simulator
+        cfgs = {c.name: c for c in station_configs(fleet, **_station_overrides(args))}
         if args.name not in cfgs:
             raise CliError(f"{args.fleet}: no vehicle named {args.name!r} (have {sorted(cfgs)})", 2)
         cfg = cfgs[args.name]
@@ -100,7 +128,8 @@ def station_config(args):
     except ValueError:
         raise CliError(f"--other expects rigid-body ids like 2 or 2,3, got {args.other!r}", 2) from None
     kw = dict(name=args.name, role=args.role, sysid=args.sysid, own_body=args.body,
-              other_bodies=others, min_separation=args.min_separation, pos_sigma=args.pos_sigma)
+              other_bodies=others, min_separation=args.min_separation, pos_sigma=args.pos_sigma,
+              **_station_overrides(args))
     plan = load_plan(args.plan) if getattr(args, "plan", None) else None
     if args.role == "leader":
         kw["plan"] = plan
@@ -129,17 +158,33 @@ def run(args) -> int:
     from rich.console import Console
 
     from . import link as ml
-    from .bus import BusError, FleetCommand, FleetHeartbeat, Kind, VehicleState, make_bus
+    from .bus import (
+        BusError,
+        CommandTracker,
+        FleetCommand,
+        FleetHeartbeat,
+        Kind,
+        VehicleState,
+        make_bus,
+    )
     from .flightlog import VehicleLogWriter, write_manifest
     from .frames import MocapFrame
     from .groundstation import GroundStation
 
     err = Console(stderr=True)
     cfg = station_config(args)
+    key = None
+    if args.signing_key:
+        try:
+            key = ml.load_signing_key(args.signing_key)
+        except ValueError as exc:
+            raise CliError(f"--signing-key: {exc}", 2) from None
     try:
         conn = ml.open_link(args.connect)
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    if key is not None:
+        ml.setup_signing(conn, key)
     try:
         bus = make_bus(args.bus, fleet=args.fleet_name, client_id=f"mavform-{cfg.name}-{os.getpid()}")
     except (BusError, ValueError) as exc:
@@ -152,6 +197,10 @@ def run(args) -> int:
         "leader": cfg.leader_name, "offset": list(cfg.offset), "offset_frame": cfg.offset_frame,
         "csv": f"{cfg.name}.csv", "events": f"{cfg.name}-events.csv"}]})
     gs = GroundStation(cfg, conn.mav, log=log)
+    orders = CommandTracker()
+    shown = 0                    # events already printed
+    cycles = late = 0
+    max_late = 0.0
     stop = {"flag": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
     t0 = time.time()
@@ -184,14 +233,22 @@ def run(args) -> int:
                 elif isinstance(m, VehicleState):
                     if m.name != cfg.name:
                         gs.on_bus_state(m)
-                elif isinstance(m, FleetCommand):
-                    gs.on_bus_command(now, str(m.command), m.seq)
-                elif isinstance(m, FleetHeartbeat):
-                    gs.on_bus_heartbeat(now)
+                elif isinstance(m, (FleetCommand, FleetHeartbeat)):
+                    cmd = orders.feed(m)       # each command once (also a standing order)
+                    if cmd is not None:
+                        gs.on_bus_command(now, str(cmd.command), cmd.seq)
+                    if isinstance(m, FleetHeartbeat):
+                        gs.on_bus_heartbeat(now)
             deadline = t0 + (k + 1) * period
             if now >= deadline:
+                lateness = now - deadline
+                cycles += 1
+                if lateness > period:
+                    late += 1          # this cycle started after the next one was due
+                max_late = max(max_late, lateness)
                 k = int((now - t0) / period)
                 gs.step(now)
+                shown = _show_failsafes(err, gs, shown, t0)
                 s = gs.state_summary()
                 if now - last_state >= 0.1 and all(math.isfinite(v) for v in s["pos"]):
                     last_state = now
@@ -204,8 +261,12 @@ def run(args) -> int:
                 # Bad input caught before anything arms.
                 age = now - t0
                 if gs.phase == "connect" and age > args.connect_timeout:
+                    hint = ""
+                    if key is not None and ml.signing_counts(conn)["refused"]:
+                        hint = (f" ({ml.signing_counts(conn)['refused']} unsigned or wrongly "
+                                "signed messages refused: does the vehicle use this key?)")
                     raise CliError(f"no HEARTBEAT from system {cfg.sysid} on {args.connect} "
-                                   f"within {args.connect_timeout:g} s")
+                                   f"within {args.connect_timeout:g} s{hint}")
                 if gs.phase == "preflight" and age > args.connect_timeout:
                     if not gs.own.fresh(now, 1.0):
                         raise CliError(f"rigid body {cfg.own_body} not seen in MOCAP on {args.bus} "
@@ -234,6 +295,9 @@ def run(args) -> int:
     summary = {"name": cfg.name, "phase": gs.phase, "vision_sent": gs.vision_sent,
                "setpoints_sent": gs.setpoints_sent, "frames": frames_seen,
                "events": [f"{t - t0:.2f} {k}: {x}" for t, k, x in gs.events[-20:]],
+               "failsafes": [f"{t - t0:.2f} {c}: {a}" for t, c, a in gs.failsafes],
+               "cycles": cycles, "missed_deadlines": late, "max_late_ms": round(max_late * 1e3, 2),
+               "signing": ml.signing_counts(conn) if key is not None else None,
                "log": str(folder)}
     if args.json:
         print(json.dumps(summary))
@@ -241,6 +305,19 @@ def run(args) -> int:
         err.print(f"{cfg.name}: {gs.phase}; {gs.vision_sent} vision messages, "
                   f"{gs.setpoints_sent} setpoints; log in {folder}/")
     return rc
+
+
+def _show_failsafes(err, gs, shown: int, t0: float) -> int:
+    """Print the station's new failsafe events (and the vehicle's) on the terminal."""
+    ev = gs.events
+    for t, kind, text in ev[shown:]:
+        if kind == "failsafe" or (kind == "vehicle" and ("ailsafe" in text or "Geofence" in text
+                                                         or "Battery" in text)):
+            who = gs.cfg.name if kind == "failsafe" else f"{gs.cfg.name}'s vehicle"
+            err.print(f"\n[bold red]FAILSAFE[/] t={t - t0:.2f} s {who}: {text}", highlight=False)
+        elif kind == "fleet":
+            err.print(f"\n[bold]fleet[/] t={t - t0:.2f} s {gs.cfg.name}: {text}", highlight=False)
+    return len(ev)
 
 
 def _status(gs) -> str:

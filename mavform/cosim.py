@@ -5,10 +5,19 @@ its MAVLink leaves as encoded bytes and reaches each ground station's pymavlink
 parser, the stations' bytes go back the same way, and MOCAP frames travel over
 the in-process bus. Everything runs on the simulated clock, so a 60 s flight takes
 a few seconds and gives the same result for the same seed.
+
+Fault hooks (used by :mod:`mavform.faults`): a per-vehicle link impairment
+(:attr:`CoSim.impair`: loss, delay, cut), a station killed for good
+(:meth:`CoSim.kill_station`) or hung for a while (:meth:`CoSim.hang_station`), the
+bus stopped (:attr:`CoSim.bus_up`), a MOCAP frame filter, and a fleet commander
+whose heartbeat is the stations' dead-man timer (``commander_period``). A station
+that raises is recorded in :attr:`CoSim.station_errors` and stops, as its process
+would; the others fly on.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -16,9 +25,12 @@ from typing import Callable
 
 import numpy as np
 
-from .bus import InProcessBus, Kind, VehicleState
+from .bus import CommandTracker, FleetCommander, InProcessBus, Kind, VehicleState
 from .groundstation import GroundStation, StationConfig
-from .link import MemoryLink
+from .link import MemoryLink, setup_signing
+
+#: MAVLink datagrams kept for a hung station (an OS socket buffer's worth).
+HUNG_BUFFER = 2000
 
 
 @dataclass
@@ -47,10 +59,17 @@ class CoSim:
     log_factory : callable ``name -> log`` or None
         Per-station flight-log writer (:class:`mavform.flightlog.VehicleLogWriter`).
     bus : InProcessBus or None
+    commander_period : float or None
+        Run a :class:`~mavform.bus.FleetCommander` on the simulated clock: a fleet
+        heartbeat every ``commander_period`` s (the stations' dead-man timer; give
+        them a ``bus_timeout``). None: no commander.
+    signing_key : bytes or None
+        MAVLink 2 signing (32 bytes) on every station link and vehicle.
     """
 
     def __init__(self, world, stations: list[StationConfig], log_factory: Callable | None = None,
-                 bus=None):
+                 bus=None, commander_period: float | None = None,
+                 signing_key: bytes | None = None):
         self.world = world
         self.bus = bus or InProcessBus()
         self.links: list[MemoryLink] = []
@@ -61,6 +80,8 @@ class CoSim:
             if cfg.sysid not in self.index_of_sysid:
                 raise ValueError(f"station {cfg.name}: no simulated vehicle with sysid {cfg.sysid}")
             link = MemoryLink()
+            if signing_key is not None:
+                setup_signing(link, signing_key)
             log = log_factory(cfg.name) if log_factory else None
             gs = GroundStation(cfg, link.mav, log=log)
             vi = self.index_of_sysid[cfg.sysid]
@@ -74,29 +95,146 @@ class CoSim:
         self._by_vehicle = {vi: k for k, vi in enumerate(self.station_vehicle)}
         self.trace = Trace()
         self.wall_s = 0.0
+        if signing_key is not None:
+            for ap in world.autopilots:
+                ap.enable_signing(signing_key)
+        # Fault hooks.
+        self.impair: dict = {}                 # vehicle index -> link impairment
+        self.dead: set[int] = set()            # station indices stopped for good
+        self.hung_until: dict[int, float] = {}
+        self._held: dict[int, list] = {}
+        self.bus_up = True
+        self.bus_dropped = 0
+        self.frame_filter: Callable | None = None
+        self.station_errors: dict[str, str] = {}
+        self.trackers = [CommandTracker() for _ in self.stations]
+        self.commander = None
+        self.commander_alive = True
+        if commander_period is not None:
+            self.commander = FleetCommander(self.bus, issuer="cosim", period=commander_period,
+                                            clock=lambda: self.world.t)
+        self.on_fault: Callable[[float, str], None] | None = None
+
+    # ---------------------------------------------------------- fault hooks
+    def station_index(self, name_or_sysid) -> int:
+        """Index of the station called ``name`` (or flying system id ``sysid``)."""
+        for k, gs in enumerate(self.stations):
+            if gs.cfg.name == name_or_sysid or (isinstance(name_or_sysid, int)
+                                                and gs.cfg.sysid == name_or_sysid):
+                return k
+        names = [gs.cfg.name for gs in self.stations]
+        raise ValueError(f"no ground station {name_or_sysid!r} (have {names})")
+
+    def kill_station(self, k: int) -> None:
+        """Station ``k`` stops for good (SIGKILL): no more steps, MAVLink or bus."""
+        if k in self.dead:
+            return
+        self.dead.add(k)
+        self.hung_until.pop(k, None)
+        self._held.pop(k, None)
+        self.subs[k].close()
+        log = self.stations[k].log
+        if log is not None:       # what a killed process leaves: flushed rows only
+            with contextlib.suppress(Exception):
+                log.flush()
+
+    def hang_station(self, k: int, until: float) -> None:
+        """Station ``k`` stops stepping until ``until`` (s); its input piles up."""
+        if k in self.dead:
+            return
+        self.hung_until[k] = max(until, self.hung_until.get(k, until))
+        self._held.setdefault(k, [])
+
+    def fleet_command(self, command: str, reason: str = "") -> bool:
+        """Publish a fleet command (land_all, hold_all, resume) on the bus, now."""
+        if self.commander is None:
+            self.commander = FleetCommander(self.bus, issuer="cosim", period=0.2,
+                                            clock=lambda: self.world.t)
+            self.commander_alive = False     # commands only, no heartbeat
+        if not self.bus_up:
+            self.bus_dropped += 1
+            return False
+        self.commander.command(command, reason, t=self.world.t)
+        return True
+
+    def _alive(self, k: int) -> bool:
+        return k not in self.dead and k not in self.hung_until
 
     def done(self) -> bool:
-        return all(gs.phase in ("done", "aborted") for gs in self.stations)
+        """Every live station done (or aborted), every dead one's vehicle disarmed."""
+        for k, gs in enumerate(self.stations):
+            if k in self.dead:
+                if self.world.vehicles[self.station_vehicle[k]].armed:
+                    return False
+            elif gs.phase not in ("done", "aborted"):
+                return False
+        return True
+
+    def _station_error(self, k: int, exc: BaseException) -> None:
+        import traceback
+
+        name = self.stations[k].cfg.name
+        self.station_errors[name] = "".join(traceback.format_exception_only(type(exc), exc)).strip()
+        self.kill_station(k)
+
+    def _to_station(self, k: int, t: float, data: bytes) -> None:
+        if k in self.dead:
+            return
+        if k in self.hung_until:
+            held = self._held[k]
+            if len(held) < HUNG_BUFFER:
+                held.append(data)
+            return
+        gs = self.stations[k]
+        try:
+            for msg in self.links[k].feed(data):
+                gs.on_mavlink(t, msg)
+        except Exception as exc:
+            self._station_error(k, exc)
 
     def _route_world_output(self) -> None:
         t = self.world.t
+        impair = self.impair
         for vi, link_name, data in self.world.take_outbox():
             if link_name != "api":
                 continue
             k = self._by_vehicle.get(vi)
             if k is None:
                 continue
-            gs = self.stations[k]
-            for msg in self.links[k].feed(data):
-                gs.on_mavlink(t, msg)
+            if impair:
+                imp = impair.get(vi)
+                if imp is not None and not imp.down(t, data):
+                    continue
+            self._to_station(k, t, data)
 
     def _route_station_output(self, k: int) -> None:
         sink = self.links[k]
         if not sink.pending:
             return
         vi = self.station_vehicle[k]
+        imp = self.impair.get(vi) if self.impair else None
+        t = self.world.t
         for data in sink.take():
+            if imp is not None and not imp.up(t, data):
+                continue
             self.world.deliver(vi, "api", data)
+
+    def _route_delayed(self, t: float) -> None:
+        for vi, imp in list(self.impair.items()):
+            if not imp.pending:
+                continue
+            k = self._by_vehicle.get(vi)
+            for data in imp.due_down(t):
+                if k is not None:
+                    self._to_station(k, t, data)
+            for data in imp.due_up(t):
+                self.world.deliver(vi, "api", data)
+
+    def _resume(self, k: int, t: float) -> None:
+        del self.hung_until[k]
+        held = self._held.pop(k, [])
+        for data in held:
+            self._to_station(k, t, data)
 
     def run(self, duration: float, progress: Callable[[float], None] | None = None,
             stop_when_done: bool = True, hooks: Callable[[float], None] | None = None) -> None:
@@ -114,23 +252,50 @@ class CoSim:
                 hooks(t)
                 pending_bus = True
             if world.frames:
-                for f in world.take_frames():
-                    bus.publish_frame(f)
+                frames = world.take_frames()
+                if self.bus_up:
+                    ff = self.frame_filter
+                    for f in frames:
+                        bus.publish_frame(f if ff is None else ff(f))
+                else:
+                    self.bus_dropped += len(frames)
                 pending_bus = True
+            if self.commander is not None and self.commander_alive and self.bus_up:
+                if self.commander.step(t) is not None:
+                    pending_bus = True
             if world.outbox:
                 self._route_world_output()
+            if self.impair:
+                self._route_delayed(t)
             gs_cycle = world.ticks % 20 == 0
             for k, gs in stations:
-                if pending_bus:
-                    for m in self.subs[k].poll(t):
-                        self._dispatch(gs, t, m)
-                if gs_cycle:
-                    gs.step(t)
+                if k in self.dead:
+                    continue
+                if k in self.hung_until:
+                    if t < self.hung_until[k]:
+                        continue
+                    self._resume(k, t)
+                    if k in self.dead:
+                        continue
+                try:
+                    if pending_bus:
+                        for m in self.subs[k].poll(t):
+                            self._dispatch(gs, t, m, k)
+                    if gs_cycle:
+                        gs.step(t)
+                except Exception as exc:
+                    self._station_error(k, exc)
+                    continue
                 self._route_station_output(k)
             pending_bus = False
             if gs_cycle and world.ticks % 100 == 0:
-                for gs in self.stations:
+                for k, gs in stations:
+                    if not self._alive(k):
+                        continue
                     s = gs.state_summary()
+                    if not self.bus_up:
+                        self.bus_dropped += 1
+                        continue
                     bus.publish_state(VehicleState(
                         name=s["name"], sysid=s["sysid"], t=t, pos=tuple(s["pos"]),
                         vel=(0.0, 0.0, 0.0), yaw=s["yaw"] if math.isfinite(s["yaw"]) else 0.0,
@@ -145,7 +310,7 @@ class CoSim:
                     break
         self.wall_s += time.perf_counter() - wall0
 
-    def _dispatch(self, gs: GroundStation, t: float, m) -> None:
+    def _dispatch(self, gs: GroundStation, t: float, m, k: int = 0) -> None:
         from .bus import FleetCommand, FleetHeartbeat
         from .frames import MocapFrame
 
@@ -154,10 +319,13 @@ class CoSim:
         elif isinstance(m, VehicleState):
             if m.name != gs.cfg.name:
                 gs.on_bus_state(m)
-        elif isinstance(m, FleetCommand):
-            gs.on_bus_command(t, str(m.command), m.seq)
-        elif isinstance(m, FleetHeartbeat):
-            gs.on_bus_heartbeat(t)
+        elif isinstance(m, (FleetCommand, FleetHeartbeat)):
+            # Each command once, from the command or the heartbeat's standing order.
+            cmd = self.trackers[k].feed(m)
+            if cmd is not None:
+                gs.on_bus_command(t, str(cmd.command), cmd.seq)
+            if isinstance(m, FleetHeartbeat):
+                gs.on_bus_heartbeat(t)
 
     def _sample(self, t: float) -> None:
         tr = self.trace

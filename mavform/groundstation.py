@@ -20,12 +20,33 @@ and sends what the station wrote to its MAVLink object (``link.mav``).
 Flight sequence: ``connect`` (heartbeat) -> ``preflight`` (vehicle armable, own
 body tracked) -> ``arming`` (setpoint stream, OFFBOARD, ARM) -> ``takeoff`` ->
 ``mission`` (leader: the plan; follower: leader + offset) -> ``landing`` ->
-``done``. Failsafes: ``hold`` then ``landing``, each with its cause logged.
+``done``.
+
+Failsafes are tiered: **hold** (the shaped setpoint stops where the drone is),
+then **land** (MAV_CMD_NAV_LAND, where it is), and **kill** (motors off) only
+when commanded (:meth:`GroundStation.kill`). Each is an event of kind
+``failsafe`` with its cause and time (the events CSV, the terminal):
+
+=================================== ===========================================
+own body not seen for mocap_timeout hold; still unseen after mocap_land_after: land
+own body jumped / frozen            vision to the vehicle stops at once; land
+                                    (the vehicle holds on its IMU, then descends)
+leader lost / jumped / frozen       follower holds its place, then lands
+other body lost (leader's view)     hold, then land (``on_other_lost``)
+vehicle telemetry silent            hold, then land; landed = MOCAP on the floor
+vehicle left OFFBOARD by itself     land (the vehicle's own failsafe acted)
+fleet heartbeat silent (dead-man)   hold, then land (``bus_timeout``)
+fleet land_all / hold_all           land / hold until resume
+=================================== ===========================================
+
+A hold lasts ``hold_time`` and then lands; nothing resumes the plan except a fleet
+``resume`` after a fleet ``hold_all``.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 from . import link as ml
@@ -34,6 +55,8 @@ from .shaping import ReferenceShaper, ShapingLimits
 
 PHASES = ("connect", "preflight", "arming", "takeoff", "mission", "hold", "landing", "done",
           "aborted")
+FLYING = ("takeoff", "mission", "hold")
+_ACTION_TEXT = {"hold": "holding", "land": "landing", "log": "logged", "kill": "motors off"}
 
 
 @dataclass
@@ -75,8 +98,26 @@ class StationConfig:
     bus_timeout : float or None
         Fleet heartbeat silent for this long (s) -> hold, then land. None = not used.
     telemetry_timeout : float
-        No HEARTBEAT for this long (s) -> vehicle link lost (logged; the vehicle's own
-        offboard-loss failsafe acts).
+        No message from the vehicle for this long (s) -> vehicle link lost: hold, then
+        land (the vehicle's own offboard-loss failsafe acts on its side).
+    mocap_land_after : float
+        Own body unseen for this long (s) -> land (after the hold at ``mocap_timeout``).
+    jump_threshold, max_speed : float
+        A body that moves more than ``jump_threshold + max_speed * dt`` (m, m/s)
+        between two MOCAP frames ``dt`` apart has jumped (a MOCAP fault: a swap, a
+        re-zeroed origin); it is not trusted again in this flight.
+    freeze_frames : int
+        A body in the air reported with a bit-identical pose this many frames in a
+        row is frozen (a stuck solver); not trusted again in this flight.
+    on_other_lost : str
+        "hold" (hold, then land, when another body it has seen is lost or faulty: its
+        separation filter would be blind; a follower's own leader is handled by its
+        planner) or "ignore".
+    landing_timeout : float
+        Landing with no telemetry for this long (s) and no MOCAP either -> aborted.
+    streams : str
+        "station": ask the vehicle for what the station uses and silence the rest
+        (default); "default": leave every stream at the vehicle's own rate.
     pos_sigma, att_sigma : float
         MOCAP accuracy stated in the vision covariance (m, rad).
     """
@@ -98,7 +139,14 @@ class StationConfig:
     other_timeout: float = 0.5
     hold_time: float = 3.0
     bus_timeout: float | None = None
-    telemetry_timeout: float = 3.0
+    telemetry_timeout: float = 1.5
+    mocap_land_after: float = 1.0
+    jump_threshold: float = 0.15
+    max_speed: float = 3.0
+    freeze_frames: int = 5
+    on_other_lost: str = "hold"
+    landing_timeout: float = 30.0
+    streams: str = "station"
     pos_sigma: float = 0.001
     att_sigma: float = 0.005
     integral: bool | None = None
@@ -122,6 +170,20 @@ class StationConfig:
             raise ValueError(f"offset must be 3 finite numbers (m), got {self.offset!r}")
         if not self.takeoff_height > 0.2:
             raise ValueError(f"takeoff_height must be > 0.2 m, got {self.takeoff_height!r}")
+        if self.streams not in ("station", "default"):
+            raise ValueError(f"streams must be 'station' or 'default', got {self.streams!r}")
+        if self.on_other_lost not in ("hold", "ignore"):
+            raise ValueError(f"on_other_lost must be 'hold' or 'ignore', got {self.on_other_lost!r}")
+        for name in ("mocap_timeout", "mocap_land_after", "other_timeout", "hold_time",
+                     "telemetry_timeout", "jump_threshold", "max_speed", "landing_timeout"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a number > 0 (s or m), got {v!r}")
+        if self.bus_timeout is not None and not self.bus_timeout > 0:
+            raise ValueError(f"bus_timeout must be > 0 s or None, got {self.bus_timeout!r}")
+        if self.mocap_land_after < self.mocap_timeout:
+            raise ValueError(f"mocap_land_after ({self.mocap_land_after}) must be >= "
+                             f"mocap_timeout ({self.mocap_timeout})")
 
 
 @dataclass
@@ -147,6 +209,27 @@ def _rpy(q) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
+class _WindowMin:
+    """Minimum of the values pushed during the last ``span`` seconds (monotonic deque)."""
+
+    __slots__ = ("q", "span")
+
+    def __init__(self, span: float):
+        self.span = span
+        self.q: deque = deque()
+
+    def push(self, t: float, v: float) -> float:
+        q = self.q
+        if not math.isfinite(v):
+            return q[0][1] if q else v
+        while q and q[-1][1] >= v:
+            q.pop()
+        q.append((t, v))
+        while t - q[0][0] > self.span:
+            q.popleft()
+        return q[0][1]
+
+
 class GroundStation:
     """Functional core of one ground station (see the module docstring)."""
 
@@ -167,6 +250,7 @@ class GroundStation:
         self.last_latency = math.nan
         # Vehicle telemetry.
         self.hb_t = -math.inf
+        self.rx_t = -math.inf          # any message from the vehicle (link liveness)
         self.armed = False
         self.mode = "?"
         self.armable = False
@@ -182,7 +266,11 @@ class GroundStation:
         from .plans import DEFAULT_GEOFENCE
 
         self.shaper = ReferenceShaper(cfg.shaping)
-        self.sep = planning.SeparationFilter(min_distance=cfg.min_separation)
+        # A safety net, not a planner: formation slots are checked before flight to be
+        # apart, so the filter only acts near the keep-out sphere (a thin shell, and
+        # closing speeds above the slot-keeping jitter of neighbours in a tight V).
+        self.sep = planning.SeparationFilter(min_distance=cfg.min_separation, influence=0.05,
+                                             deadband=0.25)
         fence = cfg.geofence or (cfg.plan.fence if cfg.plan is not None else DEFAULT_GEOFENCE)
         self.fence = planning.Geofence(fence)
         self.planner = None
@@ -205,6 +293,23 @@ class GroundStation:
         self.bus_states: dict = {}
         self.events: list[tuple[float, str, str]] = []
         self._avoid_t = -math.inf
+        # MOCAP consistency and failsafe bookkeeping.
+        self.own_fault: str | None = None
+        self.other_faults: dict[int, str] = {}
+        self._prev_pose: dict[int, tuple] = {}
+        self.failsafes: list[tuple[float, str, str]] = []    # (t, cause, action)
+        self._fs_active: dict[str, float] = {}
+        self._fs_seen: set[str] = set()
+        self._tel_lost = False
+        self._floor_t: float | None = None
+        self._land_spot = None
+        self._land_spot_t = 0.0
+        self.killed = False
+        self._lat_window = _WindowMin(5.0)
+        self.stale_frames = 0
+        self._stale_said = False
+        self._text_chunks: dict[int, list] = {}
+        self._vehicle_fs_text: str | None = None
 
     # ------------------------------------------------------------- helpers
     def event(self, kind: str, text: str) -> None:
@@ -244,7 +349,28 @@ class GroundStation:
         """A MOCAP frame: forward the own body as vision at once, update the tracks."""
         self.t = t
         self.frames_seen += 1
+        # A frame far later than usual (a station that hung, a backed-up bus) says where
+        # the bodies *were*: never sent as vision (the vehicle would fuse the past).
+        lat = t - frame.t_capture
+        late = lat - self._lat_window.push(t, lat)
+        if late > self.cfg.mocap_timeout:
+            self.stale_frames += 1
+            if not self._stale_said:
+                self._stale_said = True
+                self.event("warning", f"stale MOCAP frames dropped ({late:.2f} s later than "
+                                      "usual): not sent as vision")
+            return
+        self._stale_said = False
         b = frame.body(self.cfg.own_body)
+        if b is not None:
+            if self.own_fault is not None:
+                b = None          # untrusted for the rest of the flight
+            else:
+                why = self._check_body(self.cfg.own_body, frame.t_capture, b)
+                if why:
+                    self.own_fault = why
+                    self.event("failsafe", f"own body {why}: vision to the vehicle stopped")
+                    b = None
         if b is not None:
             tr = self.own
             tr.pos, tr.quat, tr.yaw = b.pos, b.quat, b.yaw
@@ -257,7 +383,12 @@ class GroundStation:
             self.vision_sent += 1
         for bid, tr in self.others.items():
             ob = frame.body(bid)
-            if ob is None:
+            if ob is None or bid in self.other_faults:
+                continue
+            why = self._check_body(bid, frame.t_capture, ob)
+            if why:
+                self.other_faults[bid] = why
+                self.event("failsafe", f"body {bid} {why}: ignored from now on")
                 continue
             tr.pos, tr.quat, tr.yaw = ob.pos, ob.quat, ob.yaw
             tr.t_capture = frame.t_capture
@@ -267,17 +398,44 @@ class GroundStation:
         if b is not None and self.cfg.role == "follower":
             self.planner.update_own(frame.t_capture, b.pos, b.yaw)
 
+    def _check_body(self, bid: int, t_capture: float, b) -> str | None:
+        """Why body ``bid``'s new pose cannot be trusted (a jump, a freeze), or None."""
+        prev = self._prev_pose.get(bid)
+        pos, quat = b.pos, b.quat
+        same = 0
+        why = None
+        if prev is not None:
+            ptc, ppos, pquat, psame = prev
+            dt = t_capture - ptc
+            if dt <= 0.0:
+                return None       # a repeated or reordered frame: nothing to compare
+            cfg = self.cfg
+            if self.phase not in ("connect",):
+                d = math.dist(pos, ppos)
+                lim = cfg.jump_threshold + cfg.max_speed * dt
+                if d > lim:
+                    why = f"jumped {d:.2f} m in {dt * 1e3:.0f} ms (MOCAP fault)"
+            if pos == ppos and tuple(quat) == tuple(pquat):
+                same = psame + 1
+                if why is None and same + 1 >= cfg.freeze_frames and pos[2] < -0.1 and \
+                        self.phase in FLYING + ("landing",):
+                    why = f"frozen ({same + 1} identical MOCAP frames)"
+        self._prev_pose[bid] = (t_capture, pos, quat, same)
+        return why
+
     def on_mavlink(self, t: float, msg) -> None:
         """A message from the vehicle (only its own system id is used)."""
         self.t = t
         if msg.get_srcSystem() != self.cfg.sysid:
             return
+        if msg.get_srcComponent() == 1:
+            if t - self.rx_t > self.cfg.telemetry_timeout and self._tel_lost:
+                self.event("link", "vehicle telemetry back")
+            self.rx_t = t
         kind = msg.get_type()
         if kind == "HEARTBEAT":
             if msg.get_srcComponent() != 1:
                 return
-            if self.hb_t < t - self.cfg.telemetry_timeout and self.phase != "connect":
-                self.event("link", "vehicle heartbeat back")
             self.hb_t = t
             self.armed = bool(msg.base_mode & 128)
             self.mode = ml.px4_mode_name(msg.custom_mode)
@@ -295,8 +453,19 @@ class GroundStation:
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             text = text.rstrip("\x00")
+            tid = getattr(msg, "id", 0)
+            if tid:       # MAVLink 2 multi-chunk text: join the chunks (the last is < 50)
+                parts = self._text_chunks.setdefault(tid, [])
+                parts.append(text)
+                if len(text) >= 50 and len(parts) < 8:
+                    return
+                text = "".join(self._text_chunks.pop(tid))
             self.statustext.append((t, text))
+            if len(self.statustext) > 200:
+                del self.statustext[:100]
             self.event("vehicle", text)
+            if self.phase in FLYING and text.startswith(("Failsafe", "Battery critical")):
+                self._vehicle_fs_text = text     # acted on in the next step: land
 
     def on_bus_state(self, state) -> None:
         """Another station's vehicle state (used by followers to land with the leader)."""
@@ -304,36 +473,119 @@ class GroundStation:
 
     def on_bus_command(self, t: float, command: str, seq: int = 0) -> None:
         """Fleet command: "land_all", "hold_all" or "resume"."""
+        self.t = max(self.t, t)
         if seq <= self.fleet_cmd_seq:
             return
         self.fleet_cmd_seq = seq
         self.event("fleet", f"fleet command {command}")
         if command == "land_all":
-            self._land("fleet command land_all")
+            self._failsafe("fleet_land", "fleet command land_all", "land")
+        elif command == "kill_all":
+            self.kill("fleet command kill_all")
         elif command == "hold_all" and self.phase in ("takeoff", "mission"):
-            self._hold("fleet command hold_all", hold_for=math.inf)
+            self._failsafe("fleet_hold", "fleet command hold_all", "hold", hold_for=math.inf)
         elif command == "resume" and self.phase == "hold" and self.failsafe == "fleet command hold_all":
             self.failsafe = None
+            if self.cfg.role == "leader" and getattr(self.planner, "t0", None) is not None:
+                self.planner.t0 += self.t - self.phase_t      # the plan paused during the hold
             self._goto("mission", "fleet resume")
 
     def on_bus_heartbeat(self, t: float) -> None:
         self.bus_hb_t = t
 
     # ------------------------------------------------------------ actions
+    def kill(self, why: str = "operator", t: float | None = None) -> None:
+        """Motors off at once, in the air too: only ever on command, never a failsafe's
+        own choice (a falling drone is the last resort, not a tier of its own)."""
+        if t is not None:
+            self.t = max(self.t, t)
+        if self.phase in ("done", "aborted") and not self.armed:
+            return
+        self.killed = True
+        self.failsafes.append((self.t, f"kill commanded ({why})", "kill"))
+        self.event("failsafe", f"kill commanded ({why}): motors off")
+        self._command(400, lambda: ml.kill(self.mav, self.cfg.sysid))
+        if self.phase not in ("landing", "done", "aborted"):
+            self._goto("landing", f"kill: {why}")
+
+    def _failsafe(self, key: str, cause: str, action: str, hold_for: float | None = None) -> None:
+        """Raise failsafe ``key`` (logged once while it lasts) and act: "hold", "land"
+        or "log". A hold in the arming phase lands (nothing to hold yet)."""
+        self._fs_seen.add(key)
+        if key not in self._fs_active:
+            self._fs_active[key] = self.t
+            if action == "hold" and self.phase in ("landing", "done", "aborted"):
+                action = "log"
+            elif action == "hold" and self.phase == "arming":
+                action = "land"
+            self.failsafes.append((self.t, cause, action))
+            text = _ACTION_TEXT[action]
+            if action == "hold" and self.phase != "hold":
+                hf = self.cfg.hold_time if hold_for is None else hold_for
+                text += f", then landing in {hf:g} s" if math.isfinite(hf) else " until resumed"
+            self.event("failsafe", f"{cause}: {text}")
+        if action == "land" or (action == "hold" and self.phase == "arming"):
+            self._land(cause)
+        elif action == "hold":
+            self._hold(cause, hold_for=hold_for, quiet=True)
+
     def _land(self, why: str) -> None:
         if self.phase in ("landing", "done", "aborted"):
             return
         if self.phase in ("connect", "preflight"):
             self._goto("aborted", why)
             return
-        self._goto("landing", why)
+        spot = None
+        if self.phase in FLYING and self.mode == "OFFBOARD" and self.own_fault is None and \
+                self.own.fresh(self.t, self.cfg.mocap_timeout) and not self.killed:
+            spot = self._clear_spot()
+        if spot is None:
+            self._goto("landing", why)
+            self._send_land()
+            return
+        # Another vehicle sits below: slide to a clear spot first, then land.
+        self._land_spot = spot
+        self._land_spot_t = self.t
+        self.shaper.set_target(self.t, spot, None, None, self.shaper.yaw)
+        self._goto("landing", f"{why}; moving to a clear landing spot "
+                              f"({spot[0]:+.2f}, {spot[1]:+.2f}) first")
+
+    def _send_land(self) -> None:
+        self._land_spot = None
         self._command(21, lambda: ml.land(self.mav, self.cfg.sysid))
 
-    def _hold(self, why: str, hold_for: float | None = None) -> None:
+    def _clear_spot(self):
+        """Where to land: here, unless another body is below within ``min_separation +
+        0.25`` m horizontally; then the nearest clear point inside the fence (at the
+        current height). None = land here."""
+        clear = self.cfg.min_separation + 0.25
+        x, y, z = self.own.pos
+        below = [tr.pos for bid, tr in self.others.items()
+                 if bid not in self.other_faults and tr.fresh(self.t, self.cfg.other_timeout)
+                 and tr.pos[2] > z + 0.1]
+        if not below:
+            return None
+        px, py = x, y
+        for _ in range(6):
+            near = [(math.hypot(px - q[0], py - q[1]), q) for q in below
+                    if math.hypot(px - q[0], py - q[1]) < clear - 1e-6]
+            if not near:
+                break
+            d, q = min(near, key=lambda e: e[0])
+            ux, uy = ((px - q[0]) / d, (py - q[1]) / d) if d > 1e-3 else (0.0, 1.0)
+            px, py = q[0] + ux * (clear + 0.01), q[1] + uy * (clear + 0.01)
+            c = self.fence.box.clamp((px, py, z)) if hasattr(self.fence, "box") else (px, py, z)
+            px, py = c[0], c[1]
+        if math.hypot(px - x, py - y) < 0.02:
+            return None
+        return (px, py, z)
+
+    def _hold(self, why: str, hold_for: float | None = None, quiet: bool = False) -> None:
         if self.phase in ("hold", "landing", "done", "aborted"):
             return
         self.failsafe = why
-        self.event("failsafe", f"{why}: holding")
+        if not quiet:
+            self.event("failsafe", f"{why}: holding")
         self._hold_until = self.t + (self.cfg.hold_time if hold_for is None else hold_for)
         p = self.own.pos if self.own.fresh(self.t, self.cfg.mocap_timeout) else self.shaper.p
         self.shaper.hold(self.t, p, self.shaper.yaw)
@@ -349,27 +601,23 @@ class GroundStation:
             self._hb_out_t = t
         self._retry()
         own_ok = self.own.fresh(t, cfg.mocap_timeout)
-        link_ok = t - self.hb_t <= cfg.telemetry_timeout
+        link_ok = t - self.hb_t <= max(cfg.telemetry_timeout, 3.0)
         ph = self.phase
 
         # Failsafes common to the flying phases.
-        if ph in ("arming", "takeoff", "mission", "hold"):
-            if not own_ok:
-                self.event("failsafe", "own body lost in MOCAP")
-                self._land("own body lost in MOCAP")
-            elif cfg.bus_timeout is not None and self.bus_hb_t is not None and \
-                    t - self.bus_hb_t > cfg.bus_timeout and ph in ("takeoff", "mission"):
-                self._hold("bus silent (fleet heartbeat lost)")
-            if not link_ok and not getattr(self, "_link_lost_said", False):
-                self._link_lost_said = True
-                self.event("failsafe", "vehicle telemetry lost")
-            elif link_ok:
-                self._link_lost_said = False
+        self._fs_seen = set()
+        if ph in ("arming",) + FLYING:
+            self._failsafes(t)
+        elif ph == "landing":
+            self._watch_link(t)
+            self._check_bus(t)
+        for k in [k for k in self._fs_active if k not in self._fs_seen]:
+            del self._fs_active[k]
         ph = self.phase
 
         if ph == "connect":
             if link_ok:
-                if not self._streams_set:
+                if not self._streams_set and cfg.streams == "station":
                     self._configure_streams()
                 self._goto("preflight", f"vehicle {cfg.sysid} connected")
         elif ph == "preflight":
@@ -410,14 +658,126 @@ class GroundStation:
                 self._goto("mission")
         elif ph == "mission":
             self._mission(t)
+            self._watch_tracking(t)
         elif ph == "hold":
             self._fly_shaped(t)
             if t >= self._hold_until:
                 self._land(f"{self.failsafe}: hold timed out")
         elif ph == "landing":
+            self._landing(t)
+        self._log_row(t)
+
+    # ---------------------------------------------------------- failsafes
+    def _watch_link(self, t: float) -> bool:
+        """Vehicle telemetry fresh? Logs the loss once (and its return in on_mavlink)."""
+        age = t - self.rx_t
+        if age > self.cfg.telemetry_timeout:
+            if not self._tel_lost:
+                self._tel_lost = True
+                if self.phase not in FLYING + ("arming",):
+                    self.event("failsafe", f"vehicle telemetry lost ({age:.1f} s)")
+            return False
+        self._tel_lost = False
+        return True
+
+    def _failsafes(self, t: float) -> None:
+        cfg = self.cfg
+        ph = self.phase
+        # Own body: untrusted -> land at once; unseen -> hold, then land.
+        if self.own_fault is not None:
+            self._failsafe("own_fault", f"own body {self.own_fault}", "land")
+            return
+        age = t - self.own.t_received
+        if age > cfg.mocap_timeout:
+            if age > cfg.mocap_land_after or ph == "arming":
+                self._failsafe("own_lost", f"own body lost in MOCAP ({age:.2f} s)", "land")
+                return
+            self._failsafe("own_stale", f"own body not seen in MOCAP for {age:.2f} s", "hold")
+        # The link to the vehicle.
+        if not self._watch_link(t):
+            self._failsafe("telemetry", f"vehicle telemetry lost ({t - self.rx_t:.1f} s)", "hold")
+        # The vehicle's own failsafe said so (STATUSTEXT, faster than the 1 Hz HEARTBEAT).
+        elif self._vehicle_fs_text is not None and ph in FLYING and not self.killed:
+            self._failsafe("vehicle_fs", f"vehicle failsafe ({self._vehicle_fs_text})", "land")
+            return
+        # The vehicle left OFFBOARD by itself: its own failsafe (or a pilot) acted.
+        elif ph in FLYING and self.mode != "OFFBOARD" and not self.killed:
+            said = [x for tt, x in self.statustext[-5:] if t - tt < 3.0 and "ailsafe" in x]
+            cause = f"vehicle left OFFBOARD ({self.mode}" + (f": {said[-1]}" if said else "") + ")"
+            self._failsafe("vehicle_mode", cause, "land")
+            return
+        self._check_bus(t)
+        # Other bodies seen before and lost now: the separation filter would be blind to
+        # them (a follower's own leader is the planner's business: it holds its place).
+        if cfg.on_other_lost == "hold" and ph in FLYING:
+            for bid, tr in self.others.items():
+                if cfg.role == "follower" and bid == cfg.leader_body:
+                    continue
+                if bid in self.other_faults:
+                    self._failsafe(f"other_fault{bid}", f"body {bid} {self.other_faults[bid]}",
+                                   "hold")
+                elif math.isfinite(tr.t_received) and not tr.fresh(t, cfg.other_timeout):
+                    self._failsafe(f"other_lost{bid}",
+                                   f"body {bid} lost in MOCAP ({t - tr.t_received:.2f} s)", "hold")
+        if cfg.role == "follower" and cfg.leader_body in self.other_faults and ph in FLYING:
+            self._failsafe("leader_fault", f"leader body {self.other_faults[cfg.leader_body]}",
+                           "hold")
+
+    def _watch_tracking(self, t: float) -> None:
+        """Say so (kind ``safety``) when the drone stays > 0.3 m off its setpoint for
+        0.5 s: a push (a gust), a weak motor, a wrong mass -- the filters' margin shrinks."""
+        sp = self.setpoint
+        if sp is None or not self.own.fresh(t, self.cfg.mocap_timeout):
+            return
+        err = math.dist(sp[0], self.own.pos)
+        if err <= 0.3:
+            self._track_bad_t = None
+            return
+        if getattr(self, "_track_bad_t", None) is None:
+            self._track_bad_t = t
+        elif t - self._track_bad_t > 0.5 and t - getattr(self, "_track_said_t", -math.inf) > 5.0:
+            self._track_said_t = t
+            self.event("safety", f"tracking error {err:.2f} m for 0.5 s (external force? "
+                                 "weak motor? wrong mass?)")
+
+    def _check_bus(self, t: float) -> None:
+        """The fleet heartbeat (dead-man timer): hold, then land (logged only when landing)."""
+        cfg = self.cfg
+        if cfg.bus_timeout is not None and self.bus_hb_t is not None and \
+                t - self.bus_hb_t > cfg.bus_timeout:
+            self._failsafe("bus", f"fleet heartbeat silent for {t - self.bus_hb_t:.1f} s "
+                                  "(dead-man)", "hold")
+
+    def _landing(self, t: float) -> None:
+        """Done once the vehicle says it is disarmed; with its telemetry lost, once MOCAP
+        shows the body on the floor and still for 3 s."""
+        if self._land_spot is not None:
+            own_ok = self.own.fresh(t, self.cfg.mocap_timeout) and self.own_fault is None
+            if not own_ok or self.mode != "OFFBOARD" or t - self._land_spot_t > 15.0:
+                self.event("warning", "landing where it is (could not reach a clear spot)")
+                self._send_land()
+            else:
+                self._fly_shaped(t)
+                sp = self._land_spot
+                if math.hypot(self.own.pos[0] - sp[0], self.own.pos[1] - sp[1]) < 0.08:
+                    self._send_land()
+            return
+        if self._watch_link(t):
+            self._floor_t = None
             if not self.armed and t - self.phase_t > 0.5:
                 self._goto("done", "landed and disarmed")
-        self._log_row(t)
+            return
+        tr = self.own
+        if tr.fresh(t, 0.5) and self.own_fault is None and tr.pos[2] > -0.08:
+            prev = getattr(self, "_floor_pos", None)
+            if self._floor_t is None or prev is None or math.dist(prev, tr.pos) > 0.02:
+                self._floor_t, self._floor_pos = t, tr.pos
+            elif t - self._floor_t > 3.0:
+                self._goto("done", "on the floor and still in MOCAP (vehicle telemetry lost)")
+            return
+        if t - self.phase_t > self.cfg.landing_timeout:
+            self._goto("aborted", f"landing: no vehicle telemetry nor MOCAP for "
+                                  f"{self.cfg.landing_timeout:g} s (vehicle state unknown)")
 
     def _settled(self, t: float) -> bool:
         """Own height steady (within 1 cm) for the last 2 s."""
@@ -462,7 +822,7 @@ class GroundStation:
         sp = self.planner.step(t)
         if sp.leader_lost:
             if self.failsafe is None:
-                self._hold("leader lost in MOCAP")
+                self._failsafe("leader_lost", "leader lost in MOCAP", "hold")
             return
         self.desired = sp.pos
         self.shaper.set_target(t, sp.pos, sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
@@ -499,7 +859,7 @@ class GroundStation:
             sp = P.Setpoint(pos=pos, vel=tuple(vel) if vel is not None else (0.0, 0.0, 0.0),
                             acc=tuple(acc) if acc is not None else (0.0, 0.0, 0.0), yaw=yaw)
             others = {bid: tr.pos for bid, tr in self.others.items()
-                      if tr.fresh(self.t, cfg.other_timeout)}
+                      if tr.fresh(self.t, cfg.other_timeout) and bid not in self.other_faults}
             if self.own.fresh(self.t, cfg.mocap_timeout):
                 sp = self.sep.apply(self.t, sp, self.own.pos, others)
             sp = self.fence.apply(sp)
@@ -549,4 +909,5 @@ class GroundStation:
                 "phase": self.phase, "mode": self.mode, "armed": self.armed,
                 "pos": self.own.pos, "yaw": self.own.yaw, "failsafe": self.failsafe,
                 "vision_sent": self.vision_sent, "setpoints_sent": self.setpoints_sent,
-                "latency_ms": self.last_latency * 1e3}
+                "latency_ms": self.last_latency * 1e3,
+                "failsafes": [f"{t:.2f} {cause}: {action}" for t, cause, action in self.failsafes]}

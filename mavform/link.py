@@ -5,6 +5,11 @@ Every byte goes through pymavlink (MAVLink 2, the ``common`` dialect). A
 co-simulation hands them to the simulator), :func:`open_link` opens a real
 connection from a PX4-style URL through ``pymavlink.mavutil``. Both expose a
 pymavlink ``MAVLink`` object as ``.mav``, so the builders below serve both.
+
+MAVLink 2 signing: :func:`load_signing_key` reads a 32-byte key file and
+:func:`setup_signing` turns pymavlink's signing on for a connection, a
+:class:`MemoryLink` or a bare ``MAVLink`` object (see ``docs/safety.md``). Make a
+key with ``python -m mavform.link --new-key KEY`` or ``head -c 32 /dev/urandom > KEY``.
 """
 
 from __future__ import annotations
@@ -130,7 +135,110 @@ def open_link(url: str, sysid: int = GCS_SYSID, compid: int = GCS_COMPID):
     return m
 
 
+# ------------------------------------------------------------------ signing
+SIGNING_KEY_BYTES = 32
+_SIGNING_EPOCH = 1420070400  # 2015-01-01, origin of MAVLink signing time stamps
+_signing_link_id = 0
+
+
+def load_signing_key(path) -> bytes:
+    """The 32-byte MAVLink 2 signing key in ``path``.
+
+    The file holds the 32 raw bytes (``head -c 32 /dev/urandom > key``), or the key as
+    64 hexadecimal digits (whitespace ignored). Raises ValueError with one line.
+    """
+    import re
+    from pathlib import Path
+
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise ValueError(f"signing key {path}: cannot read ({exc.strerror})") from None
+    if len(raw) == SIGNING_KEY_BYTES:
+        return raw
+    text = re.sub(rb"\s+", b"", raw)
+    if len(text) == 2 * SIGNING_KEY_BYTES and re.fullmatch(rb"[0-9A-Fa-f]+", text):
+        return bytes.fromhex(text.decode())
+    raise ValueError(f"signing key {path}: expected 32 raw bytes or 64 hex digits, got "
+                     f"{len(raw)} bytes (make one with: head -c 32 /dev/urandom > {path})")
+
+
+def write_signing_key(path) -> bytes:
+    """Write a new random key to ``path`` (32 raw bytes, mode 0600); returns it."""
+    key = os.urandom(SIGNING_KEY_BYTES)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(key)
+    return key
+
+
+def setup_signing(target, key: bytes, sign_outgoing: bool = True,
+                  allow_unsigned=None, link_id: int | None = None,
+                  initial_timestamp: int | None = None):
+    """Turn on MAVLink 2 signing (pymavlink's) for ``target``; returns ``target``.
+
+    Parameters
+    ----------
+    target : pymavlink mavfile, MemoryLink, or pymavlink ``MAVLink``
+        A connection from :func:`open_link` uses its ``setup_signing``; a
+        :class:`MemoryLink` or a bare ``MAVLink`` object gets the same settings on
+        its ``.signing``.
+    key : bytes
+        The 32-byte secret (:func:`load_signing_key`).
+    sign_outgoing : bool
+        Sign every frame sent.
+    allow_unsigned : callable ``(mav, msg_id) -> bool``, iterable of message ids, or None
+        Which unsigned (or badly signed) incoming frames to accept anyway; None
+        refuses them all (they come out of the parser as BAD_DATA, "Invalid signature").
+    link_id : int or None
+        Signing link id (0..255); default a new one per call, as mavutil does.
+    initial_timestamp : int or None
+        10 us units since 2015-01-01; default now.
+    """
+    global _signing_link_id
+    key = bytes(key)
+    if len(key) != SIGNING_KEY_BYTES:
+        raise ValueError(f"a MAVLink signing key has {SIGNING_KEY_BYTES} bytes, got {len(key)}")
+    cb = allow_unsigned
+    if cb is not None and not callable(cb):
+        ok = frozenset(int(i) for i in cb)
+
+        def cb(mav, msg_id, ok=ok):
+            return msg_id in ok
+    if link_id is None:
+        link_id = _signing_link_id
+        _signing_link_id = min(_signing_link_id + 1, 255)
+    if initial_timestamp is None:
+        import time
+
+        initial_timestamp = int(max(time.time() - _SIGNING_EPOCH, 0.0) * 100_000)
+    if hasattr(target, "setup_signing"):     # a mavutil connection
+        target.setup_signing(key, sign_outgoing=sign_outgoing, allow_unsigned_callback=cb,
+                             initial_timestamp=initial_timestamp, link_id=link_id)
+        return target
+    mav = getattr(target, "mav", target)
+    sg = mav.signing
+    sg.secret_key = key
+    sg.sign_outgoing = sign_outgoing
+    sg.allow_unsigned_callback = cb
+    sg.link_id = int(link_id)
+    sg.timestamp = int(initial_timestamp)
+    return target
+
+
+def signing_counts(target) -> dict:
+    """pymavlink's signing counters of ``target`` (good, bad, unsigned accepted, refused)."""
+    sg = getattr(target, "mav", target).signing
+    return {"good": sg.goodsig_count, "bad": sg.badsig_count, "unsigned": sg.unsigned_count,
+            "refused": sg.reject_count}
+
+
 # ----------------------------------------------------------------- builders
+def kill(mav, target: int) -> None:
+    """Motors off now, in the air too (MAVSDK ``kill()``: ARM_DISARM p1 = 0, p2 = 21196)."""
+    arm(mav, target, arm=False, force=True)
+
+
 def heartbeat(mav) -> None:
     mav.heartbeat_send(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
                        mavlink2.MAV_STATE_ACTIVE)
@@ -205,3 +313,25 @@ def vision_position_estimate(mav, usec: int, pos, rpy, pos_sigma: float, att_sig
     cov[15] = cov[18] = cov[20] = av
     mav.vision_position_estimate_send(int(usec), pos[0], pos[1], pos[2], rpy[0], rpy[1], rpy[2],
                                       cov, reset_counter)
+
+
+def main(argv=None) -> int:
+    """``python -m mavform.link --new-key FILE``: write a new random signing key."""
+    import argparse
+    import sys
+
+    p = argparse.ArgumentParser(prog="python -m mavform.link",
+                                description="Make a MAVLink 2 signing key file (32 random bytes).")
+    p.add_argument("--new-key", metavar="FILE", required=True, help="file to create (mode 0600)")
+    args = p.parse_args(argv)
+    try:
+        write_signing_key(args.new_key)
+    except OSError as exc:
+        print(f"error: {args.new_key}: {exc.strerror}", file=sys.stderr)
+        return 1
+    print(f"wrote a 32-byte signing key to {args.new_key}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

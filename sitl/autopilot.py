@@ -18,6 +18,16 @@ ONBOARD profile, every other link the NORMAL profile plus the SITL extras that
 
 Every bytes object returned is one complete MAVLink 2 frame; the transport may send
 each as its own datagram or concatenate the frames of one ``poll``.
+
+Signing
+-------
+:meth:`Autopilot.enable_signing` turns on MAVLink 2 message signing (pymavlink's
+``MAVLink.signing``) on every link, as PX4 does with a key set through
+SETUP_SIGNING: every frame sent is signed, and every frame received must carry a
+valid signature from the same key (RADIO_STATUS excepted, as in PX4). Unsigned and
+wrongly signed frames are dropped before they reach the vehicle, counted in
+``stats()["signing_refused"]`` and reported by a STATUSTEXT (at most once per second
+for each of the two causes).
 """
 
 from __future__ import annotations
@@ -93,6 +103,9 @@ MAX_ACCEL = 100.0  # m/s^2, norm
 MAX_RATE = 35.0  # rad/s (~2000 deg/s), body rate or yaw rate
 MAX_YAW = 1000.0  # rad; finite yaws are wrapped, beyond this they are refused
 MAX_EVENTS_PER_POLL = 32  # vehicle events turned into STATUSTEXT per poll (rest dropped)
+#: Messages a vehicle with signing on accepts unsigned (PX4 ``accept_unsigned``: RADIO_STATUS).
+SIGNING_UNSIGNED_OK = frozenset({109})
+_SIGNING_EPOCH = 1420070400  # MAVLink signing timestamps count 10 us units from 2015-01-01
 
 # -- stream tables -------------------------------------------------------------------
 
@@ -474,6 +487,8 @@ class Autopilot:
         self.handler_errors = 0
         self.unknown_ids = 0
         self.unknown_links = 0
+        self.signing_refused = 0
+        self.signing = False
         self.last_error: str | None = None
 
         self._handlers = {
@@ -539,6 +554,65 @@ class Autopilot:
             hz = L.defaults.get(msgid, 0.0)
         self._set_interval(L, msgid, 0.0 if hz <= 0 else 1.0 / hz)
 
+    def enable_signing(
+        self,
+        key: bytes,
+        *,
+        allow_unsigned: Iterable[int] = SIGNING_UNSIGNED_OK,
+        timestamp: int | None = None,
+    ) -> None:
+        """Require MAVLink 2 signing with the 32-byte ``key`` on every link.
+
+        Outgoing frames are signed (link ids 0, 1, ... in link order); incoming frames
+        need a valid signature, except the message ids in ``allow_unsigned``.
+        ``timestamp`` is the initial signing time stamp in 10 us units since
+        2015-01-01 (default: now, as ``mavutil.setup_signing``).
+        """
+        key = bytes(key)
+        if len(key) != 32:
+            raise ValueError(f"a MAVLink signing key has 32 bytes, got {len(key)}")
+        ok = frozenset(int(i) for i in allow_unsigned)
+        if timestamp is None:
+            import time
+
+            timestamp = int(max(time.time() - _SIGNING_EPOCH, 0.0) * 100_000)
+
+        def accept_unsigned(mav, msg_id, ok=ok):
+            return msg_id in ok
+
+        for link_id, L in enumerate(self._linklist):
+            sg = L.mav.signing
+            sg.secret_key = key
+            sg.sign_outgoing = True
+            sg.allow_unsigned_callback = accept_unsigned
+            sg.link_id = link_id
+            sg.timestamp = int(timestamp)
+        self.signing = True
+
+    def _signing_refusal(self, t: float, L: _Link, m, saved: dict | None) -> None:
+        """A frame pymavlink refused for its signature: undo the stream time stamp it
+        may have planted (pymavlink records it before checking the hash, so a forged
+        frame with a future time stamp would lock out the real sender), say why."""
+        self.signing_refused += 1
+        buf = m.data
+        signed = len(buf) > 13 and buf[0] == 0xFD and bool(buf[2] & 1)
+        msg_id = (buf[7] | (buf[8] << 8) | (buf[9] << 16)) if len(buf) >= 10 else -1
+        src = buf[5] if len(buf) >= 10 else 0
+        if signed and saved is not None:
+            k = (buf[-13], buf[5], buf[6])
+            ts = L.mav.signing.stream_timestamps
+            if k in saved:
+                ts[k] = saved[k]
+            else:
+                ts.pop(k, None)
+        # Short texts (<= 50 characters: one STATUSTEXT, as QGC shows it).
+        if signed:
+            self._refuse(t, "signing_bad", f"Signing: bad signature, msg {msg_id} from "
+                         f"{src} refused", Severity.WARNING)
+        else:
+            self._refuse(t, "signing_unsigned", f"Signing: unsigned msg {msg_id} from {src} "
+                         "refused", Severity.WARNING)
+
     def stats(self) -> dict:
         """Counters for the simulation summary."""
         return {
@@ -552,6 +626,7 @@ class Autopilot:
             "unknown_ids": self.unknown_ids,
             "unknown_links": self.unknown_links,
             "handler_errors": self.handler_errors,
+            "signing_refused": self.signing_refused,
             "last_error": self.last_error,
         }
 
@@ -575,6 +650,7 @@ class Autopilot:
             return
         self._st = None
         p = L.mav
+        saved = dict(p.signing.stream_timestamps) if self.signing else None
         try:
             msgs = p.parse_buffer(data)
         except Exception:
@@ -593,7 +669,10 @@ class Autopilot:
             mid = m.get_msgId()
             if mid < 0:
                 if mid == _M.MAVLINK_MSG_ID_BAD_DATA:
-                    self.bad_frames += 1
+                    if self.signing and getattr(m, "reason", "") == "Invalid signature":
+                        self._signing_refusal(t, L, m, saved)
+                    else:
+                        self.bad_frames += 1
                 else:
                     self.unknown_ids += 1
                 continue

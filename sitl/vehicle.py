@@ -13,7 +13,8 @@ is stepped at 1 kHz and never looks at a wall clock.
   true state.
 * **Commander**: arming checks, PX4 modes (OFFBOARD, POSCTL, AUTO.LOITER,
   AUTO.TAKEOFF, AUTO.LAND, AUTO.RTL), land detector, auto-disarm and failsafes
-  (offboard loss, position loss, low battery, external-control loss, crash).
+  (offboard loss, position loss, low battery, external-control loss, geofence
+  breach, crash).
 * **Control**: setpoints shaped by :class:`mavform.shaping.ReferenceShaper` into a
   reference for the paper's LQR at 1 kHz (with integral action when MFM_CTRL_INT
   is 1); body-rate setpoints flown by the LQR's own rate gains; direct motor
@@ -96,6 +97,10 @@ class VehicleConfig:
         On-board position sensor rate (Hz) and latency (s) in "internal" mode.
     imu : dict
         Keyword overrides for :class:`sitl.sensors.Imu`.
+    geofence : ((xmin, xmax), (ymin, ymax), (zmin, zmax)) or None
+        A box fence in the local NED frame (m), as a fence uploaded to PX4 would
+        be; checked with GF_MAX_HOR_DIST / GF_MAX_VER_DIST (around home), and a
+        breach triggers GF_ACTION. None: only the GF_* distances.
     """
 
     sysid: int = 1
@@ -112,6 +117,7 @@ class VehicleConfig:
     sensor_rate_hz: float = 50.0
     sensor_latency: float = 0.010
     imu: dict = field(default_factory=dict)
+    geofence: tuple | None = None
 
     def __post_init__(self) -> None:
         if not (1 <= int(self.sysid) <= 250):
@@ -122,6 +128,16 @@ class VehicleConfig:
             raise ValueError(f"start must be 3 finite numbers, got {self.start!r}")
         if self.start[2] > 0:
             raise ValueError(f"start must not be below the floor (z = {self.start[2]} > 0)")
+        if self.geofence is not None:
+            try:
+                box = tuple((float(lo), float(hi)) for lo, hi in self.geofence)
+            except (TypeError, ValueError):
+                box = ()
+            if len(box) != 3 or not all(math.isfinite(lo) and math.isfinite(hi) and lo < hi
+                                        for lo, hi in box):
+                raise ValueError("geofence must be ((xmin, xmax), (ymin, ymax), (zmin, zmax)) "
+                                 f"with min < max, got {self.geofence!r}")
+            self.geofence = box
 
 
 class Vehicle:
@@ -198,6 +214,10 @@ class Vehicle:
         self._bat_warned = 0
         self.last_gyro = (0.0, 0.0, 0.0)
         self.last_accel = (0.0, 0.0, -9.81)
+        # Geofence.
+        self.fence = cfg.geofence
+        self._fence_breached = False
+        self._fence_inside_t = 0.0
 
     # ------------------------------------------------------------------ helpers
     def _say(self, severity: Severity, text: str) -> None:
@@ -224,6 +244,12 @@ class Vehicle:
             return
         self.nav = nav
         x = self.est_state
+        if self.control_mode in ("actuators", "rates"):
+            # The shaper stood still while a companion flew rates/motors: restart the
+            # reference from the vehicle, as PX4's position controller does.
+            self.shaper.reset(x[0:3], x[6:9], x[3])
+            self.ctrl.reset()
+            self.control_mode = "position"
         if nav in ("LOITER", "POSCTL"):
             self._hold_target = (x[0], x[1], x[2]) if not self.landed else tuple(x[0:3])
             self.shaper.hold(self.t, self._hold_target, x[3])
@@ -433,6 +459,12 @@ class Vehicle:
         cell = 3.5 + 0.7 * soc - 0.004 * self._bat_current  # internal resistance sag
         return BATTERY_CELLS * max(cell, 3.0)
 
+    def set_battery(self, remaining: float) -> None:
+        """Set the remaining charge (fraction 0..1) at once: a fault hook (a cell failing,
+        a battery that was not charged) for the low-battery failsafes."""
+        r = min(max(float(remaining), 0.0), 1.0)
+        self._bat_used_mah = (1.0 - r) * self.params["BAT_CAPACITY"]
+
     def _battery(self, dt: float) -> None:
         if self.armed:
             # Electrical current ~ proportional to thrust^1.5 (momentum theory), 10 A at hover.
@@ -520,6 +552,7 @@ class Vehicle:
         elif self.armed and rem < p["BAT_LOW_THR"] and self._bat_warned < 1:
             self._bat_warned = 1
             self._say(Severity.WARNING, f"Battery low ({rem * 100:.0f} %)")
+        self._geofence(x, pos_ok)
         # Flight tasks.
         if self.nav == "TAKEOFF" and self.armed and self._takeoff_target is not None:
             if abs(x[2] - self._takeoff_target[2]) < 0.1:
@@ -545,6 +578,91 @@ class Vehicle:
                     self._disarm("Auto-disarmed after landing")
                     if self.nav in ("LAND", "DESCEND", "RTL"):
                         self.nav = "LOITER"
+
+    # ------------------------------------------------------------- geofence
+    def fence_violation(self, pos) -> str:
+        """Why ``pos`` (NED m) is outside the geofence ('' inside): GF_MAX_HOR_DIST and
+        GF_MAX_VER_DIST around home (0 = off), and the box of ``cfg.geofence``."""
+        p = self.params
+        hx, hy, hz = self.home
+        hor, ver = p["GF_MAX_HOR_DIST"], p["GF_MAX_VER_DIST"]
+        if hor > 0:
+            d = math.hypot(pos[0] - hx, pos[1] - hy)
+            if d > hor:
+                return f"{d:.2f} m from home > GF_MAX_HOR_DIST {hor:g} m"
+        if ver > 0 and hz - pos[2] > ver:
+            return f"{hz - pos[2]:.2f} m above home > GF_MAX_VER_DIST {ver:g} m"
+        if self.fence is not None:
+            for i, a in enumerate("xyz"):
+                lo, hi = self.fence[i]
+                if pos[i] < lo:
+                    return f"{a} = {pos[i]:.2f} m < {lo:g} m"
+                if pos[i] > hi:
+                    return f"{a} = {pos[i]:.2f} m > {hi:g} m"
+        return ""
+
+    def _fence_clamp(self, pos) -> tuple[float, float, float]:
+        """The point nearest to ``pos`` inside the fence (0.1 m in from a box face)."""
+        x, y, z = float(pos[0]), float(pos[1]), float(pos[2])
+        if self.fence is not None:
+            c = []
+            for i, v in enumerate((x, y, z)):
+                lo, hi = self.fence[i]
+                m = min(0.1, 0.25 * (hi - lo))
+                c.append(min(max(v, lo + m), hi - m))
+            x, y, z = c
+        p = self.params
+        hx, hy, hz = self.home
+        hor, ver = p["GF_MAX_HOR_DIST"], p["GF_MAX_VER_DIST"]
+        if hor > 0:
+            d = math.hypot(x - hx, y - hy)
+            lim = max(hor - 0.1, 0.5 * hor)
+            if d > lim:
+                x, y = hx + (x - hx) * lim / d, hy + (y - hy) * lim / d
+        if ver > 0:
+            z = max(z, hz - max(ver - 0.1, 0.5 * ver))
+        return (x, y, z)
+
+    def _geofence(self, x, pos_ok: bool) -> None:
+        """Geofence breach -> GF_ACTION (PX4: 0 none, 1 warn, 2 hold, 3 return,
+        4 terminate, 5 land). Checked on the estimate while flying with a valid
+        position; once per breach (re-armed after 1 s back inside)."""
+        if not (self.armed and not self.landed and pos_ok):
+            return
+        why = self.fence_violation(x)
+        t = self.t
+        if not why:
+            if self._fence_breached and t - self._fence_inside_t > 1.0:
+                self._fence_breached = False
+            return
+        self._fence_inside_t = t
+        if self._fence_breached:
+            return
+        self._fence_breached = True
+        act = self.params["GF_ACTION"]
+        if act == 0:
+            return
+        if act == 1:
+            self._say(Severity.WARNING, f"Geofence: {why}")
+            return
+        self.failsafe = "geofence breach"
+        self._failsafe_t = t
+        self._say(Severity.CRITICAL, f"Geofence: {why}")
+        if act == 2:
+            self._say(Severity.CRITICAL, "Failsafe: geofence breach, holding inside")
+            self._set_nav("LOITER")
+            self._hold_target = self._fence_clamp(x)
+            self.shaper.hold(t, self._hold_target, x[3])
+        elif act == 3:
+            self._say(Severity.CRITICAL, "Failsafe: geofence breach, returning")
+            self._set_nav("RTL")
+        elif act == 4:
+            self._say(Severity.EMERGENCY, "Failsafe: geofence breach, terminating")
+            self._set_nav("TERMINATION")
+            self._disarm("Flight terminated")
+        else:
+            self._say(Severity.CRITICAL, "Failsafe: geofence breach, landing")
+            self._set_nav("LAND")
 
     def _land_detector(self, x) -> None:
         t = self.t

@@ -1,0 +1,257 @@
+"""MAVLink 2 signing: with a key, the vehicle takes commands and setpoints only from a
+client that signs with the same key, and says so when it refuses one.
+
+In-process against :class:`sitl.world.World` (pymavlink encoders as the clients, the
+world's outbox parsed by pymavlink), then over real UDP against ``mavform sitl
+--signing-key`` with pymavlink ``mavutil`` clients, and the co-simulation flying a
+whole formation signed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as M
+from sitlproc import sitl
+
+from mavform import link as ml
+from sitl.world import World, WorldConfig
+
+KEY = bytes(range(32))
+OTHER = bytes(range(1, 33))
+NAN = math.nan
+REFUSED_UNSIGNED = "Signing: unsigned msg"
+REFUSED_BAD = "Signing: bad signature"
+
+
+class Client:
+    """A pymavlink client (its own sysid) talking to vehicle 0 of a world."""
+
+    def __init__(self, world, key=None, sysid=245, link_id=0):
+        self.w = world
+        self.enc = M.MAVLink(None, srcSystem=sysid, srcComponent=190)
+        if key is not None:
+            ml.setup_signing(self.enc, key, link_id=link_id)
+
+    def send(self, msg):
+        self.w.deliver(0, "api", msg.pack(self.enc), ("127.0.0.1", 14540))
+        return msg
+
+    def command(self, cmd, *p):
+        p = list(p) + [0.0] * (7 - len(p))
+        return self.send(M.MAVLink_command_long_message(1, 1, cmd, 0, *p))
+
+
+class Rig:
+    def __init__(self, key=KEY):
+        self.w = World(WorldConfig(n=1))
+        self.ap = self.w.autopilots[0]
+        if key is not None:
+            self.ap.enable_signing(key)
+        self.rx = M.MAVLink(None)
+        self.rx.robust_parsing = True
+        if key is not None:
+            ml.setup_signing(self.rx, key, sign_outgoing=False)
+        self.msgs = []
+        self.raw = []
+
+    def run(self, s):
+        for _ in range(round(s / self.w.dt)):
+            self.w.step()
+        for i, link, data in self.w.take_outbox():
+            if link == "api":
+                self.raw.append(data)
+                for m in self.rx.parse_buffer(data) or []:
+                    self.msgs.append(m)
+
+    def acks(self, cmd):
+        return [m for m in self.msgs if m.get_type() == "COMMAND_ACK" and m.command == cmd]
+
+    def texts(self):
+        return [m.text for m in self.msgs if m.get_type() == "STATUSTEXT"]
+
+
+def test_signed_command_accepted_and_telemetry_signed():
+    r = Rig()
+    r.run(0.5)
+    good = Client(r.w, KEY)
+    good.command(400, 1)              # arm
+    r.run(0.05)
+    assert [a.result for a in r.acks(400)] == [0]
+    assert r.w.vehicles[0].armed
+    # Everything the vehicle sends is signed with the key: the parser with the key
+    # accepted it (no BAD_DATA) and every frame carries the signed flag.
+    assert not [m for m in r.msgs if m.get_type() == "BAD_DATA"]
+    assert r.raw and all(d[2] & 1 for d in r.raw)
+    assert r.rx.signing.goodsig_count > 10 and r.rx.signing.badsig_count == 0
+    assert r.ap.signing_refused == 0
+
+
+@pytest.mark.parametrize("key, words", [(None, REFUSED_UNSIGNED), (OTHER, REFUSED_BAD)])
+def test_unsigned_or_wrong_key_refused_and_said_once_a_second(key, words):
+    r = Rig()
+    r.run(0.5)
+    bad = Client(r.w, key, sysid=246)
+    for _ in range(20):              # a burst within one second: one STATUSTEXT
+        bad.command(400, 1)
+        r.run(0.02)
+    assert r.acks(400) == [] and not r.w.vehicles[0].armed
+    said = [t for t in r.texts() if words in t]
+    assert len(said) == 1, r.texts()
+    assert "msg 76 from 246" in said[0] and len(said[0]) <= 50
+    assert r.ap.signing_refused == 20 and r.ap.stats()["signing_refused"] == 20
+    r.run(1.0)
+    bad.command(400, 1)
+    r.run(0.02)
+    assert len([t for t in r.texts() if words in t]) == 2      # again after a second
+
+
+def test_unsigned_setpoints_are_no_proof_of_life_and_vision_is_not_fused():
+    r = Rig()
+    r.run(0.5)
+    v = r.w.vehicles[0]
+    bad = Client(r.w, None)
+    t_before = v._sp_times[2]
+    for _ in range(25):
+        bad.send(M.MAVLink_set_position_target_local_ned_message(
+            0, 1, 1, M.MAV_FRAME_LOCAL_NED, 2552, 0.5, -1.0, -1.0, 0, 0, 0, 0, 0, 0, 0.0, 0))
+        r.run(0.02)
+    assert v._sp_times[2] == t_before                 # the setpoints never reached it
+    bad.command(176, 1, 6, 0)                         # OFFBOARD: refused for the signature
+    r.run(0.05)
+    assert r.acks(176) == [] and v.nav != "OFFBOARD"
+    good = Client(r.w, KEY)
+    for _ in range(25):
+        good.send(M.MAVLink_set_position_target_local_ned_message(
+            0, 1, 1, M.MAV_FRAME_LOCAL_NED, 2552, 0.5, -1.0, -1.0, 0, 0, 0, 0, 0, 0, 0.0, 0))
+        r.run(0.02)
+    assert v._sp_times[2] > t_before
+    good.command(176, 1, 6, 0)
+    r.run(0.05)
+    assert [a.result for a in r.acks(176)] == [0] and v.nav == "OFFBOARD"
+
+
+def test_replay_refused_and_forged_timestamp_does_not_lock_out_the_key_holder():
+    r = Rig()
+    r.run(0.5)
+    good = Client(r.w, KEY)
+    frame = M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(good.enc)
+    r.w.deliver(0, "api", frame, None)
+    r.run(0.05)
+    assert len(r.acks(400)) == 1
+    r.w.deliver(0, "api", frame, None)                # the same signed bytes again
+    r.run(0.05)
+    assert len(r.acks(400)) == 1 and any(REFUSED_BAD in t for t in r.texts())
+    # An attacker with the wrong key, our ids and link id, and a time stamp far ahead:
+    forger = Client(r.w, OTHER, sysid=245, link_id=0)
+    forger.enc.signing.timestamp = good.enc.signing.timestamp + 10**9
+    forger.command(400, 0)                            # disarm
+    r.run(0.05)
+    assert r.w.vehicles[0].armed
+    good.command(400, 1)                              # the key holder still gets through
+    r.run(0.05)
+    assert len(r.acks(400)) == 2
+
+
+def test_signing_off_accepts_everything_as_before():
+    r = Rig(key=None)
+    r.run(0.5)
+    Client(r.w, None).command(400, 1)
+    Client(r.w, OTHER, sysid=246).command(400, 0)     # signed frames: signature not checked
+    r.run(0.05)
+    assert [a.result for a in r.acks(400)] == [0, 0]
+
+
+def test_key_files(tmp_path):
+    raw = tmp_path / "raw.key"
+    raw.write_bytes(KEY)
+    assert ml.load_signing_key(raw) == KEY
+    hx = tmp_path / "hex.key"
+    hx.write_text(KEY.hex() + "\n")
+    assert ml.load_signing_key(hx) == KEY
+    short = tmp_path / "short.key"
+    short.write_bytes(b"x" * 31)
+    with pytest.raises(ValueError, match="32 raw bytes or 64 hex digits") as e:
+        ml.load_signing_key(short)
+    assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match="cannot read"):
+        ml.load_signing_key(tmp_path / "missing.key")
+    new = tmp_path / "new.key"
+    r = subprocess.run([sys.executable, "-m", "mavform.link", "--new-key", str(new)],
+                       capture_output=True, text=True, timeout=60, check=False)
+    assert r.returncode == 0, r.stderr
+    assert len(ml.load_signing_key(new)) == 32 and (os.stat(new).st_mode & 0o077) == 0
+
+
+def test_cosim_formation_flies_signed(tmp_path):
+    from mavform.demo import DemoOptions, run_demo
+
+    key = tmp_path / "k"
+    key.write_bytes(KEY)
+    s = run_demo(DemoOptions(plan="hover", out=str(tmp_path / "out"), plots=False, duration=12.0,
+                             signing_key=str(key)))
+    assert s["collisions"] == 0 and s["station_errors"] == {}
+    assert set(s["stations"].values()) <= {"mission", "done", "landing"}
+    assert s["min_separation_m"] >= 0.6
+
+
+# --------------------------------------------------------------- real UDP, mavutil
+def _client(port, key=None, sysid=245):
+    c = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=sysid,
+                                   source_component=190)
+    if key is not None:
+        ml.setup_signing(c, key)
+    return c
+
+
+def _wait(c, typ, pred=lambda m: True, timeout=10.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        m = c.recv_match(type=typ, blocking=True, timeout=0.2)
+        if m is not None and pred(m):
+            return m
+    return None
+
+
+@pytest.mark.timeout(120)
+def test_sitl_signing_key_over_udp(tmp_path):
+    keyfile = tmp_path / "key"
+    keyfile.write_bytes(KEY)
+    with sitl(1, speed=2.0, extra=["--signing-key", str(keyfile), "--no-gcs"]) as s:
+        bad = _client(s["api"])           # unsigned: hears the vehicle (signatures unchecked)
+        assert _wait(bad, "HEARTBEAT") is not None
+        for _ in range(3):
+            bad.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+            time.sleep(0.05)
+        text = _wait(bad, "STATUSTEXT", lambda m: REFUSED_UNSIGNED in m.text)
+        assert text is not None
+        assert _wait(bad, "COMMAND_ACK", timeout=1.0) is None
+        bad.close()
+        good = _client(s["api"], KEY)
+        hb = _wait(good, "HEARTBEAT")
+        assert hb is not None and hb._signed          # the vehicle signs what it sends
+        ack = None
+        for _ in range(20):                           # wait for a position, then arm
+            good.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+            ack = _wait(good, "COMMAND_ACK", lambda m: m.command == 400, timeout=0.5)
+            if ack is not None and ack.result == 0:
+                break
+        assert ack is not None and ack.result == 0
+        good.close()
+    d = json.loads(s["stdout"])
+    assert d["signing_refused"][0] >= 3
+
+
+def test_sitl_bad_key_file_one_line(tmp_path):
+    from test_sitl_faults import assert_one_line_error, run_cli
+
+    bad = tmp_path / "bad"
+    bad.write_bytes(b"123")
+    assert_one_line_error(run_cli("--signing-key", str(bad)), "--signing-key", "32 raw bytes")
