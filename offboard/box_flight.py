@@ -1,0 +1,139 @@
+#!/usr/bin/env python3
+"""Fly the paper's standard flight plan (the box) with offboard position setpoints (MAVSDK).
+
+    python offboard/box_flight.py                          # PX4 SITL / mavform sitl, vehicle 0
+    python offboard/box_flight.py --plan examples/box.toml --half
+
+The plan (built-in ``box``: the 8 corners of x in {0, 1}, y in {0, 1}, z in
+{-1, -1.5} m at 0.25 m/s with 3 s holds, PAPER.md; or a plan file) is turned
+into a smooth reference by :class:`mavform.planning.WaypointPlanner` and streamed
+at ``--rate`` Hz as position + velocity + acceleration setpoints (MAVSDK
+``set_position_velocity_acceleration_ned``, PX4 type_mask 2048), so PX4 gets the
+feed-forward and follows without lag. Positions are in the vehicle's local NED
+frame, which with MOCAP is the MOCAP room's frame: the plan is checked against its
+geofence before takeoff. ``--half`` flies only the first four corners, as the
+paper did (its follower left the MOCAP volume).
+
+Ctrl-C or any error lands the vehicle. Exit status: 0 done, 1 error, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import json
+import math
+import sys
+
+import common
+from common import DEFAULT_URL, ScriptError, say
+
+NAME = "box_flight"
+STATE: dict = {}
+
+
+def load_plan(spec: str, half: bool):
+    from mavform.plans import load_plan as _load
+
+    try:
+        plan = _load(spec)
+    except (ValueError, OSError) as exc:
+        raise ScriptError(str(exc)) from None
+    if half:
+        plan = dataclasses.replace(plan, waypoints=plan.waypoints[:4])
+    for i, w in enumerate(plan.waypoints):
+        bad = plan.fence.violations(w.pos)
+        if bad:
+            raise ScriptError(f"waypoint {i} {w.pos} is outside the geofence: {', '.join(bad)}")
+    return plan
+
+
+async def fly_plan(off, tel, plan, rate: float, clock: common.PlanClock, name: str,
+                   track: list | None = None) -> None:
+    """Stream the shaped plan as offboard setpoints until it is done (in OFFBOARD)."""
+    from mavsdk.asyncio.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
+
+    from mavform.planning import WaypointPlanner
+
+    pos, _ = await common.position_velocity(tel)
+    att = await common.first(tel.subscribe_attitude_euler(), what="attitude")
+    yaw0 = math.radians(att.yaw_deg)
+    await off.set_position_ned(PositionNedYaw(*pos, att.yaw_deg))
+    await off.start()
+    say(name, f"offboard: flying '{plan.name}' ({len(plan.waypoints)} waypoints)")
+    planner = WaypointPlanner(plan, start=pos, start_yaw=yaw0, t0=clock.now())
+    last_wp = -1
+    period = 1.0 / rate
+    loop = asyncio.get_running_loop()
+    t_next = loop.time()
+    while True:
+        t = clock.now()
+        sp = planner.step(t)
+        yd = common.deg(sp.yaw)
+        await off.set_position_velocity_acceleration_ned(
+            PositionNedYaw(*sp.pos, yd), VelocityNedYaw(*sp.vel, yd), AccelerationNed(*sp.acc))
+        wp = planner.waypoint_index(t)
+        if wp != last_wp:
+            last_wp = wp
+            say(name, f"to waypoint {wp}: {plan.waypoints[wp].pos}")
+        if track is not None:
+            track.append((t, sp.pos))
+        if sp.done:
+            break
+        t_next += period
+        await asyncio.sleep(max(0.0, t_next - loop.time()))
+    await clock.sleep(1.0)   # settle on the last point
+
+
+async def run(args) -> None:
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.offboard import OffboardAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+    plan = load_plan(args.plan, args.half)
+    clock = common.PlanClock(args.sim_speed)
+    sdk, system = await common.connect(args.connect, args.timeout, NAME)
+    STATE.update(sdk=sdk, system=system)
+    action, tel, off = ActionAsync(system), TelemetryAsync(system), OffboardAsync(system)
+    await common.wait_ready(tel, args.timeout * 3, NAME)
+    ground, _ = await common.position_velocity(tel)
+    first_z = plan.waypoints[0].pos[2]
+    await common.arm_and_takeoff(action, tel, max(0.3, ground[2] - first_z), 30.0, NAME)
+    await fly_plan(off, tel, plan, args.rate, clock, NAME)
+    await off.stop()                 # Hold
+    await common.land_and_wait(action, tel, name=NAME)
+    sdk.destroy()
+    STATE.clear()
+    if args.json:
+        print(json.dumps({"plan": plan.name, "waypoints": len(plan.waypoints), "done": True}))
+
+
+async def abort(why: str) -> None:
+    system = STATE.get("system")
+    if system is not None:
+        await common.abort_land(system, NAME, why)
+        STATE["sdk"].destroy()
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--connect", default=DEFAULT_URL, metavar="URL", help="MAVSDK connection URL")
+    p.add_argument("--plan", default="box", metavar="NAME|FILE",
+                   help="built-in plan (box, hover) or a plan file (TOML)")
+    p.add_argument("--half", action="store_true", help="only the first four waypoints")
+    p.add_argument("--rate", type=float, default=20.0, metavar="HZ",
+                   help="setpoint rate (PX4 needs > 2 Hz; 20-50 Hz is usual)")
+    p.add_argument("--timeout", type=float, default=10.0, metavar="S", help="connection timeout")
+    p.add_argument("--sim-speed", type=float, default=1.0, metavar="F",
+                   help="the simulator's --speed: the plan runs F times faster than wall time")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    args = p.parse_args(argv)
+    if not 2.0 < args.rate <= 100.0:
+        p.error(f"--rate must be in (2, 100] Hz, got {args.rate}")
+    return args
+
+
+if __name__ == "__main__":
+    sys.exit(common.main_wrapper(NAME, run, abort, parse_args()))

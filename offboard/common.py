@@ -1,0 +1,219 @@
+"""What every offboard/ script shares: connect, wait until ready, take off, land, abort.
+
+The scripts are MAVSDK examples in spirit (asyncio, ``mavsdk.asyncio``, one task
+each) and run against a real PX4 or ``mavform sitl``. This module keeps their
+safety path in one place:
+
+* :func:`main_wrapper` runs a script's ``async main(args)``; Ctrl-C (SIGINT) or
+  SIGTERM cancels it, an exception ends it, and either way the script's own
+  ``abort`` coroutine runs (land and wait for the touchdown), then the process
+  exits 130 (interrupted), 1 (error, one line on stderr) or 0. A second Ctrl-C
+  during the landing gives up at once and leaves the vehicle to its failsafes.
+* :func:`connect` returns a connected autopilot or raises a one-line error.
+* :func:`wait_ready` waits for a local position and the arming checks: what a
+  MOCAP-only PX4 can give (it has no global position; MAVSDK's
+  ``health_all_ok`` would wait forever).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+
+# Run from a checkout without installing: make `mavform` importable.
+_ROOT = Path(__file__).resolve().parent.parent
+if str(_ROOT) not in sys.path and (_ROOT / "mavform").is_dir():
+    sys.path.insert(0, str(_ROOT))
+
+DEFAULT_URL = "udpin://0.0.0.0:14540"
+
+
+class ScriptError(Exception):
+    """A one-line reason to stop (and land)."""
+
+
+def say(name: str, text: str) -> None:
+    print(f"{name}: {text}", file=sys.stderr, flush=True)
+
+
+async def connect(url: str, timeout: float = 10.0, name: str = "offboard"):
+    """``(Mavsdk, System)`` for the first autopilot on ``url`` (MAVSDK URL form)."""
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+
+    sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    try:
+        await sdk.add_any_connection(url)
+    except Exception as exc:
+        sdk.destroy()
+        raise ScriptError(f"cannot open {url}: {exc}") from None
+    system = await sdk.first_autopilot(timeout_s=timeout)
+    if system is None:
+        sdk.destroy()
+        raise ScriptError(f"no autopilot on {url} within {timeout:g} s")
+    say(name, f"connected to an autopilot on {url}")
+    return sdk, system
+
+
+async def first(gen, pred=lambda v: True, timeout: float = 10.0, what: str = "telemetry"):
+    """The first value of an async generator for which ``pred`` holds."""
+    async def _f():
+        async for v in gen:
+            if pred(v):
+                return v
+    try:
+        return await asyncio.wait_for(_f(), timeout)
+    except TimeoutError:
+        raise ScriptError(f"timed out after {timeout:g} s waiting for {what}") from None
+
+
+async def position_velocity(tel, timeout: float = 5.0):
+    """((n, e, d) m, (vn, ve, vd) m/s) from LOCAL_POSITION_NED."""
+    pv = await first(tel.subscribe_position_velocity_ned(), timeout=timeout,
+                     what="local position")
+    p, v = pv.position, pv.velocity
+    return (p.north_m, p.east_m, p.down_m), (v.north_m_s, v.east_m_s, v.down_m_s)
+
+
+async def wait_ready(tel, timeout: float = 30.0, name: str = "offboard") -> None:
+    """Local position valid and the arming checks passed (no global position needed)."""
+    await first(tel.subscribe_health(), lambda h: h.is_local_position_ok and h.is_armable,
+                timeout, "a local position and passing arming checks "
+                         "(is MOCAP/vision reaching the vehicle?)")
+    say(name, "vehicle ready (local position ok, armable)")
+
+
+async def arm_and_takeoff(action, tel, altitude: float, timeout: float = 30.0,
+                          name: str = "offboard") -> tuple:
+    """Arm, take off to ``altitude`` m above where the vehicle stands; returns the
+    ground position (n, e, d)."""
+    ground, _ = await position_velocity(tel)
+    await action.set_takeoff_altitude(float(altitude))
+    await action.arm()
+    say(name, "armed")
+    await action.takeoff()
+    say(name, f"taking off to {altitude:.2f} m")
+    target = ground[2] - altitude
+    await first(tel.subscribe_position_velocity_ned(),
+                lambda pv: abs(pv.position.down_m - target) < 0.1 and
+                abs(pv.velocity.down_m_s) < 0.2, timeout, "the takeoff height")
+    # PX4 ends its takeoff in Hold (AUTO.LOITER).
+    from mavsdk.asyncio.plugins.telemetry import FlightMode
+
+    await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 10.0,
+                "the end of the takeoff (Hold)")
+    return ground
+
+
+async def land_and_wait(action, tel, timeout: float = 60.0, name: str = "offboard") -> None:
+    """Land and wait for the touchdown and the disarm."""
+    from mavsdk.asyncio.plugins.telemetry import LandedState
+
+    await action.land()
+    say(name, "landing")
+    await first(tel.subscribe_landed_state(), lambda s: s == LandedState.ON_GROUND, timeout,
+                "the touchdown")
+    await first(tel.subscribe_armed(), lambda a: not a, timeout, "the disarm")
+    say(name, "landed and disarmed")
+
+
+async def in_air(tel) -> bool:
+    try:
+        return await first(tel.subscribe_in_air(), timeout=2.0, what="in-air state")
+    except ScriptError:
+        return True  # unknown: assume the worst
+
+
+async def abort_land(system, name: str, why: str) -> None:
+    """The abort path: leave offboard (Hold), then land and wait, if in the air."""
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.offboard import OffboardAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+    action, tel = ActionAsync(system), TelemetryAsync(system)
+    say(name, f"aborting ({why})")
+    if not await in_air(tel):
+        try:
+            await action.disarm()
+        except Exception:
+            pass
+        return
+    try:
+        await OffboardAsync(system).stop()
+    except Exception:
+        pass
+    await land_and_wait(action, tel, name=name)
+
+
+def deg(rad: float) -> float:
+    return math.degrees(rad)
+
+
+def main_wrapper(name: str, main, abort, args) -> int:
+    """Run ``main(args)``; on Ctrl-C, SIGTERM or an error run ``abort(why)``; exit code."""
+
+    async def runner() -> int:
+        task = asyncio.current_task()
+        loop = asyncio.get_running_loop()
+        try:
+            loop.add_signal_handler(signal.SIGTERM, task.cancel)
+        except (NotImplementedError, RuntimeError):
+            pass
+        why, code = None, 0
+        try:
+            await main(args)
+        except asyncio.CancelledError:
+            why, code = "interrupted", 130
+            if hasattr(task, "uncancel"):
+                task.uncancel()   # the landing below must be able to wait
+        except ScriptError as exc:
+            why, code = str(exc), 1
+        except Exception as exc:
+            why, code = f"{type(exc).__name__}: {exc}", 1
+        if why is not None:
+            if code == 1:
+                say(name, f"error: {why}")
+            try:
+                await abort(why)
+            except asyncio.CancelledError:
+                say(name, "second interrupt: giving up, the vehicle's failsafes take over")
+            except Exception as exc:
+                say(name, f"abort failed: {type(exc).__name__}: {exc}")
+        return code
+
+    try:
+        return asyncio.run(runner())
+    except KeyboardInterrupt:
+        return 130
+
+
+class PlanClock:
+    """Plan time for a sped-up simulator: ``speed`` plan seconds per wall second."""
+
+    def __init__(self, speed: float = 1.0):
+        if not (math.isfinite(speed) and speed > 0):
+            raise ScriptError(f"--sim-speed must be > 0, got {speed}")
+        self.speed = float(speed)
+        self.t0 = time.monotonic()
+
+    def now(self) -> float:
+        return (time.monotonic() - self.t0) * self.speed
+
+    async def sleep(self, plan_s: float) -> None:
+        await asyncio.sleep(plan_s / self.speed)
+
+
+def vec3(text: str) -> tuple[float, float, float]:
+    """argparse type: X,Y,Z."""
+    import argparse
+
+    try:
+        v = tuple(float(c) for c in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y,Z, got {text!r}") from None
+    if len(v) != 3 or not all(math.isfinite(c) for c in v):
+        raise argparse.ArgumentTypeError(f"expected three finite numbers X,Y,Z, got {text!r}")
+    return v

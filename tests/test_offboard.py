@@ -1,0 +1,329 @@
+"""Each offboard/ script flies its task against `mavform sitl` (real processes, UDP).
+
+The scripts talk to the simulator's API link (MAVSDK, udpin); the test watches
+the vehicles independently on the GCS link with pymavlink. The simulator runs at
+--speed 3 (the scripts get --sim-speed 3 so their plans keep pace), except for the
+companion, whose 1 kHz loop runs in wall time (speed 1).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from sitlproc import sitl
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil
+
+pytest.importorskip("mavsdk.asyncio")
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+OFFBOARD = os.path.join(ROOT, "offboard")
+SPEED = 3.0
+
+
+class Gcs(threading.Thread):
+    """Positions, modes and texts of every vehicle, from the simulator's GCS link."""
+
+    def __init__(self, port: int):
+        super().__init__(daemon=True)
+        self.m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250,
+                                            source_component=190, dialect="common")
+        self.pos: dict[int, list] = {}
+        self.modes: dict[int, list] = {}
+        self.texts: list[tuple[int, str]] = []
+        self._halt = threading.Event()
+        self.start()
+
+    def run(self) -> None:
+        while not self._halt.is_set():
+            msg = self.m.recv_match(blocking=True, timeout=0.1)
+            if msg is None:
+                continue
+            sid, ty, t = msg.get_srcSystem(), msg.get_type(), time.monotonic()
+            if ty == "LOCAL_POSITION_NED":
+                self.pos.setdefault(sid, []).append((t, (msg.x, msg.y, msg.z)))
+            elif ty == "HEARTBEAT" and msg.get_srcComponent() == 1:
+                self.modes.setdefault(sid, []).append(
+                    (t, mavutil.mode_string_v10(msg), bool(msg.base_mode & 128)))
+            elif ty == "STATUSTEXT":
+                self.texts.append((sid, msg.text))
+
+    def stop(self) -> None:
+        self._halt.set()
+        self.join(2)
+        self.m.close()
+
+    def last(self, sid: int = 1):
+        return self.pos[sid][-1][1] if self.pos.get(sid) else None
+
+    def armed(self, sid: int = 1) -> bool | None:
+        return self.modes[sid][-1][2] if self.modes.get(sid) else None
+
+    def was_armed(self, sid: int = 1) -> bool:
+        return any(a for _, _, a in self.modes.get(sid, []))
+
+    def visited(self, sid: int, point, tol: float) -> bool:
+        return any(math.dist(p, point) < tol for _, p in self.pos.get(sid, []))
+
+    def wait(self, pred, timeout: float, what: str):
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            v = pred()
+            if v:
+                return v
+            time.sleep(0.05)
+        raise AssertionError(f"timed out waiting for {what}")
+
+
+def script(name: str, *args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, os.path.join(OFFBOARD, name), *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def finish(proc: subprocess.Popen, timeout: float) -> tuple[int, str, str]:
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        raise AssertionError(f"{proc.args[1]} did not finish; stderr:\n{err[-3000:]}") from None
+    return proc.returncode, out, err
+
+
+def ours(err: str, name: str) -> list[str]:
+    """The script's own stderr lines (MAVSDK logs there too)."""
+    return [ln for ln in err.splitlines() if ln.startswith(name)]
+
+
+@pytest.mark.parametrize("name", ["takeoff_hover.py", "box_flight.py", "follow_leader.py",
+                                  "mocap_forward.py", "companion_lqr.py"])
+def test_help(name):
+    p = subprocess.run([sys.executable, os.path.join(OFFBOARD, name), "--help"],
+                       capture_output=True, text=True, timeout=30)
+    assert p.returncode == 0 and ("--connect" in p.stdout or "--leader" in p.stdout)
+
+
+@pytest.mark.timeout(90)
+def test_takeoff_hover_then_ctrl_c_lands():
+    with sitl(1, speed=SPEED) as s:
+        gcs = Gcs(s["gcs"])
+        try:
+            url = f"udpin://127.0.0.1:{s['api']}"
+            rc, _, err = finish(script("takeoff_hover.py", "--connect", url, "--hover", "6",
+                                       "--sim-speed", str(SPEED)), 60)
+            assert rc == 0, err
+            lines = ours(err, "takeoff_hover")
+            assert any("landed and disarmed" in ln for ln in lines)
+            worst = next(ln for ln in lines if "worst hover error" in ln)
+            assert float(worst.split()[-2]) < 15.0            # cm (includes the end of the climb)
+            assert gcs.visited(1, (0.5, -1.0, -1.0), 0.05) and gcs.armed(1) is False
+            # The abort path: Ctrl-C while hovering lands the vehicle and exits 130.
+            p = script("takeoff_hover.py", "--connect", url, "--hover", "600", "--sim-speed",
+                       str(SPEED))
+            gcs.wait(lambda: (gcs.last(1) or (0, 0, 0))[2] < -0.9, 40, "the second takeoff")
+            time.sleep(1.0)
+            p.send_signal(signal.SIGINT)
+            rc, _, err = finish(p, 60)
+            assert rc == 130, err
+            assert any("aborting (interrupted)" in ln for ln in ours(err, "takeoff_hover"))
+            assert any("landed and disarmed" in ln for ln in ours(err, "takeoff_hover"))
+            assert gcs.armed(1) is False and abs(gcs.last(1)[2]) < 0.05
+        finally:
+            gcs.stop()
+
+
+@pytest.mark.timeout(120)
+def test_box_flight_visits_every_corner_and_lands():
+    from mavform.plans import BOX_CORNERS
+
+    with sitl(1, speed=SPEED) as s:
+        gcs = Gcs(s["gcs"])
+        try:
+            rc, out, err = finish(script("box_flight.py", "--connect",
+                                         f"udpin://127.0.0.1:{s['api']}", "--sim-speed",
+                                         str(SPEED), "--json"), 100)
+            assert rc == 0, err
+            assert json.loads(out) == {"plan": "box", "waypoints": 9, "done": True}
+            for corner in BOX_CORNERS:
+                assert gcs.visited(1, corner, 0.05), corner
+            assert gcs.armed(1) is False and abs(gcs.last(1)[2]) < 0.05
+        finally:
+            gcs.stop()
+
+
+@pytest.mark.timeout(120)
+def test_follow_leader_two_vehicles():
+    with sitl(2, speed=SPEED) as s:
+        gcs = Gcs(s["gcs"])
+        try:
+            rc, out, err = finish(script(
+                "follow_leader.py", "--leader", f"udpin://127.0.0.1:{s['api']}",
+                "--follower", f"udpin://127.0.0.1:{s['api'] + 1}", "--leader-plan", "box",
+                "--half", "--sim-speed", str(SPEED), "--json"), 100)
+            assert rc == 0, err
+            summary = json.loads(out)
+            assert summary["samples"] > 100
+            assert summary["rms_m"] < 0.15 and summary["p95_m"] < 0.2
+            # The follower was in its slot behind each corner the leader visited.
+            for corner in ((0.0, 0.0, -1.0), (1.0, 0.0, -1.0), (1.0, 1.0, -1.0), (0.0, 1.0, -1.0)):
+                assert gcs.visited(1, corner, 0.05)
+                assert gcs.visited(2, (corner[0] - 1.0, corner[1], corner[2]), 0.1)
+            assert gcs.armed(1) is False and gcs.armed(2) is False
+            assert not any("Crash" in t for _, t in gcs.texts)
+        finally:
+            gcs.stop()
+
+
+@pytest.mark.timeout(90)
+def test_mocap_forward_gives_the_vehicle_its_position():
+    """MOCAP frames on the bus (MQTT) -> the script -> VISION_POSITION_ESTIMATE: a
+    vehicle with no other position source gets the pose; losing MOCAP is reported."""
+    from broker import Broker
+
+    from mavform.bus import MqttBus
+    from mavform.frames import MocapFrame, RigidBody
+
+    pose = (0.5, -1.0, 0.0)     # where vehicle 0 really stands
+    yaw = 0.3
+    q = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+    with Broker() as broker, sitl(1, speed=1.0, vision="external") as s:
+        gcs = Gcs(s["gcs"])
+        bus = MqttBus(broker.url, fleet="test")
+        publishing = threading.Event()
+        publishing.set()
+        halt = threading.Event()
+
+        def publish():
+            k = 0
+            t0 = time.monotonic()
+            while not halt.is_set():
+                k += 1
+                if publishing.is_set():
+                    bus.publish_frame(MocapFrame(k, time.time(), {1: RigidBody(1, pose, q),
+                                                                  2: RigidBody(2, (9, 9, 0))}))
+                time.sleep(max(0.0, t0 + k * 0.02 - time.monotonic()))
+
+        pub = threading.Thread(target=publish, daemon=True)
+        pub.start()
+        p = script("mocap_forward.py", "--connect", f"udpin://127.0.0.1:{s['api']}",
+                   "--source", "bus", "--bus", broker.url, "--fleet", "test", "--body", "1",
+                   "--json")
+        try:
+            gcs.wait(lambda: gcs.pos.get(1), 20, "a local position from vision")
+            time.sleep(1.0)
+            x, y, z = gcs.last(1)
+            assert math.dist((x, y, z), pose) < 0.01
+            publishing.clear()                        # MOCAP lost
+            t_lost = time.monotonic()
+            time.sleep(1.5)
+            assert all(t < t_lost + 0.6 for t, _ in gcs.pos[1])   # the position went invalid
+            publishing.set()
+            gcs.wait(lambda: gcs.pos[1][-1][0] > t_lost + 1.5, 10, "the position back")
+            time.sleep(0.5)                           # the forwarder's 10 Hz watchdog reports it
+            p.send_signal(signal.SIGINT)
+            rc, out, err = finish(p, 30)
+            assert rc == 130, err
+            lines = ours(err, "mocap_forward")
+            assert any("no valid pose of body 1" in ln for ln in lines)
+            assert any("tracked again" in ln for ln in lines)
+            summary = json.loads(out)
+            assert summary["sent"] > 50 and summary["frames"] >= summary["sent"]
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+            halt.set()
+            pub.join(2)
+            bus.close()
+            gcs.stop()
+
+
+@pytest.mark.timeout(120)
+def test_companion_lqr_flies_then_lands_and_ctrl_c_lands():
+    """MAVSDK takes off, hands the link to the 1 kHz companion (rates, speed 1: a real
+    1 kHz loop), which holds, then lands. A second run is interrupted in phase 2."""
+    with sitl(1, speed=1.0) as s:
+        gcs = Gcs(s["gcs"])
+        try:
+            url = f"udpin://127.0.0.1:{s['api']}"
+            rc, out, err = finish(script("companion_lqr.py", "--connect", url, "--duration", "6",
+                                         "--json"), 80)
+            assert rc == 0, err
+            summary = json.loads(out)
+            assert summary["output"] == "rates" and summary["engaged"]
+            assert summary["exit"]["vehicle_mode"] == "LAND"
+            assert summary["flight"]["hover"]["rms_m"] < 0.02
+            assert any(m == "OFFBOARD" for _, m, _ in gcs.modes[1])
+            assert any("landed and disarmed" in ln for ln in ours(err, "companion_lqr"))
+            assert gcs.armed(1) is False and abs(gcs.last(1)[2]) < 0.05
+            # Ctrl-C while the companion flies: it lands the vehicle, exit 130.
+            n_off = sum(m == "OFFBOARD" for _, m, _ in gcs.modes[1])
+            p = script("companion_lqr.py", "--connect", url, "--duration", "600",
+                       "--output", "motors")
+            gcs.wait(lambda: sum(m == "OFFBOARD" for _, m, _ in gcs.modes[1]) > n_off, 40,
+                     "OFFBOARD (second run)")
+            time.sleep(1.0)
+            p.send_signal(signal.SIGINT)
+            rc, _, err = finish(p, 60)
+            assert rc == 130, err
+            assert any("landed and disarmed" in ln for ln in ours(err, "companion_lqr"))
+            assert gcs.armed(1) is False and abs(gcs.last(1)[2]) < 0.05
+            assert not any("Crash" in t for _, t in gcs.texts)
+        finally:
+            gcs.stop()
+
+
+@pytest.mark.timeout(90)
+def test_mocap_only_flight_through_the_forwarder():
+    """A MOCAP-only vehicle (no position of its own) flies on what mocap_forward.py
+    sends it: the simulator publishes its MOCAP on the bus, the forwarder takes body 1
+    to the vehicle over the GCS link, takeoff_hover.py flies over the API link."""
+    from broker import Broker
+
+    with Broker() as broker, sitl(1, speed=1.0, vision="external",
+                                  extra=("--bus", broker.url, "--fleet-name", "fly")) as s:
+        fwd = script("mocap_forward.py", "--connect", f"udpin://127.0.0.1:{s['gcs']}",
+                     "--source", "bus", "--bus", broker.url, "--fleet", "fly", "--body", "1",
+                     "--quiet", "--json")
+        try:
+            rc, _, err = finish(script("takeoff_hover.py", "--connect",
+                                       f"udpin://127.0.0.1:{s['api']}", "--hover", "4",
+                                       "--timeout", "10"), 60)
+            assert rc == 0, err
+            worst = next(ln for ln in ours(err, "takeoff_hover") if "worst hover error" in ln)
+            assert float(worst.split()[-2]) < 15.0
+        finally:
+            fwd.send_signal(signal.SIGINT)
+            rc, out, ferr = finish(fwd, 30)
+        assert rc == 130, ferr
+        stats = json.loads(out)
+        assert stats["sent"] > 200 and 40.0 < stats["rate_hz"] <= 51.0
+    summary = json.loads(s["stdout"])
+    v = summary["vehicles"][0]
+    assert not summary["crashes"] and not v["armed"] and v["landed"]
+
+
+def test_scripts_refuse_bad_input_with_one_line():
+    p = subprocess.run([sys.executable, os.path.join(OFFBOARD, "mocap_forward.py"), "--source",
+                        "vicon"], capture_output=True, text=True, timeout=30)
+    assert p.returncode == 2 and "--source must be" in p.stderr
+    p = subprocess.run([sys.executable, os.path.join(OFFBOARD, "box_flight.py"), "--plan",
+                        "nosuchplan", "--timeout", "1"], capture_output=True, text=True,
+                       timeout=30)
+    assert p.returncode == 1
+    assert [ln for ln in p.stderr.splitlines() if ln.startswith("box_flight")] == [
+        ln for ln in p.stderr.splitlines() if "box_flight: error:" in ln]
+    p = subprocess.run([sys.executable, os.path.join(OFFBOARD, "takeoff_hover.py"), "--connect",
+                        "udpin://127.0.0.1:9", "--timeout", "1"], capture_output=True, text=True,
+                       timeout=30)
+    assert p.returncode == 1 and "no autopilot on udpin://127.0.0.1:9" in p.stderr
