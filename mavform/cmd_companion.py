@@ -106,6 +106,7 @@ class CompanionConfig:
     publish: str | None = None           # publish our state on the bus under this name
     leader_timeout: float = 1.0
     quiet: bool = False
+    signing_key: str | None = None       # MAVLink 2 signing key file (32 bytes)
     extra: dict = field(default_factory=dict)
 
     def check(self) -> None:
@@ -276,6 +277,10 @@ class CompanionSession:
                               compid=_MAV_COMP_ID_ONBOARD_COMPUTER)
         self.mav = self.conn.mav
         self.mav.robust_parsing = True
+        if self.cfg.signing_key:
+            from .link import load_signing_key, setup_signing
+
+            setup_signing(self.conn, load_signing_key(self.cfg.signing_key))
 
     def open_bus(self) -> None:
         """The bus for ``--follow`` / ``--publish`` and fleet commands (land_all, hold_all)."""
@@ -966,6 +971,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", default="udpin://0.0.0.0:14540", metavar="URL",
                    help="MAVLink URL of the autopilot: udpin://HOST:PORT, udpout://HOST:PORT, "
                         "serial:///dev/ttyS1:921600")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="sign every message with this MAVLink 2 key (32-byte file; make one "
+                        "with python -m mavform.link --new-key FILE)")
     p.add_argument("--output", choices=("motors", "rates"), default="motors",
                    help="motors: SET_ACTUATOR_CONTROL_TARGET (mu/200; the simulator, PX4 <= 1.13); "
                         "rates: SET_ATTITUDE_TARGET body rates + thrust (stock PX4 >= 1.14)")
@@ -1068,7 +1076,8 @@ def config_from_args(args) -> CompanionConfig:
         trim_streams=not args.keep_streams,
         busy_wait_us=args.busy_wait_us, cpus=args.cpus, fifo=args.fifo,
         settle_tol=args.settle_tol, bus=args.bus, fleet=args.fleet, follow=args.follow,
-        offset=args.offset, publish=args.publish, quiet=args.quiet)
+        offset=args.offset, publish=args.publish, quiet=args.quiet,
+        signing_key=args.signing_key)
 
 
 def run(args) -> int:
