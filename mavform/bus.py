@@ -113,6 +113,7 @@ class CommandKind(StrEnum):
     LAND_ALL = "land_all"
     HOLD_ALL = "hold_all"
     RESUME = "resume"
+    KILL_ALL = "kill_all"      # motors off at once: the last resort, only when commanded
 
 
 # ----------------------------------------------------------------------------------------
@@ -406,6 +407,10 @@ class FleetCommander:
     def land_all(self, reason: str = "", t: float | None = None) -> FleetCommand:
         """Every vehicle lands where it is."""
         return self.command(CommandKind.LAND_ALL, reason, t)
+
+    def kill_all(self, reason: str = "", t: float | None = None) -> FleetCommand:
+        """Every vehicle stops its motors at once (falls): the operator's last resort."""
+        return self.command(CommandKind.KILL_ALL, reason, t)
 
     def hold_all(self, reason: str = "", t: float | None = None) -> FleetCommand:
         """Every vehicle holds its position."""

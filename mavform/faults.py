@@ -19,7 +19,7 @@ duration; left out = for good)::
     station_hang:station=follower,at=12,for=2   the ground station stops stepping
     bus_stop:at=12,for=2                 the bus carries nothing (MOCAP, states, fleet)
     commander_stop:at=12                 the fleet commander's heartbeat stops (dead-man)
-    fleet:command=land_all,at=12         an operator's fleet command (land_all, hold_all, resume)
+    fleet:command=land_all,at=12         an operator's fleet command (land_all, hold_all, resume, kill_all)
     kill:station=follower,at=12          an operator's kill (motors off)
     motor_weak:vehicle=2,motor=1,scale=0.8,at=12   one motor gives 80 % of its thrust
     gust:vehicle=2,fx=1.5,at=12,for=2    an external force (N, NED) for 2 s
@@ -107,7 +107,7 @@ _T = _num(0.0)
 _DUR = _num(0.0, lo_open=True)
 _DIR = _choice("both", "up", "down")
 _MOTOR = _choice("1", "2", "3", "4", "all")
-_FLEET = _choice("land_all", "hold_all", "resume")
+_FLEET = _choice("land_all", "hold_all", "resume", "kill_all")
 
 
 @dataclass(frozen=True)
