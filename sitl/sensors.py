@@ -464,14 +464,32 @@ class MocapSystem:
         if self._t_last is not None and t < self._t_last - T_EPS:
             raise ValueError(f"t must not go backwards ({t!r} < {self._t_last!r})")
         self._t_last = t
+        if self.schedule(t):
+            self.capture_frame(t)
+        return self.release(t)
+
+    # The three halves of :meth:`step`, for a caller that reads the poses later than the
+    # capture instant (the parallel co-simulation gathers them from other processes).
+    def schedule(self, t: float) -> bool:
+        """True when a capture is due at ``t`` (s); the capture grid then moves past ``t``.
+        Follow it with :meth:`capture_frame` for that ``t`` (now or later)."""
         if self._t_first is None:
             self._t_first = t
         t_next = self._t_first + self._n_next * self.period
         if t >= t_next - T_EPS:
-            self._queue.append((t + self.latency, self.seq, t, self.capture(t)))
-            self.seq += 1
             # Next grid instant strictly after t.
             self._n_next = math.floor((t - self._t_first) / self.period + T_EPS) + 1
+            return True
+        return False
+
+    def capture_frame(self, t: float) -> None:
+        """Capture every body now (poses read from their pose functions) as the frame of
+        instant ``t`` (s) and queue it for release at ``t + latency``."""
+        self._queue.append((t + self.latency, self.seq, t, self.capture(t)))
+        self.seq += 1
+
+    def release(self, t: float) -> list[MocapFrame]:
+        """The queued frames due by ``t`` (s), stamped ``t_received = t``."""
         q = self._queue
         if not q or q[0][0] > t + T_EPS:
             return []

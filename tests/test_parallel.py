@@ -1,0 +1,280 @@
+"""mavform.parallel and sitl.fast: the same flight, bit for bit, on several processes
+and with the fast classes; deterministic; the demo's accuracy targets still met."""
+
+from __future__ import annotations
+
+import copy
+import filecmp
+import math
+import random
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mavform.control import LQRController, Reference, design_gains
+from mavform.cosim import CoSim
+from mavform.demo import DemoOptions, build, run_demo
+from mavform.model import QuadParams
+from mavform.parallel import (
+    ParallelCoSim,
+    WorkerError,
+    available_cpus,
+    default_workers,
+    fork_supported,
+    make_cosim,
+    run_parallel,
+    shard_vehicles,
+    world_fingerprints,
+)
+from sitl.dynamics import Quad
+from sitl.fast import FastLQRController, FastMixer, FastQuad, speed_up_world
+from sitl.sensors import MocapSystem
+from sitl.world import MocapConfig, World, WorldConfig
+
+pytestmark = pytest.mark.skipif(not fork_supported(), reason="needs the fork start method")
+
+P = QuadParams()
+
+
+def _same_logs(a: Path, b: Path) -> list[str]:
+    """CSV files of two log folders that differ (and files missing from either)."""
+    fa = sorted(p.name for p in a.glob("*.csv"))
+    fb = sorted(p.name for p in b.glob("*.csv"))
+    assert fa == fb and fa
+    return [f for f in fa if not filecmp.cmp(a / f, b / f, shallow=False)]
+
+
+# ------------------------------------------------------------------ the demo itself
+@pytest.fixture(scope="module")
+def box_pair(tmp_path_factory):
+    """The 60 s box demo (seed 3, as tests/test_demo.py) in one process and on two."""
+    a = tmp_path_factory.mktemp("single")
+    b = tmp_path_factory.mktemp("parallel")
+    sa = run_demo(DemoOptions(plan="box", out=str(a), seed=3, plots=False))
+    sb = run_parallel(DemoOptions(plan="box", out=str(b), seed=3, plots=False), workers=2)
+    return sa, sb, a, b
+
+
+def test_parallel_demo_is_the_single_process_flight(box_pair):
+    sa, sb, a, b = box_pair
+    assert _same_logs(a, b) == []                       # every row of every CSV, byte for byte
+    for k, v in sa.items():
+        if k in ("wall_s", "realtime_factor", "out"):
+            continue
+        assert sb[k] == v or (isinstance(v, float) and math.isnan(v) and math.isnan(sb[k])), k
+
+
+def test_parallel_demo_meets_the_demo_targets(box_pair):
+    s = box_pair[1]
+    assert s["all_landed"] and s["collisions"] == 0
+    assert set(s["stations"].values()) == {"done"}
+    assert s["follower_rms_m"] <= 0.10
+    assert s["follower_std_m"] < s["paper_follower_std_m"] / 10
+    assert s["leader_rms_m"] <= 0.05
+    assert s["min_separation_m"] >= 0.6
+    assert s["z_mean_error_m"] < 0.005
+
+
+def test_parallel_runs_are_deterministic(tmp_path):
+    outs = []
+    for k, w in enumerate((2, 3, 2)):
+        out = tmp_path / f"run{k}"
+        s = run_parallel(DemoOptions(plan="hover", vehicles=3, duration=14.0, out=str(out),
+                                     seed=7, plots=False), workers=w)
+        outs.append((out, s))
+    for out, s in outs[1:]:
+        assert _same_logs(outs[0][0], out) == []
+        assert s["follower_rms_m"] == outs[0][1]["follower_rms_m"]
+
+
+# --------------------------------------------------------- world state, exactly
+def _demo_world(n=3, seed=1, plan="hover"):
+    _, world, cfgs = build(DemoOptions(plan=plan, vehicles=n, seed=seed, plots=False))
+    return world, cfgs
+
+
+@pytest.mark.parametrize("workers", [2, 3])
+def test_every_vehicle_state_equals_the_single_process(workers):
+    wa, ca = _demo_world()
+    single = CoSim(wa, ca, commander_period=0.2)
+    single.run(9.0, stop_when_done=False)
+    single.run(3.0, stop_when_done=False)          # a second run continues the flight
+    wb, cb = _demo_world()
+    with ParallelCoSim(wb, cb, workers=workers, commander_period=0.2) as par:
+        par.run(9.0, stop_when_done=False)
+        par.run(3.0, stop_when_done=False)
+        assert par.fingerprints() == world_fingerprints(wa)
+        assert [gs.phase for gs in par.stations] == [gs.phase for gs in single.stations]
+        assert [gs.events for gs in par.stations] == [gs.events for gs in single.stations]
+        assert par.stats["late_contacts"] == 0
+        ta, tb = single.trace.arrays(), par.trace.arrays()
+        assert np.array_equal(ta[0], tb[0]) and np.array_equal(ta[1], tb[1])
+        assert ta[2] == tb[2]
+    assert wb.t == wa.t and wb.min_separation == wa.min_separation
+    assert wb.summary() == wa.summary()
+
+
+# ------------------------------------------------------------ contacts and crashes
+def _collision_world(n: int) -> World:
+    """Vehicles i and i + n // 2 (in different shards) fly at each other at 5 m/s from
+    1.2 m apart (they touch between two contact checks); with n odd the last one drops
+    from 2.5 m (a hard ground impact)."""
+    w = World(WorldConfig(n=n, seed=5, links=("api",), mocap=MocapConfig(volume=None)))
+    m = n // 2
+    for i, v in enumerate(w.vehicles):
+        if i == 2 * m:
+            v.quad.set_state([0.0, -5.0, -2.5, 0, 0, 0, 0, 0, 0, 0, 0, 0])
+            continue
+        x, vx = (0.6, -5.0) if i < m else (-0.6, 5.0)
+        v.quad.set_state([x, 3.0 * (i % m), -2.0, 0, 0, 0, vx, 0, 0, 0, 0, 0])
+    return w
+
+
+@pytest.mark.parametrize("n,workers", [(5, 2), (5, 3), (15, 2)])
+def test_contacts_crashes_and_separation_equal_the_single_process(n, workers):
+    wa = _collision_world(n)
+    CoSim(wa, []).run(1.2, stop_when_done=False)
+    assert any("contact" in why for _, _, why in wa.crashes)
+    assert any("ground impact" in why for _, _, why in wa.crashes)
+    wb = _collision_world(n)
+    with ParallelCoSim(wb, [], workers=workers) as par:
+        par.run(1.2, stop_when_done=False)
+        assert par.stats["mid_syncs"] > 0              # the close approach was checked in time
+        assert par.stats["late_contacts"] == 0
+        assert par.fingerprints() == world_fingerprints(wa)
+    assert wb.crashes == wa.crashes and wb.events == wa.events
+    assert wb.min_separation == wa.min_separation
+
+
+# ------------------------------------------------------------------ the pieces
+def test_mocap_split_step_equals_step():
+    """schedule / capture_frame / release (used with deferred poses) == step."""
+    def system(seed):
+        m = MocapSystem(np.random.default_rng(seed), dropout=0.2, volume=((-1, 1),) * 3)
+        for b in (1, 2):
+            m.add_body(b, lambda b=b, m=m: ((0.0, 0.5 * b * math.sin(m.seq), -0.5), (1, 0, 0, 0)))
+        return m
+
+    a, b = system(3), system(3)
+    pending = []
+    for k in range(1, 2001):
+        t = k * 0.001
+        fa = a.step(t)
+        if b.schedule(t):
+            pending.append(t)
+        if k % 10 == 0:                                    # capture late, as the shards do
+            for tc in pending:
+                b.capture_frame(tc)
+            pending.clear()
+        fb = b.release(t)
+        assert fa == fb
+    assert a.seq == b.seq > 90
+
+
+def test_fast_quad_is_bit_identical():
+    rnd = random.Random(2)
+    for trial in range(40):
+        a = Quad(P.with_(m=P.m * rnd.uniform(0.8, 1.2)), drag=rnd.choice([0.0, 0.3]),
+                 position=(0, 0, -rnd.uniform(0.0, 2.0)), yaw=rnd.uniform(-3, 3))
+        a.thrust_scale = [rnd.choice([1.0, 0.8]) for _ in range(4)]
+        a.ext_force = [rnd.gauss(0, 1) for _ in range(3)]
+        a.wind = [rnd.gauss(0, 1) for _ in range(3)]
+        a.vel = [rnd.gauss(0, 2) for _ in range(3)]
+        a.omega = [rnd.gauss(0, 1) for _ in range(3)]
+        a.sigma = [rnd.uniform(0, 900) for _ in range(4)]
+        b = copy.deepcopy(a)
+        b.__class__ = FastQuad
+        for _ in range(200):                                # includes touchdowns
+            s = [rnd.uniform(100, 870) for _ in range(4)]
+            a.step(s)
+            b.step(s)
+            for att in ("pos", "vel", "q", "omega", "sigma", "specific_force", "on_ground",
+                        "impact_speed"):
+                assert getattr(a, att) == getattr(b, att), att
+
+
+@pytest.mark.parametrize("dither", [True, False])
+def test_fast_controller_is_bit_identical(dither):
+    rnd = random.Random(4)
+    g = design_gains(P)
+    a = LQRController(g, dither=dither)
+    b = LQRController(g, dither=dither)
+    b.__class__ = FastLQRController
+    b.mixer.__class__ = FastMixer
+    for k in range(5000):
+        sig = 3.0 if k % 7 == 0 else 0.3                  # some requests saturate the motors
+        x = [rnd.gauss(0, sig) for _ in range(12)]
+        r = Reference(pos=[rnd.gauss(0, 1) for _ in range(3)],
+                      vel=[rnd.gauss(0, 1) for _ in range(3)],
+                      acc=[rnd.gauss(0, 3) for _ in range(3)], yaw=rnd.uniform(-4, 4),
+                      yaw_rate=rnd.gauss(0, 1))
+        assert a.step(x, r) == b.step(x, r)
+        assert a.u == b.u and a.saturated == b.saturated and a.mixer._res == b.mixer._res
+    with pytest.raises(ValueError):
+        b.step([math.nan] * 12, Reference())
+
+
+def test_fast_classes_fly_the_same_flight():
+    wa, ca = _demo_world(n=2, plan="box")
+    wb, cb = _demo_world(n=2, plan="box")
+    speed_up_world(wb)
+    assert type(wb.vehicles[0].quad) is FastQuad
+    CoSim(wa, ca, commander_period=0.2).run(14.0, stop_when_done=False)
+    CoSim(wb, cb, commander_period=0.2).run(14.0, stop_when_done=False)
+    assert world_fingerprints(wa) == world_fingerprints(wb)
+
+
+# --------------------------------------------------------------- entry points, errors
+def test_make_cosim_and_worker_counts():
+    w, c = _demo_world(n=2)
+    assert isinstance(make_cosim(w, c, workers=1), CoSim)
+    sim = make_cosim(w, c, workers=2)
+    try:
+        assert isinstance(sim, ParallelCoSim) and sim.workers == 2
+    finally:
+        sim.close()
+    assert shard_vehicles(5, 2) == [[0, 1, 2], [3, 4]]
+    assert shard_vehicles(2, 8) == [[0], [1]]
+    assert 1 <= default_workers(100) <= 100 and default_workers(1) == 1
+    if available_cpus() >= 2:
+        # Few vehicles per worker: every worker needs an idle CPU; many: one idle CPU will do.
+        assert default_workers(2, idle=2.0) == 2 and default_workers(2, idle=1.5) == 1
+        assert default_workers(100, idle=1.2) == 2 and default_workers(100, idle=0.5) == 1
+        assert default_workers(2, idle=None) == 2          # unknown load: one per CPU
+
+
+def test_refusals():
+    w, c = _demo_world(n=2)
+    with ParallelCoSim(w, c, workers=2) as sim:
+        with pytest.raises(ValueError, match="hooks"):
+            sim.run(1.0, hooks=lambda t: None)
+    with pytest.raises(ValueError, match="latency"):
+        w2 = World(WorldConfig(n=2, mocap=MocapConfig(latency=0.0)))
+        ParallelCoSim(w2, [], workers=2)
+
+
+def test_a_failing_worker_is_reported():
+    w, c = _demo_world(n=2)
+
+    def log_factory(name):
+        if name == "follower":          # built in the worker process
+            raise RuntimeError("disk full")
+
+    sim = ParallelCoSim(w, c, log_factory=log_factory, workers=2)
+    with pytest.raises(WorkerError, match="disk full"):
+        sim.run(1.0)
+    sim.close()
+
+
+def test_fast_classes_under_injected_faults(tmp_path):
+    """Motor, gust and mass faults change the airframe mid-flight: the fast classes
+    follow (run_parallel falls back to one process when faults are injected)."""
+    inj = ["motor_weak:vehicle=2,motor=1,scale=0.85,at=12", "gust:vehicle=1,fx=1.5,at=14,for=2",
+           "mass:vehicle=2,scale=0.9,at=16"]
+    a = run_demo(DemoOptions(plan="box", duration=22.0, out=str(tmp_path / "a"), plots=False,
+                             inject=inj))
+    run_parallel(DemoOptions(plan="box", duration=22.0, out=str(tmp_path / "b"), plots=False,
+                             inject=inj), workers=2)
+    assert len(a["faults"]) == 4
+    assert _same_logs(tmp_path / "a", tmp_path / "b") == []
