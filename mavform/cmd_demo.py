@@ -42,6 +42,9 @@ def register(sub) -> None:
                         "(make one: head -c 32 /dev/urandom > FILE)")
     p.add_argument("--no-deadman", action="store_true",
                    help="no fleet-commander heartbeat (the stations' dead-man timer)")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="processes for the co-simulation (default: one per idle CPU, at most "
+                        "one per vehicle); the flight is identical whatever N")
     p.add_argument("--json", action="store_true", help="print only one JSON object on stdout")
     p.set_defaults(func=run)
 
@@ -80,7 +83,10 @@ def run(args) -> int:
     opts = DemoOptions(plan=args.plan, fleet=args.fleet, vehicles=args.vehicles,
                        duration=args.duration, integral=args.integral, mass_error=args.mass_error,
                        seed=args.seed, out=args.out, plots=not args.no_plots,
-                       inject=list(args.inject), deadman=not args.no_deadman, signing_key=key)
+                       inject=list(args.inject), deadman=not args.no_deadman, signing_key=key,
+                       workers=args.workers)
+    if args.workers is not None and args.workers < 1:
+        raise CliError(f"--workers must be >= 1, got {args.workers}", 2)
     err = Console(stderr=True)
     with Progress(TextColumn("[bold]flying[/]"), BarColumn(), TextColumn("{task.description}"),
                   TimeElapsedColumn(), console=err, transient=True, disable=args.json) as prog:

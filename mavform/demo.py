@@ -48,6 +48,7 @@ class DemoOptions:
     bus_timeout: float = 1.0
     vehicle_fence: bool = True                      # vehicles' own geofence box
     signing_key: bytes | str | None = None          # 32 bytes, or a key file
+    workers: int | None = None                      # processes; None = one per idle CPU
     station: dict = field(default_factory=dict)     # StationConfig overrides
 
 
@@ -150,8 +151,17 @@ def run_demo(opts: DemoOptions, progress: Callable[[float, float], None] | None 
         logs[name] = VehicleLogWriter(out, name)
         return logs[name]
 
-    sim = CoSim(world, cfgs, log_factory=log_factory,
-                commander_period=0.2 if opts.deadman else None, signing_key=key)
+    if specs:
+        # Fault injection reaches into every vehicle: it runs in one process.
+        sim = CoSim(world, cfgs, log_factory=log_factory,
+                    commander_period=0.2 if opts.deadman else None, signing_key=key)
+    else:
+        from .parallel import make_cosim
+
+        # One process per idle CPU (the shards run in lockstep); the flight is bit for bit
+        # the same whatever the count (tests/test_parallel.py).
+        sim = make_cosim(world, cfgs, log_factory=log_factory, workers=opts.workers,
+                         commander_period=0.2 if opts.deadman else None, signing_key=key)
     injector = None
     if specs:
         from .faults import FaultInjector
