@@ -74,3 +74,11 @@ def test_demo_cli_json_and_bad_input(tmp_path):
                             str(tmp_path / "bad")], capture_output=True, text=True, timeout=120)
         assert r.returncode != 0
         assert needle in r.stderr and "Traceback" not in r.stderr
+
+
+def test_five_vehicles_in_a_v_fly_without_collision(tmp_path):
+    s = run_demo(DemoOptions(vehicles=5, plan="box", duration=35.0, out=str(tmp_path),
+                             plots=False, seed=2))
+    assert s["vehicles"] == 5 and s["collisions"] == 0
+    assert s["min_separation_m"] >= 0.6
+    assert s["follower_rms_m"] <= 0.10
