@@ -198,7 +198,7 @@ def bench_mavlink() -> list[dict]:
 def bench_cosim() -> list[dict]:
     import bench_cosim as bc
 
-    from mavform.parallel import default_workers
+    from mavform.parallel import default_workers, idle_cpus
 
     rows = []
     if QUICK:
@@ -210,8 +210,10 @@ def bench_cosim() -> list[dict]:
     per_vehicle = {}
     for n, workers, reps in plan:
         for w in workers:
-            runs = [bc.measure(n, w, warm if n < 100 else 5.0, win if n < 100 else 3.0)
-                    for _ in range(reps)]
+            runs, idles = [], []
+            for _ in range(reps):
+                idles.append(idle_cpus())
+                runs.append(bc.measure(n, w, warm if n < 100 else 5.0, win if n < 100 else 3.0))
             rtf = statistics.median(r["rtf"] for r in runs)
             cpu = statistics.median(r["cpu_ms_per_vehicle_s"] for r in runs)
             per_vehicle[(n, w)] = cpu
@@ -220,7 +222,8 @@ def bench_cosim() -> list[dict]:
             rows.append(row(f"co-sim real-time factor, {n} vehicle{'s' if n > 1 else ''}, {label}",
                             rtf, "x", bc.TARGETS.get(n), "ge",
                             note=f"{cpu:.1f} ms CPU per vehicle-second; {flying}/{n} in formation; "
-                                 f"runs {[round(r['rtf'], 2) for r in runs]}"))
+                                 f"runs {[round(r['rtf'], 2) for r in runs]}; idle CPUs before "
+                                 f"{[None if i is None else round(i, 1) for i in idles]}"))
             print(f"    {rows[-1]['name']}: x{rtf:.2f}", file=sys.stderr)
     for n in sorted({n for n, _ in per_vehicle}):
         rows.append(row(f"co-sim CPU per vehicle and simulated second, N={n}",
@@ -234,18 +237,18 @@ def bench_cosim() -> list[dict]:
 # ----------------------------------------------------------------------------- demo
 def bench_demo() -> list[dict]:
     from mavform.demo import DemoOptions, run_demo
-    from mavform.parallel import run_parallel
+    from mavform.parallel import idle_cpus, run_parallel
 
     reps = 1 if QUICK else 3
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for label, fn in (("one process (mavform demo today)", lambda o: run_demo(o)),
-                          ("2 processes (mavform.parallel, fast classes)",
-                           lambda o: run_parallel(o, workers=2)),
-                          ("automatic (mavform.parallel, workers by idle CPUs)",
-                           lambda o: run_parallel(o, workers=None))):
-            walls, totals, sim = [], [], None
+        for label, fn in (("one process (--workers 1)", lambda o: run_parallel(o, workers=1)),
+                          ("2 processes (--workers 2)", lambda o: run_parallel(o, workers=2)),
+                          ("automatic (mavform demo's default: workers by idle CPUs)",
+                           lambda o: run_demo(o))):
+            walls, totals, sim, idles = [], [], None, []
             for k in range(reps):
+                idles.append(idle_cpus())
                 t0 = time.perf_counter()
                 s = fn(DemoOptions(plan="box", out=str(Path(tmp) / f"d{len(rows)}{k}"), seed=3,
                                    plots=False))
@@ -256,7 +259,8 @@ def bench_demo() -> list[dict]:
                             statistics.median(walls), "s", 5.0, "le",
                             note=f"{sim:.1f} s simulated; whole call incl. analysis "
                                  f"{statistics.median(totals):.2f} s; runs "
-                                 f"{[round(w, 2) for w in walls]}"))
+                                 f"{[round(w, 2) for w in walls]}; idle CPUs before each "
+                                 f"{[None if i is None else round(i, 1) for i in idles]}"))
             print(f"    {rows[-1]['name']}: {rows[-1]['value']:.2f} s", file=sys.stderr)
     return rows
 

@@ -93,7 +93,10 @@ NUMPY_PAIRS = 12
 #: other shard is usually a few microseconds away, and waking a blocked process costs more.
 SPIN_S = 50e-6
 #: Exchange through shared memory (x86) instead of pipes, and how long a barrier spins
-#: on it before it sleeps in 20 us steps (when every worker has an idle CPU; else 0).
+#: on it before it sleeps in 20 us steps (when every worker has an idle CPU and fewer
+#: than COARSE_PER_WORKER vehicles; else 0). Measured on the 2-vCPU VM: the demo
+#: (1 vehicle per worker) 5.4-6.0 s without spinning, 4.4-5.1 s with 0.5 ms; 100
+#: vehicles (50 per worker) 6.3 s per 2 simulated seconds without, 8.1 s with.
 SHARED_MEMORY = True
 SPIN_BOARD_S = 500e-6
 #: Time tolerance of the MOCAP schedule (as sitl.sensors.T_EPS).
@@ -841,9 +844,11 @@ class ParallelCoSim:
 
         ctx = mp.get_context("fork")
         # Spin briefly at barriers only when every worker has an idle CPU (else it steals
-        # the CPU the other shard needs).
-        spin = SPIN_S if (idle is None and k <= available_cpus()) or \
-            (idle is not None and idle + 0.35 >= k) else 0.0
+        # the CPU the other shard needs) and the shards are small (short windows, where a
+        # wake-up's latency counts; with long windows, spinning only slows the other vCPU).
+        spin = SPIN_S if n / k < COARSE_PER_WORKER and (
+            (idle is None and k <= available_cpus()) or (idle is not None and idle + 0.35 >= k)
+        ) else 0.0
         board = _Board(k, max(1 << 16, 4096 * n)) if SHARED_MEMORY and _Board.supported() \
             else None
         spin_b = SPIN_BOARD_S if spin else 0.0
@@ -1005,10 +1010,12 @@ def make_cosim(world, stations, log_factory: Callable | None = None, workers: in
 def run_parallel(opts, progress: Callable[[float, float], None] | None = None,
                  workers: int | None = None) -> dict:
     """:func:`mavform.demo.run_demo` on ``workers`` processes (None = automatic): the same
-    flight, log, figures and results dictionary, faster.
+    flight, log, figures and results dictionary. With fault injection the demo runs
+    in one process.
 
-    Until ``run_demo`` takes a ``workers`` option itself, this swaps its co-simulation
-    class for :func:`make_cosim` for the duration of the call (not thread-safe).
+    ``run_demo`` takes the count as ``DemoOptions.workers``; with an older
+    ``run_demo`` without it, this swaps its co-simulation class for
+    :func:`make_cosim` for the duration of the call (not thread-safe).
     """
     import dataclasses
 

@@ -51,7 +51,7 @@ def box_pair(tmp_path_factory):
     """The 60 s box demo (seed 3, as tests/test_demo.py) in one process and on two."""
     a = tmp_path_factory.mktemp("single")
     b = tmp_path_factory.mktemp("parallel")
-    sa = run_demo(DemoOptions(plan="box", out=str(a), seed=3, plots=False))
+    sa = run_demo(DemoOptions(plan="box", out=str(a), seed=3, plots=False, workers=1))
     sb = run_parallel(DemoOptions(plan="box", out=str(b), seed=3, plots=False), workers=2)
     return sa, sb, a, b
 
@@ -267,14 +267,21 @@ def test_a_failing_worker_is_reported():
     sim.close()
 
 
-def test_fast_classes_under_injected_faults(tmp_path):
-    """Motor, gust and mass faults change the airframe mid-flight: the fast classes
-    follow (run_parallel falls back to one process when faults are injected)."""
-    inj = ["motor_weak:vehicle=2,motor=1,scale=0.85,at=12", "gust:vehicle=1,fx=1.5,at=14,for=2",
-           "mass:vehicle=2,scale=0.9,at=16"]
-    a = run_demo(DemoOptions(plan="box", duration=22.0, out=str(tmp_path / "a"), plots=False,
-                             inject=inj))
-    run_parallel(DemoOptions(plan="box", duration=22.0, out=str(tmp_path / "b"), plots=False,
-                             inject=inj), workers=2)
-    assert len(a["faults"]) == 4
-    assert _same_logs(tmp_path / "a", tmp_path / "b") == []
+def test_fast_classes_under_injected_faults():
+    """Motor, gust and mass faults change the airframe mid-flight; the fast classes
+    follow them (the demo runs fault injection in one process, with the plain classes)."""
+    from mavform.faults import FaultInjector, parse_faults
+
+    inj = ["motor_weak:vehicle=2,motor=1,scale=0.85,at=8", "gust:vehicle=1,fx=1.5,at=9,for=2",
+           "mass:vehicle=2,scale=0.9,at=10"]
+    fps = []
+    for fast in (False, True):
+        w, c = _demo_world(n=2, plan="box")
+        if fast:
+            speed_up_world(w)
+        sim = CoSim(w, c, commander_period=0.2)
+        injector = FaultInjector(parse_faults(inj), w, sim, seed=0)
+        sim.run(13.0, stop_when_done=False, hooks=injector.step)
+        assert len(injector.applied) == 4
+        fps.append(world_fingerprints(w))
+    assert fps[0] == fps[1]
