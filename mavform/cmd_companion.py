@@ -691,7 +691,7 @@ class CompanionSession:
             r = core.rates
             self.mav.set_attitude_target_send(int(t * 1e3) & 0xFFFFFFFF, ts, 1, 128,
                                               (1.0, 0.0, 0.0, 0.0), r[0], r[1], r[2],
-                                              core.thrust, (0.0, 0.0, 0.0))
+                                              core.thrust)
         self.sent += 1
 
     def _tick(self, k: int, td: float, t: float) -> None:

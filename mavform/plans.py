@@ -357,15 +357,8 @@ def plan_from_dict(d: Mapping[str, Any], source: str = "<plan>") -> Plan:
     if not isinstance(d, Mapping):
         raise ValueError(f"{source}: expected a table at the top level")
     _check_keys(d, ("plan", "waypoint", "geofence", "capture_volume"), "", source)
-    head = d.get("plan", {})
-    if not isinstance(head, Mapping):
-        raise ValueError(f"{source}: plan: must be a table ([plan])")
-    _check_keys(head, ("name", "description", "speed", "hold", "yaw", "accel", "yaw_rate",
-                       "yaw_accel"), "plan", source)
-    kw: dict[str, Any] = {}
-    for key in ("name", "description"):
-        if key in head:
-            kw[key] = _string(head[key], f"plan.{key}", source)
+    head, kw = _head_table(d, "plan", ("name", "description", "speed", "hold", "yaw", "accel",
+                                       "yaw_rate", "yaw_accel"), source)
     if "speed" in head:
         kw["speed"] = _positive(head["speed"], "plan.speed", source, "m/s")
     if "hold" in head:
@@ -379,16 +372,8 @@ def plan_from_dict(d: Mapping[str, Any], source: str = "<plan>") -> Plan:
     if "yaw_accel" in head:
         kw["yaw_accel"] = math.radians(
             _positive(head["yaw_accel"], "plan.yaw_accel", source, "deg/s^2"))
-    if "waypoint" not in d:
-        raise ValueError(f"{source}: waypoint: missing; a plan needs at least one [[waypoint]]")
-    raw = d["waypoint"]
-    if not isinstance(raw, list) or not raw:
-        raise ValueError(f"{source}: waypoint: must be a non-empty array of tables ([[waypoint]])")
     wps = []
-    for i, w in enumerate(raw):
-        where = f"waypoint[{i}]"
-        if not isinstance(w, Mapping):
-            raise ValueError(f"{source}: {where}: must be a table")
+    for where, w in _table_array(d, "waypoint", "plan", source):
         _check_keys(w, ("pos", "speed", "hold", "yaw"), where, source)
         if "pos" not in w:
             raise ValueError(f"{source}: {where}.pos: missing (NED position in m, [x, y, z])")
@@ -603,14 +588,7 @@ def fleet_from_dict(d: Mapping[str, Any], source: str = "<fleet>",
     if not isinstance(d, Mapping):
         raise ValueError(f"{source}: expected a table at the top level")
     _check_keys(d, ("fleet", "vehicle", "separation", "geofence", "capture_volume"), "", source)
-    head = d.get("fleet", {})
-    if not isinstance(head, Mapping):
-        raise ValueError(f"{source}: fleet: must be a table ([fleet])")
-    _check_keys(head, ("name", "description", "plan"), "fleet", source)
-    kw: dict[str, Any] = {}
-    for key in ("name", "description"):
-        if key in head:
-            kw[key] = _string(head[key], f"fleet.{key}", source)
+    head, kw = _head_table(d, "fleet", ("name", "description", "plan"), source)
     fleet_plan = _string(head["plan"], "fleet.plan", source) if "plan" in head else None
     sep = d.get("separation", {})
     if not isinstance(sep, Mapping):
@@ -625,16 +603,8 @@ def fleet_from_dict(d: Mapping[str, Any], source: str = "<fleet>",
         _box(d["capture_volume"], "capture_volume", source) if "capture_volume" in d else None)
     if kw["geofence"] is not None and kw["capture_volume"] is not None:
         _check_fence_in_volume(kw["geofence"], kw["capture_volume"], source)
-    if "vehicle" not in d:
-        raise ValueError(f"{source}: vehicle: missing; a fleet needs at least one [[vehicle]]")
-    raw = d["vehicle"]
-    if not isinstance(raw, list) or not raw:
-        raise ValueError(f"{source}: vehicle: must be a non-empty array of tables ([[vehicle]])")
     vehicles = []
-    for i, v in enumerate(raw):
-        where = f"vehicle[{i}]"
-        if not isinstance(v, Mapping):
-            raise ValueError(f"{source}: {where}: must be a table")
+    for where, v in _table_array(d, "vehicle", "fleet", source):
         _check_keys(v, ("name", "system_id", "body", "role", "follows", "offset", "offset_frame",
                         "start", "plan"), where, source)
         for key in ("name", "system_id", "body", "role"):
@@ -690,6 +660,38 @@ def _read_toml(path: Path, what: str) -> dict:
         raise ValueError(f"{path}: not UTF-8 text") from None
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML ({exc})") from None
+
+
+def _head_table(d: Mapping, key: str, allowed: Sequence[str],
+                source: str) -> tuple[Mapping, dict[str, Any]]:
+    """The optional head table ``[key]`` of a file (checked against ``allowed``) and the
+    keyword arguments of its ``name`` and ``description``."""
+    head = d.get(key, {})
+    if not isinstance(head, Mapping):
+        raise ValueError(f"{source}: {key}: must be a table ([{key}])")
+    _check_keys(head, allowed, key, source)
+    kw: dict[str, Any] = {}
+    for k in ("name", "description"):
+        if k in head:
+            kw[k] = _string(head[k], f"{key}.{k}", source)
+    return head, kw
+
+
+def _table_array(d: Mapping, key: str, owner: str, source: str) -> list[tuple[str, Mapping]]:
+    """The required, non-empty array of tables ``[[key]]`` as ``(where, table)`` pairs,
+    ``where`` being ``key[i]`` for error messages."""
+    if key not in d:
+        raise ValueError(f"{source}: {key}: missing; a {owner} needs at least one [[{key}]]")
+    raw = d[key]
+    if not isinstance(raw, list) or not raw:
+        raise ValueError(f"{source}: {key}: must be a non-empty array of tables ([[{key}]])")
+    out = []
+    for i, t in enumerate(raw):
+        where = f"{key}[{i}]"
+        if not isinstance(t, Mapping):
+            raise ValueError(f"{source}: {where}: must be a table")
+        out.append((where, t))
+    return out
 
 
 def _check_keys(table: Mapping, allowed: Sequence[str], where: str, source: str) -> None:

@@ -93,7 +93,7 @@ async def run(args) -> None:
 
     plan = load_plan(args.plan, args.half)
     clock = common.PlanClock(args.sim_speed)
-    sdk, system = await common.connect(args.connect, args.timeout, NAME)
+    sdk, system = await common.connect(args.connect, args.timeout, NAME, args.signing_key)
     STATE.update(sdk=sdk, system=system)
     action, tel, off = ActionAsync(system), TelemetryAsync(system), OffboardAsync(system)
     await common.wait_ready(tel, args.timeout * 3, NAME)
@@ -129,6 +129,7 @@ def parse_args(argv=None):
     p.add_argument("--sim-speed", type=float, default=1.0, metavar="F",
                    help="the simulator's --speed: the plan runs F times faster than wall time")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    common.add_signing_argument(p)
     args = p.parse_args(argv)
     if not 2.0 < args.rate <= 100.0:
         p.error(f"--rate must be in (2, 100] Hz, got {args.rate}")

@@ -9,7 +9,10 @@ safety path in one place:
   ``abort`` coroutine runs (land and wait for the touchdown), then the process
   exits 130 (interrupted), 1 (error, one line on stderr) or 0. A second Ctrl-C
   during the landing gives up at once and leaves the vehicle to its failsafes.
-* :func:`connect` returns a connected autopilot or raises a one-line error.
+* :func:`connect` returns a connected autopilot or raises a one-line error. With
+  ``--signing-key FILE`` (:func:`add_signing_argument`) MAVSDK talks through a
+  MAVLink 2 signing relay (:mod:`mavform.signproxy`) in a thread of this process:
+  MAVSDK itself cannot sign.
 * :func:`wait_ready` waits for a local position and the arming checks: what a
   MOCAP-only PX4 can give (it has no global position; MAVSDK's
   ``health_all_ok`` would wait forever).
@@ -40,21 +43,67 @@ def say(name: str, text: str) -> None:
     print(f"{name}: {text}", file=sys.stderr, flush=True)
 
 
-async def connect(url: str, timeout: float = 10.0, name: str = "offboard"):
-    """``(Mavsdk, System)`` for the first autopilot on ``url`` (MAVSDK URL form)."""
+#: Signing relays started by :func:`connect`, by vehicle URL (see :func:`release_link`).
+RELAYS: dict = {}
+
+
+def add_signing_argument(p) -> None:
+    """The ``--signing-key FILE`` flag every script has."""
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing with this 32-byte key (the vehicle's): MAVSDK cannot "
+                        "sign, so an in-process relay (mavform.signproxy) verifies the vehicle's "
+                        "frames and signs MAVSDK's; MAVSDK talks to it on 127.0.0.1")
+
+
+def start_relay(url: str, key_file: str, name: str):
+    """A started :class:`mavform.signproxy.SigningRelay` for the vehicle on ``url``."""
+    from mavform.link import load_signing_key
+    from mavform.signproxy import SigningRelay
+
+    try:
+        key = load_signing_key(key_file)
+        relay = SigningRelay(url, key, log=lambda text: say(name, f"signing relay: {text}"))
+    except ValueError as exc:
+        raise ScriptError(f"--signing-key: {exc}") from None
+    RELAYS[url] = relay
+    return relay
+
+
+def release_link(url: str) -> None:
+    """Stop the signing relay of ``url`` (if any), freeing the vehicle's port."""
+    relay = RELAYS.pop(url, None)
+    if relay is not None:
+        relay.close()
+
+
+async def connect(url: str, timeout: float = 10.0, name: str = "offboard",
+                  signing_key: str | None = None):
+    """``(Mavsdk, System)`` for the first autopilot on ``url`` (MAVSDK URL form).
+
+    With ``signing_key`` (a key file), MAVSDK talks to a signing relay on 127.0.0.1,
+    which runs in a thread of this process and talks signed to the vehicle on ``url``.
+    """
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 
+    relay = start_relay(url, signing_key, name) if signing_key else None
     sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     try:
-        await sdk.add_any_connection(url)
+        await sdk.add_any_connection(relay.client_url if relay else url)
     except Exception as exc:
         sdk.destroy()
+        release_link(url)
         raise ScriptError(f"cannot open {url}: {exc}") from None
+    if relay is not None:
+        relay.start()
     system = await sdk.first_autopilot(timeout_s=timeout)
     if system is None:
         sdk.destroy()
-        raise ScriptError(f"no autopilot on {url} within {timeout:g} s")
-    say(name, f"connected to an autopilot on {url}")
+        why = relay.summary() if relay is not None else ""
+        release_link(url)
+        raise ScriptError(f"no autopilot on {url} within {timeout:g} s" +
+                          (f" ({why})" if why else ""))
+    say(name, f"connected to an autopilot on {url}" +
+        (" (MAVLink signing through the in-process relay)" if relay else ""))
     return sdk, system
 
 
@@ -86,15 +135,34 @@ async def wait_ready(tel, timeout: float = 30.0, name: str = "offboard") -> None
     say(name, "vehicle ready (local position ok, armable)")
 
 
+async def act(coro, what: str):
+    """Await a MAVSDK action; a failure becomes a one-line :class:`ScriptError`.
+
+    A timeout without ``--signing-key`` says that the vehicle may require signing
+    (a PX4 with a key drops unsigned commands and parameter writes without a reply).
+    """
+    from mavsdk.asyncio.plugins.action import ActionError
+
+    try:
+        return await coro
+    except ActionError as exc:
+        result = getattr(exc.result, "name", str(exc.result))
+        hint = ""
+        if result in ("TIMEOUT", "PARAMETER_ERROR") and not RELAYS:
+            hint = (": no reply from the vehicle (if it requires MAVLink 2 signing, "
+                    "give --signing-key FILE)")
+        raise ScriptError(f"{what} failed: {result}{hint}") from None
+
+
 async def arm_and_takeoff(action, tel, altitude: float, timeout: float = 30.0,
                           name: str = "offboard") -> tuple:
     """Arm, take off to ``altitude`` m above where the vehicle stands; returns the
     ground position (n, e, d)."""
     ground, _ = await position_velocity(tel)
-    await action.set_takeoff_altitude(float(altitude))
-    await action.arm()
+    await act(action.set_takeoff_altitude(float(altitude)), "setting MIS_TAKEOFF_ALT")
+    await act(action.arm(), "arming")
     say(name, "armed")
-    await action.takeoff()
+    await act(action.takeoff(), "takeoff")
     say(name, f"taking off to {altitude:.2f} m")
     target = ground[2] - altitude
     await first(tel.subscribe_position_velocity_ned(),

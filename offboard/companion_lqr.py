@@ -55,14 +55,15 @@ async def run(args) -> None:
     cfg = CompanionConfig(
         connect=mavlink_url(args.connect), output=args.output, gains=args.gains,
         integral=args.integral, duration=args.duration, hold=args.hold, offboard=True,
-        on_exit="land", wait_landed=True, quiet=args.quiet, cpus=args.cpu, fifo=args.fifo)
+        on_exit="land", wait_landed=True, quiet=args.quiet, cpus=args.cpu, fifo=args.fifo,
+        signing_key=args.signing_key)
     try:
         session = CompanionSession(cfg, log=None if args.quiet else (lambda t: say(NAME, t)))
     except ValueError as exc:              # gain file, flags
         raise ScriptError(str(exc)) from None
 
     # Phase 1: MAVSDK takes off.
-    sdk, system = await common.connect(args.connect, args.timeout, NAME)
+    sdk, system = await common.connect(args.connect, args.timeout, NAME, args.signing_key)
     STATE.update(sdk=sdk, system=system)
     action, tel = ActionAsync(system), TelemetryAsync(system)
     await common.wait_ready(tel, args.timeout * 3, NAME)
@@ -71,6 +72,7 @@ async def run(args) -> None:
         pos, _ = await common.position_velocity(tel)
         session.cfg.hold = (pos[0], pos[1], ground[2] - args.altitude)
     sdk.destroy()
+    common.release_link(args.connect)      # the signing relay, if any: the companion signs itself
     STATE.clear()
     say(NAME, "MAVSDK released the link; the companion takes over")
 
@@ -125,6 +127,7 @@ def parse_args(argv=None):
     p.add_argument("--timeout", type=float, default=10.0, metavar="S")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--json", action="store_true", help="print the companion's summary on stdout")
+    common.add_signing_argument(p)
     args = p.parse_args(argv)
     if not 0.3 <= args.altitude <= 10:
         p.error(f"--altitude must be in [0.3, 10] m, got {args.altitude}")

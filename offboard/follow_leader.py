@@ -53,10 +53,12 @@ async def run(args) -> None:
 
     plan = None if args.leader_plan == "none" else box_flight.load_plan(args.leader_plan, args.half)
     clock = common.PlanClock(args.sim_speed)
-    sdk_l, sys_l = await common.connect(args.leader, args.timeout, NAME + " (leader)")
+    sdk_l, sys_l = await common.connect(args.leader, args.timeout, NAME + " (leader)",
+                                          args.signing_key)
     STATE["sdks"].append(sdk_l)
     STATE["systems"].append(sys_l)
-    sdk_f, sys_f = await common.connect(args.follower, args.timeout, NAME + " (follower)")
+    sdk_f, sys_f = await common.connect(args.follower, args.timeout, NAME + " (follower)",
+                                          args.signing_key)
     STATE["sdks"].append(sdk_f)
     STATE["systems"].insert(0, sys_f)         # the follower lands first on abort
     act_l, tel_l, off_l = ActionAsync(sys_l), TelemetryAsync(sys_l), OffboardAsync(sys_l)
@@ -204,6 +206,7 @@ def parse_args(argv=None):
     p.add_argument("--sim-speed", type=float, default=1.0, metavar="F",
                    help="the simulator's --speed (plan and follower clocks run F x wall time)")
     p.add_argument("--json", action="store_true", help="print the follower's error summary")
+    common.add_signing_argument(p)
     args = p.parse_args(argv)
     if args.leader == args.follower:
         p.error("--leader and --follower must be different connections")

@@ -153,7 +153,7 @@ async def run(args) -> None:
         frames = mocap_frames(args.source, args.axes)
     else:
         raise ScriptError(f"--source must be bus or motioncapture:SYSTEM:HOST, got {args.source!r}")
-    sdk, system = await common.connect(args.connect, args.connect_timeout, NAME)
+    sdk, system = await common.connect(args.connect, args.connect_timeout, NAME, args.signing_key)
     STATE.update(sdk=sdk, system=system)
     stats = {"frames": 0, "sent": 0, "t_valid": time.time(), "t0": time.time(),
              "latency_sum": 0.0, "latency_n": 0}
@@ -225,6 +225,7 @@ def parse_args(argv=None):
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--quiet", action="store_true", help="no periodic status")
     p.add_argument("--json", action="store_true", help="print counts on stdout at the end")
+    common.add_signing_argument(p)
     args = p.parse_args(argv)
     if not 1.0 <= args.rate <= 500.0:
         p.error(f"--rate must be in [1, 500] Hz, got {args.rate}")

@@ -29,7 +29,7 @@ async def run(args) -> None:
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
-    sdk, system = await common.connect(args.connect, args.timeout, NAME)
+    sdk, system = await common.connect(args.connect, args.timeout, NAME, args.signing_key)
     STATE.update(sdk=sdk, system=system)
     action, tel = ActionAsync(system), TelemetryAsync(system)
     await common.wait_ready(tel, args.timeout * 3, NAME)
@@ -80,6 +80,7 @@ def parse_args(argv=None):
                    help="connection timeout (s); readiness waits 3x this")
     p.add_argument("--sim-speed", type=float, default=1.0, metavar="F",
                    help="the simulator's --speed (the hover lasts --hover simulated seconds)")
+    common.add_signing_argument(p)
     args = p.parse_args(argv)
     if not 0.2 <= args.altitude <= 10.0:
         p.error(f"--altitude must be in [0.2, 10] m, got {args.altitude}")

@@ -62,7 +62,7 @@ DEFINITIONS: tuple[ParamDef, ...] = (
     _d("BAT_LOW_THR", REAL32, 0.15, 0.12, 0.5, "Low battery threshold (fraction)"),
     _d("BAT_CRIT_THR", REAL32, 0.07, 0.05, 0.5, "Critical battery threshold (fraction)"),
     _d("BAT_CAPACITY", REAL32, 2200.0, 100.0, 100000.0, "Battery capacity (mAh)"),
-    _d("GF_ACTION", INT32, 3, 0, 5, "Geofence action: 0 none, 1 warn, 2 hold, 3 return, 4 terminate, 5 land"),
+    _d("GF_ACTION", INT32, 2, 0, 5, "Geofence action: 0 none, 1 warn, 2 hold, 3 return, 4 terminate, 5 land"),
     _d("GF_MAX_HOR_DIST", REAL32, 0.0, 0.0, 10000.0, "Geofence radius from home (m), 0 = off"),
     _d("GF_MAX_VER_DIST", REAL32, 0.0, 0.0, 10000.0, "Geofence height above home (m), 0 = off"),
     _d("EKF2_EV_CTRL", INT32, 15, 0, 15, "External vision use: bit 0 hpos, 1 vpos, 2 vel, 3 yaw"),

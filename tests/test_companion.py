@@ -13,13 +13,14 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 
+import procs
 import pytest
+from procs import ROOT, Gcs, free_udp_port, python, stop
 from sitlproc import sitl
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -38,7 +39,6 @@ from mavform.companion import (
 from mavform.control import GainSet, LQRController, Reference, design_gains
 
 HOLD = (0.5, -1.0, -1.0)          # vehicle 0 starts at (0.5, -1, 0)
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 # ------------------------------------------------------------------ functional core
@@ -155,77 +155,12 @@ def test_flight_metrics_segments_and_settling():
 
 
 # ----------------------------------------------------------------------- end to end
-class Gcs(threading.Thread):
-    """Watches the vehicle on the simulator's GCS link (pymavlink), independently of
-    the companion: positions, modes, STATUSTEXTs."""
-
-    def __init__(self, port: int):
-        super().__init__(daemon=True)
-        self.m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250,
-                                            source_component=190, dialect="common")
-        self.pos: list[tuple[float, tuple]] = []
-        self.modes: list[tuple[float, str, bool]] = []
-        self.texts: list[tuple[float, str]] = []
-        self._halt = threading.Event()
-        self.start()
-
-    def run(self) -> None:
-        while not self._halt.is_set():
-            msg = self.m.recv_match(blocking=True, timeout=0.1)
-            if msg is None:
-                continue
-            t = time.monotonic()
-            ty = msg.get_type()
-            if ty == "LOCAL_POSITION_NED":
-                self.pos.append((t, (msg.x, msg.y, msg.z)))
-            elif ty == "HEARTBEAT" and msg.get_srcComponent() == 1:
-                self.modes.append((t, mavutil.mode_string_v10(msg), bool(msg.base_mode & 128)))
-            elif ty == "STATUSTEXT":
-                self.texts.append((t, msg.text))
-
-    def stop(self) -> None:
-        self._halt.set()
-        self.join(2)
-        self.m.close()
-
-    def mode(self) -> str | None:
-        return self.modes[-1][1] if self.modes else None
-
-    def wait(self, pred, timeout: float, what: str):
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            v = pred()
-            if v:
-                return v
-            time.sleep(0.05)
-        raise AssertionError(f"timed out waiting for {what}; modes {self.modes[-3:]}, "
-                             f"texts {[x[1] for x in self.texts[-5:]]}")
-
-    def t_mode(self, name: str, after: float = 0.0) -> float | None:
-        return next((t for t, m, _ in self.modes if m == name and t >= after), None)
-
-    def window(self, t0: float, t1: float) -> list[tuple]:
-        return [p for t, p in self.pos if t0 <= t <= t1]
-
-    def text_seen(self, part: str) -> bool:
-        return any(part in x for _, x in self.texts)
-
-
 def companion(port: int, *args: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "mavform", "companion", "--connect", f"udpin://127.0.0.1:{port}",
-         *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    return python("-m", "mavform", "companion", "--connect", f"udpin://127.0.0.1:{port}", *args)
 
 
 def finish(proc: subprocess.Popen, timeout: float = 60.0) -> tuple[int, str, str]:
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-        raise AssertionError(f"companion did not finish; stderr:\n{err}") from None
-    return proc.returncode, out, err
+    return procs.finish(proc, timeout, what="companion")
 
 
 def dist(a, b) -> float:
@@ -278,7 +213,7 @@ def test_companion_hover_then_step(output, reference):
             # The same, seen from the ground station's link.
             t_off = gcs.t_mode("OFFBOARD")
             assert t_off is not None
-            pts = gcs.pos
+            pts = gcs.pos[1]
             t_move = next(t for t, p in pts if t > t_off and abs(p[0] - HOLD[0]) > 0.03)
             hov = gcs.window(t_off + 1.5, t_move - 0.05)
             assert len(hov) > 250          # > 5 s at 50 Hz
@@ -290,7 +225,7 @@ def test_companion_hover_then_step(output, reference):
             time.sleep(max(0.0, t_exit + 1.5 - time.monotonic()))
             after = gcs.window(t_exit, t_exit + 1.5)
             assert after and max(dist(p, target2) for p in after) < 0.05
-            assert gcs.modes[-1][1:] == ("LOITER", True)
+            assert gcs.modes[1][-1][1:] == ("LOITER", True)
             assert not gcs.text_seen("Crash")
         finally:
             gcs.stop()
@@ -309,15 +244,13 @@ def test_killed_companion_vehicle_falls_back_and_holds():
                 proc.send_signal(signal.SIGKILL)      # no chance to say goodbye
                 t_kill = time.monotonic()
             finally:
-                if proc.poll() is None:
-                    proc.kill()
-                proc.communicate()
+                stop(proc, kill=True)
             gcs.wait(lambda: gcs.text_seen("External control lost"), 3, "fallback STATUSTEXT")
             gcs.wait(lambda: gcs.t_mode("LOITER", after=t_kill), 3, "HOLD after the kill")
             time.sleep(2.5)
             held = gcs.window(t_kill, t_kill + 2.5)
             assert len(held) > 80 and max(dist(p, HOLD) for p in held) < 0.1
-            assert gcs.modes[-1][2] is True and not gcs.text_seen("Crash")
+            assert gcs.armed(1) is True and not gcs.text_seen("Crash")
             assert t_off < t_kill
         finally:
             gcs.stop()
@@ -409,10 +342,10 @@ def test_follow_a_vehicle_on_the_bus_then_fleet_land_all():
             seen = []
             sub = bus.subscribe("state", callback=seen.append, vehicle="wing")
             t_off = gcs.wait(lambda: gcs.t_mode("OFFBOARD"), 30, "OFFBOARD")
-            gcs.wait(lambda: gcs.pos and dist(gcs.pos[-1][1], slot_a) < 0.03, 8, "slot a")
+            gcs.wait(lambda: gcs.last(1) and dist(gcs.last(1), slot_a) < 0.03, 8, "slot a")
             where["p"] = lead_b
             t_move = time.monotonic()
-            gcs.wait(lambda: dist(gcs.pos[-1][1], slot_b) < 0.03, 8, "slot b")
+            gcs.wait(lambda: dist(gcs.last(1), slot_b) < 0.03, 8, "slot b")
             time.sleep(1.0)
             held = gcs.window(time.monotonic() - 1.0, time.monotonic())
             assert max(dist(p, slot_b) for p in held) < 0.03
@@ -422,7 +355,7 @@ def test_follow_a_vehicle_on_the_bus_then_fleet_land_all():
             summary = json.loads(out)
             assert summary["exit"]["reason"].startswith("fleet command land_all")
             assert summary["exit"]["vehicle_mode"] == "LAND"
-            gcs.wait(lambda: gcs.modes[-1][2] is False, 15, "landed and disarmed")
+            gcs.wait(lambda: gcs.armed(1) is False, 15, "landed and disarmed")
             assert seen and seen[-1].name == "wing" and t_off < t_move
             sub.close()
         finally:
@@ -458,11 +391,8 @@ def test_bad_gain_files_one_line_nonzero(tmp_path):
 def test_missing_state_streams_one_line_nonzero():
     """An autopilot that answers (HEARTBEAT, COMMAND_ACK ACCEPTED) but streams no state
     (no estimator): one line naming what is missing, non-zero exit, nothing armed."""
-    port = _free_udp_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mavform", "companion", "--connect", f"udpin://127.0.0.1:{port}",
-         "--takeoff", "--hold", "0,0,-1", "--stream-timeout", "0.5", "--quiet"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    port = free_udp_port()
+    proc = companion(port, "--takeoff", "--hold", "0,0,-1", "--stream-timeout", "0.5", "--quiet")
     fake = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1,
                                       source_component=1, dialect="common")
     commands = []
@@ -488,14 +418,8 @@ def test_missing_state_streams_one_line_nonzero():
     assert 511 in commands and 400 not in commands     # asked for streams, never armed
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sk:
-        sk.bind(("127.0.0.1", 0))
-        return sk.getsockname()[1]
-
-
 def test_unreachable_autopilot_one_line_nonzero():
-    port = _free_udp_port()
+    port = free_udp_port()
     for url in (f"udpin://127.0.0.1:{port}", f"udpout://127.0.0.1:{port}"):
         rc, out, err = _run_cli("--connect", url, "--connect-timeout", "1", "--quiet", "--takeoff")
         assert rc == 1 and out == ""
@@ -519,7 +443,7 @@ def test_refusals_before_anything_moves():
             rc, out, err = finish(p, 20)
             assert rc == 1 and "not armed" in err and len(err.strip().splitlines()) == 1
             time.sleep(1.2)
-            assert gcs.modes and not any(armed for _, _, armed in gcs.modes)
-            assert "OFFBOARD" not in {m for _, m, _ in gcs.modes}
+            assert gcs.modes.get(1) and not gcs.was_armed(1)
+            assert "OFFBOARD" not in {m for _, m, _ in gcs.modes[1]}
         finally:
             gcs.stop()

@@ -12,17 +12,13 @@ station's log must be readable up to the last second before the kill.
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
 from broker import Broker
-from pymavlink import mavutil
+from procs import Gcs, python, stop, wait_for
 from sitlproc import sitl
 
 from mavform.flightlog import read_events_csv, read_log, read_vehicle_csv
@@ -31,68 +27,10 @@ COM_OF_LOSS_T = 1.0        # the simulator's default (PX4's)
 KEY = bytes(range(100, 132))
 
 
-class GcsListener:
-    """Everything both vehicles send on their GCS link, with the wall time it arrived."""
-
-    def __init__(self, port: int):
-        self.c = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250,
-                                            source_component=190)
-        self.texts: list[tuple[float, int, str]] = []      # (wall, sysid, text)
-        self.state: dict[int, dict] = {}                   # sysid -> armed, landed_state, mode
-        self.lock = threading.Lock()
-        self._stop = False
-        self.th = threading.Thread(target=self._run, daemon=True)
-        self.th.start()
-
-    def _run(self):
-        while not self._stop:
-            try:
-                m = self.c.recv_match(blocking=True, timeout=0.1)
-            except OSError:
-                return
-            if m is None or m.get_type() == "BAD_DATA":
-                continue
-            now = time.time()
-            sid = m.get_srcSystem()
-            with self.lock:
-                st = self.state.setdefault(sid, {"armed": None, "landed": None, "mode": None})
-                if m.get_type() == "STATUSTEXT":
-                    self.texts.append((now, sid, m.text))
-                elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
-                    st["armed"] = bool(m.base_mode & 128)
-                    st["mode"] = m.custom_mode
-                elif m.get_type() == "EXTENDED_SYS_STATE":
-                    st["landed"] = m.landed_state
-
-    def first_text(self, sysid: int, needle: str, after: float) -> float | None:
-        with self.lock:
-            for t, sid, text in self.texts:
-                if sid == sysid and t >= after and needle in text:
-                    return t
-        return None
-
-    def close(self):
-        self._stop = True
-        self.th.join(2)
-        self.c.close()
-
-
 def station(role, port, broker, log, key, *extra):
-    cmd = [sys.executable, "-m", "mavform", role, "--connect", f"udpin://127.0.0.1:{port}",
-           "--bus", broker.url, "--plan", "hover", "--log", str(log), "--quiet", "--json",
-           "--signing-key", str(key), *extra]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-
-
-def wait_for(pred, timeout, step=0.05):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(step)
-    return None
+    return python("-m", "mavform", role, "--connect", f"udpin://127.0.0.1:{port}", "--bus",
+                  broker.url, "--plan", "hover", "--log", str(log), "--quiet", "--json",
+                  "--signing-key", str(key), *extra)
 
 
 def in_mission(events_csv: Path) -> bool:
@@ -111,7 +49,7 @@ def test_sigkill_follower_station_mid_flight(tmp_path):
         extra = ["--bus", broker.url, "--start=0.5,0.5", "--start=-0.5,0.5",
                  "--signing-key", str(key)]
         with sitl(2, speed=1.0, vision="external", extra=extra) as s:
-            gcs = GcsListener(s["gcs"])
+            gcs = Gcs(s["gcs"], clock=time.time)     # wall time, as the logs
             lead = station("leader", s["api"], broker, log, key, "--duration", "26")
             follow = station("follower", s["api"] + 1, broker, log, key)
             try:
@@ -125,17 +63,14 @@ def test_sigkill_follower_station_mid_flight(tmp_path):
                 # The follower's vehicle: offboard-loss failsafe, then down and disarmed.
                 t_fs = wait_for(lambda: gcs.first_text(2, "offboard signal lost", t_kill), 10)
                 assert t_fs is not None, gcs.texts
-                landed = wait_for(lambda: gcs.state.get(2, {}).get("armed") is False
-                                  and gcs.state[2].get("landed") == 1, 30)
+                landed = wait_for(lambda: gcs.armed(2) is False and gcs.landed.get(2) == 1, 30)
                 t_down = time.time()
                 out_l, err_l = lead.communicate(timeout=90)
             finally:
-                for p in (lead, follow):
-                    if p.poll() is None:
-                        p.kill()
+                stop(lead, follow, kill=True)
                 gcs.close()
     assert t_fs - t_kill <= COM_OF_LOSS_T + 0.5, (t_fs - t_kill, gcs.texts)
-    assert landed, gcs.state
+    assert landed, (gcs.modes.get(2, [])[-3:], gcs.landed)
     texts2 = [x for t, sid, x in gcs.texts if sid == 2 and t >= t_kill]
     assert any("Landing detected" in x for x in texts2), texts2
     assert not any("Crash" in x for _, _, x in gcs.texts), gcs.texts
@@ -144,7 +79,7 @@ def test_sigkill_follower_station_mid_flight(tmp_path):
     assert lead.returncode == 0, err_l
     sl = json.loads(out_l)
     assert sl["phase"] == "done" and sl["failsafes"] == [], sl
-    assert gcs.state[1]["armed"] is False and gcs.state[1]["landed"] == 1
+    assert gcs.armed(1) is False and gcs.landed.get(1) == 1
     assert sl["signing"]["good"] > 100 and sl["signing"]["bad"] == 0
     # The killed station's log: readable (an unfinished last line is dropped), with its
     # rows up to the last second before the kill.

@@ -18,86 +18,17 @@ import threading
 import time
 
 import pytest
+from procs import ROOT, Gcs, finish, python, stop
 from sitlproc import sitl
-
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil
 
 pytest.importorskip("mavsdk.asyncio")
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OFFBOARD = os.path.join(ROOT, "offboard")
 SPEED = 3.0
 
 
-class Gcs(threading.Thread):
-    """Positions, modes and texts of every vehicle, from the simulator's GCS link."""
-
-    def __init__(self, port: int):
-        super().__init__(daemon=True)
-        self.m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250,
-                                            source_component=190, dialect="common")
-        self.pos: dict[int, list] = {}
-        self.modes: dict[int, list] = {}
-        self.texts: list[tuple[int, str]] = []
-        self._halt = threading.Event()
-        self.start()
-
-    def run(self) -> None:
-        while not self._halt.is_set():
-            msg = self.m.recv_match(blocking=True, timeout=0.1)
-            if msg is None:
-                continue
-            sid, ty, t = msg.get_srcSystem(), msg.get_type(), time.monotonic()
-            if ty == "LOCAL_POSITION_NED":
-                self.pos.setdefault(sid, []).append((t, (msg.x, msg.y, msg.z)))
-            elif ty == "HEARTBEAT" and msg.get_srcComponent() == 1:
-                self.modes.setdefault(sid, []).append(
-                    (t, mavutil.mode_string_v10(msg), bool(msg.base_mode & 128)))
-            elif ty == "STATUSTEXT":
-                self.texts.append((sid, msg.text))
-
-    def stop(self) -> None:
-        self._halt.set()
-        self.join(2)
-        self.m.close()
-
-    def last(self, sid: int = 1):
-        return self.pos[sid][-1][1] if self.pos.get(sid) else None
-
-    def armed(self, sid: int = 1) -> bool | None:
-        return self.modes[sid][-1][2] if self.modes.get(sid) else None
-
-    def was_armed(self, sid: int = 1) -> bool:
-        return any(a for _, _, a in self.modes.get(sid, []))
-
-    def visited(self, sid: int, point, tol: float) -> bool:
-        return any(math.dist(p, point) < tol for _, p in self.pos.get(sid, []))
-
-    def wait(self, pred, timeout: float, what: str):
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            v = pred()
-            if v:
-                return v
-            time.sleep(0.05)
-        raise AssertionError(f"timed out waiting for {what}")
-
-
 def script(name: str, *args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, os.path.join(OFFBOARD, name), *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-
-
-def finish(proc: subprocess.Popen, timeout: float) -> tuple[int, str, str]:
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-        raise AssertionError(f"{proc.args[1]} did not finish; stderr:\n{err[-3000:]}") from None
-    return proc.returncode, out, err
+    return python(os.path.join(OFFBOARD, name), *args)
 
 
 def ours(err: str, name: str) -> list[str]:
@@ -111,6 +42,7 @@ def test_help(name):
     p = subprocess.run([sys.executable, os.path.join(OFFBOARD, name), "--help"],
                        capture_output=True, text=True, timeout=30)
     assert p.returncode == 0 and ("--connect" in p.stdout or "--leader" in p.stdout)
+    assert "--signing-key FILE" in p.stdout and "MAVLink 2 signing" in p.stdout
 
 
 @pytest.mark.timeout(90)
@@ -179,7 +111,7 @@ def test_follow_leader_two_vehicles():
                 assert gcs.visited(1, corner, 0.05)
                 assert gcs.visited(2, (corner[0] - 1.0, corner[1], corner[2]), 0.1)
             assert gcs.armed(1) is False and gcs.armed(2) is False
-            assert not any("Crash" in t for _, t in gcs.texts)
+            assert not gcs.text_seen("Crash")
         finally:
             gcs.stop()
 
@@ -239,9 +171,7 @@ def test_mocap_forward_gives_the_vehicle_its_position():
             summary = json.loads(out)
             assert summary["sent"] > 50 and summary["frames"] >= summary["sent"]
         finally:
-            if p.poll() is None:
-                p.kill()
-                p.communicate()
+            stop(p, kill=True)
             halt.set()
             pub.join(2)
             bus.close()
@@ -278,27 +208,33 @@ def test_companion_lqr_flies_then_lands_and_ctrl_c_lands():
             assert rc == 130, err
             assert any("landed and disarmed" in ln for ln in ours(err, "companion_lqr"))
             assert gcs.armed(1) is False and abs(gcs.last(1)[2]) < 0.05
-            assert not any("Crash" in t for _, t in gcs.texts)
+            assert not gcs.text_seen("Crash")
         finally:
             gcs.stop()
 
 
 @pytest.mark.timeout(90)
-def test_mocap_only_flight_through_the_forwarder():
+@pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
+def test_mocap_only_flight_through_the_forwarder(signed, tmp_path):
     """A MOCAP-only vehicle (no position of its own) flies on what mocap_forward.py
     sends it: the simulator publishes its MOCAP on the bus, the forwarder takes body 1
-    to the vehicle over the GCS link, takeoff_hover.py flies over the API link."""
+    to the vehicle over the GCS link, takeoff_hover.py flies over the API link. Signed:
+    both scripts go through their signing relays (50 Hz vision, commands, telemetry)."""
     from broker import Broker
 
+    sign = ()
+    if signed:
+        (tmp_path / "k").write_bytes(KEY)
+        sign = ("--signing-key", str(tmp_path / "k"))
     with Broker() as broker, sitl(1, speed=1.0, vision="external",
-                                  extra=("--bus", broker.url, "--fleet-name", "fly")) as s:
+                                  extra=("--bus", broker.url, "--fleet-name", "fly", *sign)) as s:
         fwd = script("mocap_forward.py", "--connect", f"udpin://127.0.0.1:{s['gcs']}",
                      "--source", "bus", "--bus", broker.url, "--fleet", "fly", "--body", "1",
-                     "--quiet", "--json")
+                     "--quiet", "--json", *sign)
         try:
             rc, _, err = finish(script("takeoff_hover.py", "--connect",
                                        f"udpin://127.0.0.1:{s['api']}", "--hover", "4",
-                                       "--timeout", "10"), 60)
+                                       "--timeout", "10", *sign), 60)
             assert rc == 0, err
             worst = next(ln for ln in ours(err, "takeoff_hover") if "worst hover error" in ln)
             assert float(worst.split()[-2]) < 15.0
@@ -311,6 +247,8 @@ def test_mocap_only_flight_through_the_forwarder():
     summary = json.loads(s["stdout"])
     v = summary["vehicles"][0]
     assert not summary["crashes"] and not v["armed"] and v["landed"]
+    if signed:
+        assert summary["signing_refused"] == [0]
 
 
 def test_scripts_refuse_bad_input_with_one_line():
@@ -327,3 +265,80 @@ def test_scripts_refuse_bad_input_with_one_line():
                         "udpin://127.0.0.1:9", "--timeout", "1"], capture_output=True, text=True,
                        timeout=30)
     assert p.returncode == 1 and "no autopilot on udpin://127.0.0.1:9" in p.stderr
+
+
+# ------------------------------------------------------------------ MAVLink 2 signing
+KEY = bytes(range(7, 39))
+
+
+@pytest.mark.timeout(120)
+def test_takeoff_hover_signed_and_refused_without_the_key(tmp_path):
+    """``--signing-key``: MAVSDK flies a vehicle that requires signing through the
+    in-process relay; without the key the script stops with one line in bounded time."""
+    key = tmp_path / "lab.key"
+    key.write_bytes(KEY)
+    with sitl(1, speed=SPEED, extra=("--signing-key", str(key))) as s:
+        gcs = Gcs(s["gcs"])
+        try:
+            url = f"udpin://127.0.0.1:{s['api']}"
+            rc, _, err = finish(script("takeoff_hover.py", "--connect", url, "--hover", "3",
+                                       "--sim-speed", str(SPEED), "--signing-key", str(key)), 60)
+            assert rc == 0, err
+            lines = ours(err, "takeoff_hover")
+            assert any("signing through the in-process relay" in ln for ln in lines)
+            assert any("landed and disarmed" in ln for ln in lines)
+            assert not any("signing relay: refused" in ln for ln in lines), lines
+            assert gcs.was_armed(1) and gcs.armed(1) is False
+            assert gcs.visited(1, (0.5, -1.0, -1.0), 0.1)
+            # Without the key: connected (signed telemetry is readable), but the vehicle
+            # drops every unsigned command: one line naming --signing-key, nothing armed.
+            n_modes = len(gcs.modes[1])
+            t0 = time.monotonic()
+            rc, _, err = finish(script("takeoff_hover.py", "--connect", url, "--timeout", "5"),
+                                40)
+            assert rc == 1 and time.monotonic() - t0 < 30, err
+            errors = [ln for ln in ours(err, "takeoff_hover") if "error:" in ln]
+            assert len(errors) == 1 and "--signing-key" in errors[0], err
+            assert not any(a for _, _, a in gcs.modes[1][n_modes:])
+        finally:
+            gcs.stop()
+    assert json.loads(s["stdout"])["signing_refused"][0] > 0      # the unsigned run's frames
+
+
+@pytest.mark.timeout(60)
+def test_signed_script_with_another_key_says_why(tmp_path):
+    key, other = tmp_path / "k", tmp_path / "other"
+    key.write_bytes(KEY)
+    other.write_bytes(bytes(32))
+    with sitl(1, speed=1.0, extra=("--signing-key", str(key), "--no-gcs")) as s:
+        rc, _, err = finish(script("takeoff_hover.py", "--connect",
+                                   f"udpin://127.0.0.1:{s['api']}", "--timeout", "2",
+                                   "--signing-key", str(other)), 30)
+    assert rc == 1
+    (line,) = [ln for ln in ours(err, "takeoff_hover") if "error:" in ln]
+    assert "no autopilot" in line and "bad signature" in line, err
+    p = subprocess.run([sys.executable, os.path.join(OFFBOARD, "box_flight.py"),
+                        "--signing-key", str(tmp_path / "missing"), "--timeout", "1"],
+                       capture_output=True, text=True, timeout=30, check=False)
+    assert p.returncode == 1
+    assert [ln for ln in p.stderr.splitlines() if ln.startswith("box_flight")] == [
+        next(ln for ln in p.stderr.splitlines() if "box_flight: error: --signing-key" in ln)]
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("output", ["motors", "rates"])
+def test_companion_lqr_signed_hands_the_link_over(tmp_path, output):
+    """Phase 1 through the signing relay (MAVSDK), then the relay stops and the
+    companion opens the same port and signs itself (actuator and rate setpoints)."""
+    key = tmp_path / "k"
+    key.write_bytes(KEY)
+    with sitl(1, speed=1.0, extra=("--signing-key", str(key))) as s:
+        rc, out, err = finish(script("companion_lqr.py", "--connect",
+                                     f"udpin://127.0.0.1:{s['api']}", "--duration", "3",
+                                     "--output", output, "--json", "--signing-key", str(key)),
+                              80)
+        assert rc == 0, err
+        summary = json.loads(out)
+        assert summary["engaged"] and summary["exit"]["vehicle_mode"] == "LAND"
+        assert any("landed and disarmed" in ln for ln in ours(err, "companion_lqr"))
+    assert json.loads(s["stdout"])["signing_refused"] == [0]

@@ -255,3 +255,166 @@ def test_sitl_bad_key_file_one_line(tmp_path):
     bad = tmp_path / "bad"
     bad.write_bytes(b"123")
     assert_one_line_error(run_cli("--signing-key", str(bad)), "--signing-key", "32 raw bytes")
+
+
+# ------------------------------------------------ the signing relay (mavform.signproxy)
+class _Udp:
+    """A loopback UDP endpoint with a pymavlink codec (a fake vehicle or client)."""
+
+    def __init__(self, sysid, compid, key=None, port=0):
+        import socket
+
+        self.s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.s.bind(("127.0.0.1", port))
+        self.s.settimeout(2.0)
+        self.addr = self.s.getsockname()
+        self.enc = M.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.rx = M.MAVLink(None)
+        self.rx.robust_parsing = True
+        if key is not None:
+            ml.setup_signing(self.enc, key)
+            ml.setup_signing(self.rx, key, sign_outgoing=False)
+
+    def send(self, msg, to, v1=False):
+        data = msg.pack(self.enc, force_mavlink1=v1)
+        self.enc.seq = (self.enc.seq + 1) % 256
+        self.s.sendto(data, to)
+        return data
+
+    def recv(self, timeout=2.0):
+        """(raw datagram, [messages]) or (None, [])."""
+        self.s.settimeout(timeout)
+        try:
+            data, _ = self.s.recvfrom(65535)
+        except TimeoutError:
+            return None, []
+        return data, self.rx.parse_buffer(data) or []
+
+    def close(self):
+        self.s.close()
+
+
+@pytest.fixture
+def relay_rig():
+    from mavform.signproxy import SigningRelay, free_udp_port
+
+    vport = free_udp_port()
+    client = _Udp(245, 190)
+    lines = []
+    relay = SigningRelay(f"udpin://127.0.0.1:{vport}", KEY,
+                         f"udpout://127.0.0.1:{client.addr[1]}", log=lines.append).start()
+    vehicle = _Udp(1, 1, KEY)
+    yield relay, vehicle, client, ("127.0.0.1", vport), relay._csock.getsockname(), lines
+    relay.close()
+    vehicle.close()
+    client.close()
+
+
+def test_relay_verifies_and_strips_the_vehicles_frames(relay_rig):
+    relay, vehicle, client, vaddr, _, lines = relay_rig
+    assert relay.client_url == f"udpin://127.0.0.1:{client.addr[1]}"
+    hb = M.MAVLink_heartbeat_message(2, 12, 1 | 128, 393216, 4, 3)
+    vehicle.enc.seq = 42
+    signed = vehicle.send(hb, vaddr)
+    data, msgs = client.recv()
+    assert data is not None and not data[2] & 1            # passed on unsigned
+    (m,) = msgs
+    assert (m.get_type(), m.get_srcSystem(), m.get_srcComponent(), m.get_seq()) == (
+        "HEARTBEAT", 1, 1, 42)
+    assert (m.type, m.autopilot, m.base_mode, m.custom_mode, m.system_status) == (
+        2, 12, 129, 393216, 4)
+    # Unsigned, another key, a replay: refused, counted, said; RADIO_STATUS passes unsigned.
+    plain = _Udp(1, 1)
+    other = _Udp(1, 1, OTHER)
+    plain.send(hb, vaddr)
+    other.send(hb, vaddr)
+    vehicle.s.sendto(signed, vaddr)                         # the same signed bytes again
+    plain.send(M.MAVLink_radio_status_message(200, 190, 100, 90, 80, 0, 0), vaddr)
+    data, msgs = client.recv()
+    assert [x.get_type() for x in msgs] == ["RADIO_STATUS"]
+    assert client.recv(0.3) == (None, [])
+    c = relay.counts
+    assert c["refused_unsigned"] == 1 and c["refused_bad_signature"] == 2
+    assert c["from_vehicle"] == 2
+    assert any("unsigned" in ln for ln in lines) and any("bad signature" in ln for ln in lines)
+    assert all("\n" not in ln for ln in lines)
+    # A forged frame with a future time stamp does not lock out the vehicle.
+    other.enc.signing.link_id = vehicle.enc.signing.link_id
+    other.enc.signing.timestamp = vehicle.enc.signing.timestamp + 10**9
+    other.send(hb, vaddr)
+    vehicle.send(hb, vaddr)
+    data, msgs = client.recv()
+    assert [x.get_type() for x in msgs] == ["HEARTBEAT"]
+    plain.close()
+    other.close()
+
+
+def test_relay_signs_the_clients_frames_keeping_ids_and_content(relay_rig):
+    relay, vehicle, client, vaddr, raddr, _ = relay_rig
+    vehicle.send(M.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3), vaddr)   # the relay learns us
+    assert client.recv()[0] is not None
+    cmd = M.MAVLink_command_long_message(1, 1, 400, 0, 1.0, 21196.0, NAN, NAN, NAN, NAN, NAN)
+    client.enc.seq = 17
+    client.send(cmd, raddr)
+    sp = M.MAVLink_set_position_target_local_ned_message(
+        123, 1, 1, M.MAV_FRAME_LOCAL_NED, 2552, 0.5, -1.0, -1.0, 0, 0, 0, 0, 0, 0, 0.3, 0)
+    client.send(sp, raddr, v1=True)                        # MAVLink 1: sent on as MAVLink 2
+    got = []
+    while len(got) < 2:
+        data, msgs = vehicle.recv()
+        assert data is not None, "nothing reached the vehicle"
+        assert data[0] == 0xFD and data[2] & 1             # MAVLink 2, signed
+        got += msgs
+    assert vehicle.rx.signing.goodsig_count == 2 and vehicle.rx.signing.badsig_count == 0
+    a, b = got
+    assert (a.get_type(), a.get_srcSystem(), a.get_srcComponent(), a.get_seq()) == (
+        "COMMAND_LONG", 245, 190, 17)
+    assert (a.command, a.param1, a.param2) == (400, 1.0, 21196.0) and math.isnan(a.param3)
+    assert (b.get_type(), b.get_srcSystem(), b.get_srcComponent(), b.get_seq()) == (
+        "SET_POSITION_TARGET_LOCAL_NED", 245, 190, 18)
+    assert (b.time_boot_ms, b.type_mask, b.x, b.y, b.z, b.yaw) == (
+        123, 2552, 0.5, -1.0, -1.0, pytest.approx(0.3))
+    assert relay.counts["to_vehicle"] == 2
+
+
+def test_relay_latency_and_rate(relay_rig):
+    """50 Hz vision + 50 Hz setpoints + telemetry pass with sub-millisecond delay."""
+    relay, vehicle, client, vaddr, raddr, _ = relay_rig
+    hb = M.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3)
+    vehicle.send(hb, vaddr)
+    assert client.recv()[0] is not None
+    up, down = [], []
+    for k in range(200):
+        t0 = time.perf_counter()
+        vehicle.send(M.MAVLink_attitude_message(k, 0.1, 0.2, 0.3, 0, 0, 0), vaddr)
+        assert client.recv()[0] is not None
+        down.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        client.send(M.MAVLink_vision_position_estimate_message(
+            k, 1.0, 2.0, 3.0, 0.0, 0.0, 0.1, [1e-6] * 21, 0), raddr)
+        assert vehicle.recv()[0] is not None
+        up.append(time.perf_counter() - t0)
+    up.sort()
+    down.sort()
+    print(f"relay one-way incl. test sockets: median down {down[100] * 1e3:.3f} ms, "
+          f"up {up[100] * 1e3:.3f} ms, p95 {down[190] * 1e3:.3f} / {up[190] * 1e3:.3f} ms")
+    assert down[100] < 0.002 and up[100] < 0.002
+    assert relay.counts["refused_unsigned"] == 0
+
+
+def test_signproxy_cli_help_and_bad_key(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "mavform.signproxy", "--help"],
+                       capture_output=True, text=True, timeout=60, check=False)
+    assert r.returncode == 0 and "--signing-key" in r.stdout and "--vehicle" in r.stdout
+    bad = tmp_path / "bad"
+    bad.write_bytes(b"123")
+    r = subprocess.run([sys.executable, "-m", "mavform.signproxy", "--signing-key", str(bad)],
+                       capture_output=True, text=True, timeout=60, check=False)
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and "32 raw bytes" in r.stderr
+    good = tmp_path / "good"
+    good.write_bytes(KEY)
+    r = subprocess.run([sys.executable, "-m", "mavform.signproxy", "--signing-key", str(good),
+                        "--client", "udpin://0.0.0.0:14599"], capture_output=True, text=True,
+                       timeout=60, check=False)
+    assert r.returncode == 2 and "only a 127.0.0.1 address" in r.stderr

@@ -15,6 +15,7 @@ import threading
 import time
 
 import pytest
+from procs import MavListener
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 from sitlproc import sitl
@@ -32,7 +33,7 @@ MASK_POS_YAW = 2552  # MAVSDK's set_position_ned
 MASK_BODY_VEL = 1479  # MAVSDK's set_velocity_body (yaw rate used)
 
 
-class Link:
+class Link(MavListener):
     """A pymavlink GCS (sysid 245, comp 190) on ``udpin:127.0.0.1:port``.
 
     A reader thread keeps every message from ``sysid`` (and notes any other sysid in
@@ -40,9 +41,6 @@ class Link:
     """
 
     def __init__(self, port: int, sysid: int = 1):
-        self.c = mavutil.mavlink_connection(
-            f"udpin:127.0.0.1:{port}", source_system=245, source_component=190
-        )
         self.sysid = sysid
         self.msgs: list = []
         self.texts: list[tuple[int, str]] = []  # (sim ms, text), chunks joined
@@ -51,40 +49,27 @@ class Link:
         self._chunks: dict[int, list] = {}
         self.cond = threading.Condition()
         self.send_lock = threading.Lock()
-        self._stop = False
-        self.th = threading.Thread(target=self._read, daemon=True)
-        self.th.start()
+        super().__init__(port, sysid=245, compid=190)
+        self.c = self.m
 
     # -- plumbing
-    def _read(self):
-        while not self._stop:
-            try:
-                m = self.c.recv_match(blocking=True, timeout=0.1)
-            except OSError:
-                return
-            if m is None or m.get_type() == "BAD_DATA":
-                continue
-            if m.get_srcSystem() != self.sysid:
-                self.others.add(m.get_srcSystem())
-                continue
-            with self.cond:
-                tb = getattr(m, "time_boot_ms", None)
-                if tb is not None and tb > self.sim_ms:
-                    self.sim_ms = tb
-                if m.get_type() == "STATUSTEXT":
-                    if m.id == 0:
-                        self.texts.append((self.sim_ms, m.text))
-                    else:
-                        self._chunks.setdefault(m.id, []).append(m.text)
-                        if len(m.text) < 50:
-                            self.texts.append((self.sim_ms, "".join(self._chunks.pop(m.id))))
-                self.msgs.append(m)
-                self.cond.notify_all()
-
-    def close(self):
-        self._stop = True
-        self.th.join(2)
-        self.c.close()
+    def on_message(self, m):
+        if m.get_srcSystem() != self.sysid:
+            self.others.add(m.get_srcSystem())
+            return
+        with self.cond:
+            tb = getattr(m, "time_boot_ms", None)
+            if tb is not None and tb > self.sim_ms:
+                self.sim_ms = tb
+            if m.get_type() == "STATUSTEXT":
+                if m.id == 0:
+                    self.texts.append((self.sim_ms, m.text))
+                else:
+                    self._chunks.setdefault(m.id, []).append(m.text)
+                    if len(m.text) < 50:
+                        self.texts.append((self.sim_ms, "".join(self._chunks.pop(m.id))))
+            self.msgs.append(m)
+            self.cond.notify_all()
 
     def send(self, msg):
         with self.send_lock:
