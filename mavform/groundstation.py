@@ -50,12 +50,14 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from . import link as ml
-from .frames import MocapFrame
+from .frames import MocapFrame, RigidBody
 from .shaping import ReferenceShaper, ShapingLimits
 
 PHASES = ("connect", "preflight", "arming", "takeoff", "mission", "hold", "landing", "done",
           "aborted")
 FLYING = ("takeoff", "mission", "hold")
+_ARMING_FLYING = ("arming",) + FLYING
+_ZERO3 = (0.0, 0.0, 0.0)
 _ACTION_TEXT = {"hold": "holding", "land": "landing", "log": "logged", "kill": "motors off"}
 
 
@@ -361,42 +363,50 @@ class GroundStation:
                                       "usual): not sent as vision")
             return
         self._stale_said = False
-        b = frame.body(self.cfg.own_body)
+        cfg = self.cfg
+        tc = frame.t_capture
+        b = frame.body(cfg.own_body)
         if b is not None:
             if self.own_fault is not None:
                 b = None          # untrusted for the rest of the flight
             else:
-                why = self._check_body(self.cfg.own_body, frame.t_capture, b)
+                why = self._check_body(cfg.own_body, tc, b)
                 if why:
                     self.own_fault = why
                     self.event("failsafe", f"own body {why}: vision to the vehicle stopped")
                     b = None
+        follower = cfg.role == "follower"
         if b is not None:
             tr = self.own
-            tr.pos, tr.quat, tr.yaw = b.pos, b.quat, b.yaw
-            tr.t_capture = frame.t_capture
+            quat = b.quat
+            roll, pitch, yaw = _rpy(quat)
+            # RigidBody.yaw is _rpy's yaw (the same expression)
+            byaw = yaw if type(b) is RigidBody else b.yaw
+            tr.pos, tr.quat, tr.yaw = b.pos, quat, byaw
+            tr.t_capture = tc
             tr.t_received = t
-            self.last_latency = t - frame.t_capture
-            roll, pitch, yaw = _rpy(b.quat)
-            ml.vision_position_estimate(self.mav, int(frame.t_capture * 1e6), b.pos,
-                                        (roll, pitch, yaw), self.cfg.pos_sigma, self.cfg.att_sigma)
+            self.last_latency = t - tc
+            ml.vision_position_estimate(self.mav, int(tc * 1e6), b.pos, (roll, pitch, yaw),
+                                        cfg.pos_sigma, cfg.att_sigma)
             self.vision_sent += 1
+        faults = self.other_faults
         for bid, tr in self.others.items():
             ob = frame.body(bid)
-            if ob is None or bid in self.other_faults:
+            if ob is None or bid in faults:
                 continue
-            why = self._check_body(bid, frame.t_capture, ob)
+            why = self._check_body(bid, tc, ob)
             if why:
-                self.other_faults[bid] = why
+                faults[bid] = why
                 self.event("failsafe", f"body {bid} {why}: ignored from now on")
                 continue
-            tr.pos, tr.quat, tr.yaw = ob.pos, ob.quat, ob.yaw
-            tr.t_capture = frame.t_capture
+            oyaw = ob.yaw
+            tr.pos, tr.quat, tr.yaw = ob.pos, ob.quat, oyaw
+            tr.t_capture = tc
             tr.t_received = t
-            if self.cfg.role == "follower" and bid == self.cfg.leader_body:
-                self.planner.update_leader(frame.t_capture, ob.pos, ob.yaw)
-        if b is not None and self.cfg.role == "follower":
-            self.planner.update_own(frame.t_capture, b.pos, b.yaw)
+            if follower and bid == cfg.leader_body:
+                self.planner.update_leader(tc, ob.pos, oyaw)
+        if b is not None and follower:
+            self.planner.update_own(tc, b.pos, byaw)
 
     def _check_body(self, bid: int, t_capture: float, b) -> str | None:
         """Why body ``bid``'s new pose cannot be trusted (a jump, a freeze), or None."""
@@ -606,7 +616,7 @@ class GroundStation:
 
         # Failsafes common to the flying phases.
         self._fs_seen = set()
-        if ph in ("arming",) + FLYING:
+        if ph in _ARMING_FLYING:
             self._failsafes(t)
         elif ph == "landing":
             self._watch_link(t)
@@ -851,25 +861,31 @@ class GroundStation:
     def _send_setpoint(self, pos, vel, acc, yaw, filtered: bool = False) -> None:
         """Every flying setpoint passes the separation filter and the geofence."""
         cfg = self.cfg
-        pos = tuple(pos)
+        t = self.t
+        if type(pos) is not tuple:
+            pos = tuple(pos)
         if not math.isfinite(yaw):
             yaw = 0.0
         if filtered:
-            P = self._planning
-            sp = P.Setpoint(pos=pos, vel=tuple(vel) if vel is not None else (0.0, 0.0, 0.0),
-                            acc=tuple(acc) if acc is not None else (0.0, 0.0, 0.0), yaw=yaw)
+            sp = self._planning.Setpoint(
+                pos, (vel if type(vel) is tuple else tuple(vel)) if vel is not None else _ZERO3,
+                (acc if type(acc) is tuple else tuple(acc)) if acc is not None else _ZERO3, yaw)
+            faults = self.other_faults
+            tmo = cfg.other_timeout
+            # tr.fresh(t, tmo), inlined
             others = {bid: tr.pos for bid, tr in self.others.items()
-                      if tr.fresh(self.t, cfg.other_timeout) and bid not in self.other_faults}
-            if self.own.fresh(self.t, cfg.mocap_timeout):
-                sp = self.sep.apply(self.t, sp, self.own.pos, others)
+                      if t - tr.t_received <= tmo and bid not in faults}
+            own = self.own
+            if t - own.t_received <= cfg.mocap_timeout:
+                sp = self.sep.apply(t, sp, own.pos, others)
             sp = self.fence.apply(sp)
             if sp.avoiding:
-                if self.t - self._avoid_t > 2.0:
+                if t - self._avoid_t > 2.0:
                     self.event("safety", "separation filter active (another body near)")
-                self._avoid_t = self.t
+                self._avoid_t = t
             pos, vel, acc = sp.pos, sp.vel, sp.acc
         self.setpoint = (pos, vel, acc, yaw)
-        ml.position_target(self.mav, self.cfg.sysid, int(self.t * 1000), pos, vel, acc, yaw)
+        ml.position_target(self.mav, cfg.sysid, int(t * 1000), pos, vel, acc, yaw)
         self.setpoints_sent += 1
 
     def _log_row(self, t: float) -> None:

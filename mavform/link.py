@@ -85,6 +85,24 @@ def normalise_url(url: str) -> str:
     raise ValueError(f"unsupported MAVLink URL scheme {scheme!r} in {url!r}")
 
 
+def parse_datagram(mav, data) -> list | None:
+    """``mav.parse_buffer(data)`` (pymavlink's parser, message by message), without the
+    last ``parse_char(b"")`` when the datagram has been used up: on an empty buffer that
+    call finds nothing and only clears ``have_prefix_error``, so the messages and the
+    parser's state are those of ``parse_buffer``."""
+    m = mav.parse_char(data)
+    if m is None:
+        return None
+    ret = [m]
+    while len(mav.buf) - mav.buf_index > 0:
+        m = mav.parse_char(b"")
+        if m is None:
+            return ret
+        ret.append(m)
+    mav.have_prefix_error = False      # all the skipped call would have done
+    return ret
+
+
 class _Sink:
     """File-like object collecting each written datagram."""
 
@@ -115,11 +133,15 @@ class MemoryLink:
 
     def feed(self, data: bytes) -> list:
         try:
-            msgs = self.mav.parse_buffer(data) or []
+            msgs = parse_datagram(self.mav, data)
         except Exception:  # a corrupt datagram never stops the station
             self.bad += 1
             return []
-        return [m for m in msgs if m.get_type() != "BAD_DATA"]
+        if not msgs:
+            return []
+        if len(msgs) == 1:
+            return msgs if msgs[0]._type != "BAD_DATA" else []
+        return [m for m in msgs if m._type != "BAD_DATA"]
 
 
 def open_link(url: str, sysid: int = GCS_SYSID, compid: int = GCS_COMPID):
@@ -299,6 +321,9 @@ def position_target(mav, target: int, time_ms: int, pos=None, vel=None, acc=None
     return mask
 
 
+_COV_CACHE: dict = {}      # (pos_sigma, att_sigma) -> covariance (copied per message)
+
+
 def vision_position_estimate(mav, usec: int, pos, rpy, pos_sigma: float, att_sigma: float,
                              reset_counter: int = 0) -> None:
     """VISION_POSITION_ESTIMATE (NED) with a diagonal covariance from the MOCAP accuracy.
@@ -306,13 +331,19 @@ def vision_position_estimate(mav, usec: int, pos, rpy, pos_sigma: float, att_sig
     The 21 floats are the upper triangle of the 6x6 covariance of (x, y, z, roll,
     pitch, yaw), row-major: the variances sit at indices 0, 6, 11, 15, 18, 20.
     """
-    cov = [0.0] * 21
-    pv = pos_sigma * pos_sigma
-    av = att_sigma * att_sigma
-    cov[0] = cov[6] = cov[11] = pv
-    cov[15] = cov[18] = cov[20] = av
+    key = (pos_sigma, att_sigma)
+    cov = _COV_CACHE.get(key)
+    if cov is None:
+        cov = [0.0] * 21
+        pv = pos_sigma * pos_sigma
+        av = att_sigma * att_sigma
+        cov[0] = cov[6] = cov[11] = pv
+        cov[15] = cov[18] = cov[20] = av
+        if len(_COV_CACHE) > 64:
+            _COV_CACHE.clear()
+        _COV_CACHE[key] = cov
     mav.vision_position_estimate_send(int(usec), pos[0], pos[1], pos[2], rpy[0], rpy[1], rpy[2],
-                                      cov, reset_counter)
+                                      cov[:], reset_counter)
 
 
 def main(argv=None) -> int:

@@ -152,7 +152,13 @@ class Setpoint:
 
     def replace(self, **changes) -> Setpoint:
         """A copy with some fields changed."""
-        return dataclasses.replace(self, **changes)
+        if type(self) is not Setpoint or not changes.keys() <= _SETPOINT_FIELDS:
+            return dataclasses.replace(self, **changes)
+        g = changes.get
+        return Setpoint(g("pos", self.pos), g("vel", self.vel), g("acc", self.acc),
+                        g("yaw", self.yaw), g("yaw_rate", self.yaw_rate), g("done", self.done),
+                        g("hold", self.hold), g("leader_lost", self.leader_lost),
+                        g("avoiding", self.avoiding), g("fenced", self.fenced))
 
     @property
     def flags(self) -> tuple[str, ...]:
@@ -169,6 +175,9 @@ class Setpoint:
         from .control import Reference  # local: control pulls in python-control
 
         return Reference(self.pos, self.vel, self.acc, self.yaw, self.yaw_rate)
+
+
+_SETPOINT_FIELDS = frozenset(f.name for f in dataclasses.fields(Setpoint))
 
 
 # --------------------------------------------------------------------------- shaping
@@ -366,6 +375,7 @@ class _CAFilter:
 
     def __init__(self, q: float, r: float):
         self.q, self.r = q, r
+        self._fq: dict = {}           # dt -> (F, F.T, Q) of predicted()
         self.X: np.ndarray | None = None
         self.P = np.zeros((3, 3))
         self.t = -math.inf
@@ -376,18 +386,40 @@ class _CAFilter:
         self.t = t
 
     def predicted(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        F = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
-        d2, d3 = dt * dt, dt * dt * dt
-        Q = self.q * np.array([[d3 * d2 / 20.0, d2 * d2 / 8.0, d3 / 6.0],
-                               [d2 * d2 / 8.0, d3 / 3.0, d2 / 2.0],
-                               [d3 / 6.0, d2 / 2.0, dt]])
-        return F @ self.X, F @ self.P @ F.T + Q
+        FQ = self._fq.get(dt)
+        if FQ is None or FQ[3] != self.q:
+            # The frame period repeats, so a handful of dt values (exact floats) cover a
+            # flight: F and Q are made once per value (read-only, never modified).
+            F = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+            d2, d3 = dt * dt, dt * dt * dt
+            q = self.q     # q * Q elementwise, as ``self.q * np.array(Q)``
+            a, b, c = q * (d2 * d2 / 8.0), q * (d3 / 6.0), q * (d2 / 2.0)
+            Q = np.array([[q * (d3 * d2 / 20.0), a, b], [a, q * (d3 / 3.0), c], [b, c, q * dt]])
+            F.setflags(write=False)
+            Q.setflags(write=False)
+            FQ = (F, F.T, Q, q)
+            if len(self._fq) >= 64:
+                self._fq.clear()
+            self._fq[dt] = FQ
+        F, FT, Q, _ = FQ
+        return F @ self.X, F @ self.P @ FT + Q
 
-    def update(self, t: float, X: np.ndarray, P: np.ndarray, z: np.ndarray) -> None:
-        S = P[0, 0] + self.r
-        K = P[:, 0] / S
-        self.X = X + np.outer(K, z - X[0])
-        self.P = P - np.outer(K, P[0, :])
+    def update(self, t: float, X: np.ndarray, P: np.ndarray, z: np.ndarray,
+               dz: np.ndarray | None = None) -> None:
+        """``dz``: ``z - X[0]`` if the caller has it."""
+        # X + outer(K, z - X[0]) and P - outer(K, P[0]) with K = P[:, 0] / (P00 + r):
+        # elementwise, so the same floats in plain Python (fewer tiny-array calls).
+        (x0, x1, x2), (y0, y1, y2), (w0, w1, w2) = X.tolist()
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = P.tolist()
+        d0, d1, d2 = (z - X[0] if dz is None else dz).tolist()
+        S = a00 + self.r
+        k0, k1, k2 = a00 / S, a10 / S, a20 / S
+        self.X = np.array([[x0 + k0 * d0, x1 + k0 * d1, x2 + k0 * d2],
+                           [y0 + k1 * d0, y1 + k1 * d1, y2 + k1 * d2],
+                           [w0 + k2 * d0, w1 + k2 * d1, w2 + k2 * d2]])
+        self.P = np.array([[a00 - k0 * a00, a01 - k0 * a01, a02 - k0 * a02],
+                           [a10 - k1 * a00, a11 - k1 * a01, a12 - k1 * a02],
+                           [a20 - k2 * a00, a21 - k2 * a01, a22 - k2 * a02]])
         self.t = t
 
 
@@ -513,9 +545,10 @@ class FollowerPlanner:
         if dt <= 0.0:
             return False
         X, P = kf.predicted(dt)
-        S = P[0, 0] + kf.r
+        S = P.item(0) + kf.r
         zv = np.array(z)
-        innov = float(np.linalg.norm(zv - X[0]))
+        dz = zv - X[0]
+        innov = math.sqrt(dz.dot(dz))      # np.linalg.norm(dz)
         if innov > self.gate + self.gate_sigma * math.sqrt(S):
             self.rejected += 1
             self._rejected.append((t, z))
@@ -532,7 +565,7 @@ class FollowerPlanner:
                 self._update_yaw(t, yaw, reset=True)
                 return True
             return False
-        kf.update(t, X, P, zv)
+        kf.update(t, X, P, zv, dz)
         self._rejected.clear()
         self.accepted += 1
         self._update_yaw(t, yaw)
@@ -591,9 +624,12 @@ class FollowerPlanner:
         if X is None:
             raise ValueError("no leader sample yet")
         tau = min(t - self._kf.t, self.max_predict)
-        p = X[0] + X[1] * tau + 0.5 * tau * tau * X[2]
-        v = X[1] + X[2] * tau
-        return tuple(p.tolist()), tuple(v.tolist()), tuple(X[2].tolist())  # type: ignore[return-value]
+        # X[0] + X[1] * tau + 0.5 * tau * tau * X[2] and X[1] + X[2] * tau, elementwise
+        (p0, p1, p2), (v0, v1, v2), a = X.tolist()
+        h = 0.5 * tau * tau
+        a0, a1, a2 = a
+        return ((p0 + v0 * tau + h * a0, p1 + v1 * tau + h * a1, p2 + v2 * tau + h * a2),
+                (v0 + a0 * tau, v1 + a1 * tau, v2 + a2 * tau), (a0, a1, a2))
 
     def leader_yaw(self, t: float) -> tuple[float, float]:
         """Leader heading (rad, wrapped) and rate (rad/s) predicted to ``t``; (0, 0) if unknown."""
@@ -805,13 +841,14 @@ class SeparationFilter:
         """
         keys, qs = _keyed_rows(others, "others")
         vqs = self._velocities(t, keys, qs, others_vel)
-        for key in list(self._sides):
-            if key not in keys:
-                since = self._far_since.setdefault(key, t)
-                if t - since >= self.release_time:
-                    del self._sides[key]
-                    del self._far_since[key]
-        R = self.radius
+        if self._sides:
+            for key in list(self._sides):
+                if key not in keys:
+                    since = self._far_since.setdefault(key, t)
+                    if t - since >= self.release_time:
+                        del self._sides[key]
+                        del self._far_since[key]
+        R = self.min_distance + self.margin          # self.radius
         d = sp.pos
         vd = sp.vel
         dt = 0.0 if self._t is None else t - self._t
@@ -822,21 +859,24 @@ class SeparationFilter:
         self._t = t
         c = self._push(self._c, keys, qs, R)
         # Catch-up velocity towards the desired point.
-        g = [d[i] - c[i] for i in range(3)]
-        corr = [self.gain * gi for gi in g]
-        n = math.sqrt(sum(x * x for x in corr))
+        g = [d[0] - c[0], d[1] - c[1], d[2] - c[2]]
+        gain = self.gain
+        corr = [gain * g[0], gain * g[1], gain * g[2]]
+        n = math.sqrt(corr[0] * corr[0] + corr[1] * corr[1] + corr[2] * corr[2])
         if n > self.max_speed:
             corr = [x * self.max_speed / n for x in corr]
-        u = [vd[i] + corr[i] for i in range(3)]
+        u = [vd[0] + corr[0], vd[1] + corr[1], vd[2] + corr[2]]
         bent = False
         keep = 1.0
-        order = sorted(range(len(qs)), key=lambda j: _dist(c, qs[j]))
+        order = sorted(range(len(qs)), key=lambda j: _dist(c, qs[j])) if len(qs) > 1 else \
+            range(len(qs))
+        far = R + max(self.influence, self.horizon * self.max_speed * 2.0)
         for j in order:
             q = qs[j]
             key = keys[j]
-            r = [c[i] - q[i] for i in range(3)]
+            r = [c[0] - q[0], c[1] - q[1], c[2] - q[2]]
             rho = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
-            if rho >= R + max(self.influence, self.horizon * self.max_speed * 2.0):
+            if rho >= far:
                 if key in self._sides:
                     since = self._far_since.setdefault(key, t)
                     if t - since >= self.release_time:
@@ -897,17 +937,19 @@ class SeparationFilter:
             u = [vq[i] + vnew[i] for i in range(3)]
             bent = True
             keep = min(keep, 1.0 - f)
-        vmax = max(self.max_speed, math.sqrt(sum(x * x for x in vd)))
-        un = math.sqrt(sum(x * x for x in u))
+        # (sums of squares: ``sum`` adds them to 0.0, which changes nothing)
+        vmax = max(self.max_speed, math.sqrt(vd[0] * vd[0] + vd[1] * vd[1] + vd[2] * vd[2]))
+        un = math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
         if un > vmax:
             u = [x * vmax / un for x in u]
         self.bending = 1.0 - keep
-        dd = math.sqrt(sum(x * x for x in g))
-        clear = all(_dist(d, q) >= R for q in qs)
-        if not bent and clear and dd <= max(vmax * dt, 1e-6) + 1e-9:
+        if not bent and all(_dist(d, q) >= R for q in qs) and \
+                math.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]) <= max(vmax * dt, 1e-6) + 1e-9:
             self._c = list(d)
             self.active = False
-            return sp.replace(avoiding=False)
+            # sp.replace(avoiding=False); a frozen setpoint that already says so is that copy
+            return sp if sp.avoiding is False and type(sp) is Setpoint else \
+                sp.replace(avoiding=False)
         c = [c[i] + u[i] * dt for i in range(3)]
         c = self._push(c, keys, qs, R)
         self._c = c
@@ -916,11 +958,17 @@ class SeparationFilter:
                           acc=tuple(a * keep for a in sp.acc), avoiding=True)
 
     def _push(self, c: Sequence[float], keys: list, qs: list[Vec3], R: float) -> list[float]:
+        if len(qs) == 1:
+            # one body: the loop below, in the common case that nothing moves
+            q = qs[0]
+            r0, r1, r2 = c[0] - q[0], c[1] - q[1], c[2] - q[2]
+            if not math.sqrt(r0 * r0 + r1 * r1 + r2 * r2) < R:
+                return list(c)
         c = list(c)
         for _ in range(4):
             moved = False
             for j, q in enumerate(qs):
-                r = [c[i] - q[i] for i in range(3)]
+                r = [c[0] - q[0], c[1] - q[1], c[2] - q[2]]
                 rho = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
                 if rho < R:
                     if rho < 1e-9:
@@ -943,11 +991,13 @@ class SeparationFilter:
             else:
                 # Alpha-beta tracker per body: smooths the MOCAP noise, little lag.
                 dt = t - old[0]
-                qh, vh = list(old[1]), list(old[2])
-                for i in range(3):
-                    r = q[i] - (qh[i] + vh[i] * dt)
-                    qh[i] += vh[i] * dt + 0.7 * r
-                    vh[i] += 0.38 * r / dt
+                (q0, q1, q2), (v0, v1, v2) = old[1], old[2]
+                r0 = q[0] - (q0 + v0 * dt)
+                r1 = q[1] - (q1 + v1 * dt)
+                r2 = q[2] - (q2 + v2 * dt)
+                qh = [q0 + (v0 * dt + 0.7 * r0), q1 + (v1 * dt + 0.7 * r1),
+                      q2 + (v2 * dt + 0.7 * r2)]
+                vh = [v0 + 0.38 * r0 / dt, v1 + 0.38 * r1 / dt, v2 + 0.38 * r2 / dt]
             trk[key] = (t, qh, vh)
             out.append(vh)
         self._trk = trk
@@ -963,6 +1013,22 @@ class SeparationFilter:
 
 
 def _keyed_rows(x, name: str) -> tuple[list, list[Vec3]]:
+    if type(x) is dict:
+        # As the Mapping branch below; a 3-tuple of floats is its own _finite_pos.
+        keys, rows = [], []
+        for k, v in x.items():
+            if type(v) is tuple and len(v) == 3:
+                a, b, c = v
+                if type(a) is float and type(b) is float and type(c) is float:
+                    if math.isfinite(a) and math.isfinite(b) and math.isfinite(c):
+                        keys.append(k)
+                        rows.append(v)
+                    continue
+            p = _finite_pos(v)
+            if p is not None:
+                keys.append(k)
+                rows.append(p)
+        return keys, rows
     if isinstance(x, Mapping):
         keys, rows = [], []
         for k, v in x.items():
@@ -1026,7 +1092,10 @@ class Geofence:
     def apply(self, sp: Setpoint) -> Setpoint:
         """``sp`` clamped into the box (unchanged if inside)."""
         lo, hi = self.box.lo, self.box.hi
-        p = list(sp.pos)
+        p = sp.pos
+        if lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]:
+            return sp
+        p = list(p)
         v = list(sp.vel)
         a = list(sp.acc)
         hit = False

@@ -326,6 +326,11 @@ def _clamp_fields(msg) -> None:
         setattr(msg, name, [f(x) for x in v] if isinstance(v, (list, tuple)) else f(v))
 
 
+def _var_ok(v: float) -> float:
+    """A variance as given if finite and >= 0, else NaN (unknown)."""
+    return v if _isfinite(v) and v >= 0.0 else NAN
+
+
 def _wrap_pi(a: float) -> float:
     return math.remainder(a, 2.0 * math.pi)
 
@@ -640,11 +645,12 @@ class Autopilot:
         if L is None:
             self.unknown_links += 1
             return
-        try:
-            t = float(t)
-        except (TypeError, ValueError):
-            self.bad_frames += 1
-            return
+        if type(t) is not float:
+            try:
+                t = float(t)
+            except (TypeError, ValueError):
+                self.bad_frames += 1
+                return
         if not _isfinite(t):
             self.bad_frames += 1
             return
@@ -652,7 +658,21 @@ class Autopilot:
         p = L.mav
         saved = dict(p.signing.stream_timestamps) if self.signing else None
         try:
-            msgs = p.parse_buffer(data)
+            # p.parse_buffer(data), less its final parse_char(b"") on an empty buffer
+            # (which finds nothing and only clears have_prefix_error)
+            m = p.parse_char(data)
+            if m is None:
+                msgs = None
+            else:
+                msgs = [m]
+                while True:
+                    if len(p.buf) - p.buf_index <= 0:
+                        p.have_prefix_error = False
+                        break
+                    m = p.parse_char(b"")
+                    if m is None:
+                        break
+                    msgs.append(m)
         except Exception:
             msgs = None
             self.bad_frames += 1
@@ -699,7 +719,8 @@ class Autopilot:
         call, on PX4's schedule, and telemetry is only built when a stream is due.
         """
         try:
-            t = float(t)
+            if type(t) is not float:
+                t = float(t)
             if not _isfinite(t):
                 out, self._out = self._out, []
                 return out
@@ -1695,6 +1716,9 @@ class Autopilot:
     @staticmethod
     def _unmasked_local(tm, frame, m) -> tuple:
         """The raw fields the type_mask says are used (to check they are finite)."""
+        if frame == _M.MAV_FRAME_LOCAL_NED and not tm & 0xDFF:
+            # nothing masked (the usual full setpoint): all eleven fields, in order
+            return (m.x, m.y, m.z, m.vx, m.vy, m.vz, m.afx, m.afy, m.afz, m.yaw, m.yaw_rate)
         vals = []
         if frame == _M.MAV_FRAME_LOCAL_NED:
             for bit, v in (
@@ -1737,13 +1761,15 @@ class Autopilot:
         if not (has_pos or has_vel or has_acc):
             self._refuse(t, "sp_invalid", f"{name} invalid: no position, velocity or acceleration")
             return None
-        if has_pos and any(v == v and abs(v) > MAX_POSITION for v in pos):
-            self._refuse(t, "sp_pos", f"{name}: position more than 1 km from origin refused")
-            return None
-        if has_vel and math.fsum(v * v for v in vel if v == v) > MAX_SPEED * MAX_SPEED:
+        if has_pos:
+            p0, p1, p2 = pos      # (a NaN, an unused axis, compares False)
+            if abs(p0) > MAX_POSITION or abs(p1) > MAX_POSITION or abs(p2) > MAX_POSITION:
+                self._refuse(t, "sp_pos", f"{name}: position more than 1 km from origin refused")
+                return None
+        if has_vel and math.fsum([v * v for v in vel if v == v]) > MAX_SPEED * MAX_SPEED:
             self._refuse(t, "sp_speed", f"{name}: speed above {MAX_SPEED:.0f} m/s refused")
             return None
-        if has_acc and math.fsum(v * v for v in acc if v == v) > MAX_ACCEL * MAX_ACCEL:
+        if has_acc and math.fsum([v * v for v in acc if v == v]) > MAX_ACCEL * MAX_ACCEL:
             self._refuse(t, "sp_acc", f"{name}: acceleration above {MAX_ACCEL:.0f} m/s^2 refused")
             return None
         if yaw == yaw:
@@ -1904,10 +1930,7 @@ class Autopilot:
     def _variances(cov, naive: bool = False) -> tuple[tuple, tuple]:
         if naive or len(cov) < 21 or cov[0] != cov[0]:
             return _NAN3, _NAN3
-
-        def ok(v):
-            return v if _isfinite(v) and v >= 0.0 else NAN
-
+        ok = _var_ok
         return (ok(cov[0]), ok(cov[6]), ok(cov[11])), (ok(cov[15]), ok(cov[18]), ok(cov[20]))
 
     def _vision(self, t, meas: VisionMeasurement) -> None:
@@ -1928,7 +1951,12 @@ class Autopilot:
 
     def _h_vision_position_estimate(self, t, L, m):
         x, y, z = m.x, m.y, m.z
-        if not self._check_vision_pos(t, "VISION_POSITION_ESTIMATE", x, y, z):
+        if not (
+            _isfinite(x) and _isfinite(y) and _isfinite(z)
+            and abs(x) <= MAX_POSITION and abs(y) <= MAX_POSITION and abs(z) <= MAX_POSITION
+        ):
+            # refused (and said why) there
+            self._check_vision_pos(t, "VISION_POSITION_ESTIMATE", x, y, z)
             return
         r, p, yw = m.roll, m.pitch, m.yaw
         quat = None
@@ -1936,19 +1964,16 @@ class Autopilot:
             _isfinite(r)
             and _isfinite(p)
             and _isfinite(yw)
-            and max(abs(r), abs(p), abs(yw)) < MAX_YAW
+            and abs(r) < MAX_YAW
+            and abs(p) < MAX_YAW
+            and abs(yw) < MAX_YAW
         ):
             quat = _quat_from_euler(r, p, yw)
         pv, av = self._variances(m.covariance)
         self._vision(
             t,
             VisionMeasurement(
-                t_sample=self._t_sample(t, m.usec),
-                pos=(x, y, z),
-                quat=quat,
-                pos_var=pv,
-                att_var=av,
-                reset_counter=int(m.reset_counter),
+                self._t_sample(t, m.usec), (x, y, z), quat, pv, av, int(m.reset_counter)
             ),
         )
 

@@ -78,6 +78,7 @@ import scipy.linalg
 from .api import VisionMeasurement
 
 G = 9.81
+_isfinite = math.isfinite
 
 
 # ------------------------------------------------------------------ small helpers
@@ -236,12 +237,58 @@ class AxisModel:
 
     def prior(self, ts: float) -> list[list[float]]:
         """Covariance propagated from :attr:`ts` to ``ts`` (no change if earlier)."""
+        P = self.P
         if self.ts is None:
-            return [row[:] for row in self.P]
+            return [P[0][:], P[1][:], P[2][:]] if self.n == 3 else [P[0][:], P[1][:]]
         tau = ts - self.ts
         if tau <= 0.0:
-            return [row[:] for row in self.P]
-        return _sandwich(self.phi(tau), self.P, self.qd(tau))
+            return [P[0][:], P[1][:], P[2][:]] if self.n == 3 else [P[0][:], P[1][:]]
+        # ``_sandwich(self.phi(tau), P, self.qd(tau))`` unrolled: the same products and
+        # sums in the same order (``sum`` starts from 0.0), so the same floats.
+        qa, qb = self.q
+        t2, t3 = tau * tau, tau * tau * tau
+        if self.n == 3:
+            t4, t5 = t2 * t2, t2 * t3
+            q00 = qa * t3 / 3 + qb * t5 / 20
+            q01 = qa * t2 / 2 + qb * t4 / 8
+            q02 = -qb * t3 / 6
+            q11 = qa * tau + qb * t3 / 3
+            q12 = -qb * t2 / 2
+            q22 = qb * tau
+            f02 = -0.5 * tau * tau
+            f12 = -tau
+            (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = P
+            fp00 = 0.0 + p00 + tau * p10 + f02 * p20
+            fp01 = 0.0 + p01 + tau * p11 + f02 * p21
+            fp02 = 0.0 + p02 + tau * p12 + f02 * p22
+            fp10 = 0.0 + 0.0 * p00 + p10 + f12 * p20
+            fp11 = 0.0 + 0.0 * p01 + p11 + f12 * p21
+            fp12 = 0.0 + 0.0 * p02 + p12 + f12 * p22
+            fp20 = 0.0 + 0.0 * p00 + 0.0 * p10 + p20
+            fp21 = 0.0 + 0.0 * p01 + 0.0 * p11 + p21
+            fp22 = 0.0 + 0.0 * p02 + 0.0 * p12 + p22
+            return [
+                [(0.0 + fp00 + fp01 * tau + fp02 * f02) + q00,
+                 (0.0 + fp00 * 0.0 + fp01 + fp02 * f12) + q01,
+                 (0.0 + fp00 * 0.0 + fp01 * 0.0 + fp02) + q02],
+                [(0.0 + fp10 + fp11 * tau + fp12 * f02) + q01,
+                 (0.0 + fp10 * 0.0 + fp11 + fp12 * f12) + q11,
+                 (0.0 + fp10 * 0.0 + fp11 * 0.0 + fp12) + q12],
+                [(0.0 + fp20 + fp21 * tau + fp22 * f02) + q02,
+                 (0.0 + fp20 * 0.0 + fp21 + fp22 * f12) + q12,
+                 (0.0 + fp20 * 0.0 + fp21 * 0.0 + fp22) + q22],
+            ]
+        q00 = qa * tau + qb * t3 / 3
+        q01 = -qb * t2 / 2
+        q11 = qb * tau
+        f01 = -tau
+        (p00, p01), (p10, p11) = P
+        fp00 = 0.0 + p00 + f01 * p10
+        fp01 = 0.0 + p01 + f01 * p11
+        fp10 = 0.0 + 0.0 * p00 + p10
+        fp11 = 0.0 + 0.0 * p01 + p11
+        return [[(0.0 + fp00 + fp01 * f01) + q00, (0.0 + fp00 * 0.0 + fp01) + q01],
+                [(0.0 + fp10 + fp11 * f01) + q01, (0.0 + fp10 * 0.0 + fp11) + q11]]
 
     def innovation_var(self, P_prior) -> float:
         return P_prior[0][0] + self.r
@@ -249,13 +296,29 @@ class AxisModel:
     def update(self, P_prior, ts: float) -> None:
         """Joseph-form update with the constant gain: ``(I-KH) P (I-KH)^T + K r K^T``."""
         # H selects state 0, so the Joseph form reduces to
-        # P+_ij = P_ij - K_i P_0j - K_j P_i0 + K_i K_j (P_00 + r).
-        K, P = self.K, P_prior
+        # P+_ij = P_ij - K_i P_0j - K_j P_0i + K_i K_j (P_00 + r).
+        P = P_prior
         s = P[0][0] + self.r
-        P0 = P[0]
-        self.P = [[P[i][j] - K[i] * P0[j] - K[j] * P0[i] + K[i] * K[j] * s
-                   for j in range(self.n)] for i in range(self.n)]
-        self._stamp(ts)
+        if self.n == 3:
+            k0, k1, k2 = self.K
+            (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = P
+            self.P = [
+                [a00 - k0 * a00 - k0 * a00 + k0 * k0 * s, a01 - k0 * a01 - k1 * a00 + k0 * k1 * s,
+                 a02 - k0 * a02 - k2 * a00 + k0 * k2 * s],
+                [a10 - k1 * a00 - k0 * a01 + k1 * k0 * s, a11 - k1 * a01 - k1 * a01 + k1 * k1 * s,
+                 a12 - k1 * a02 - k2 * a01 + k1 * k2 * s],
+                [a20 - k2 * a00 - k0 * a02 + k2 * k0 * s, a21 - k2 * a01 - k1 * a02 + k2 * k1 * s,
+                 a22 - k2 * a02 - k2 * a02 + k2 * k2 * s],
+            ]
+        else:
+            k0, k1 = self.K
+            (a00, a01), (a10, a11) = P
+            self.P = [
+                [a00 - k0 * a00 - k0 * a00 + k0 * k0 * s, a01 - k0 * a01 - k1 * a00 + k0 * k1 * s],
+                [a10 - k1 * a00 - k0 * a01 + k1 * k0 * s, a11 - k1 * a01 - k1 * a01 + k1 * k1 * s],
+            ]
+        if self.ts is None or ts > self.ts:
+            self.ts = ts
 
     def reset(self, P_prior, ts: float, rate_var: float | None = None) -> None:
         """State 0 set from a measurement (variance ``r``); optionally state 1 too."""
@@ -614,15 +677,50 @@ class Estimator:
         if a[0] >= ts or k == 0:
             return self._corrected(a)     # exact hit, or older than the buffer
         b = buf[(newest - k + 1) % N]
-        f = (ts - a[0]) / (b[0] - a[0])
-        (ax, ay, az), qa = self._corrected(a)
-        (bx, by, bz), qb = self._corrected(b)
+        ta, tb = a[0], b[0]
+        f = (ts - ta) / (tb - ta)
+        # self._corrected(a) and self._corrected(b) in one pass over the log (each
+        # accumulates its own corrections in the log's order, as _corrected does).
+        ax, ay, az = a[1], a[2], a[3]
+        bx, by, bz = b[1], b[2], b[3]
+        qa = (a[4], a[5], a[6], a[7])
+        qb = (b[4], b[5], b[6], b[7])
+        for c in self._log:
+            tsk = c[0]
+            if tsk > tb:
+                continue
+            Tk = c[1]
+            if not ta < Tk:
+                continue
+            tsk, Tk, dp, dv, dc, dq, cg = c
+            if tsk <= ta:       # and ta < Tk
+                s = ta - tsk
+                hs = 0.5 * s * s
+                ax += dp[0] + dv[0] * s - dc[0] * hs
+                ay += dp[1] + dv[1] * s - dc[1] * hs
+                az += dp[2] + dv[2] * s - dc[2] * hs
+                if dq is not None:
+                    qa = _qmul(dq, qa)
+                    if cg is not None:
+                        qa = _qmul(_qexp(-cg[0] * s, -cg[1] * s, -cg[2] * s), qa)
+            if tb < Tk:         # and tsk <= tb
+                s = tb - tsk
+                hs = 0.5 * s * s
+                bx += dp[0] + dv[0] * s - dc[0] * hs
+                by += dp[1] + dv[1] * s - dc[1] * hs
+                bz += dp[2] + dv[2] * s - dc[2] * hs
+                if dq is not None:
+                    qb = _qmul(dq, qb)
+                    if cg is not None:
+                        qb = _qmul(_qexp(-cg[0] * s, -cg[1] * s, -cg[2] * s), qb)
         g = 1.0 - f
-        if qa[0] * qb[0] + qa[1] * qb[1] + qa[2] * qb[2] + qa[3] * qb[3] < 0.0:
-            qb = (-qb[0], -qb[1], -qb[2], -qb[3])
-        q = _qnorm((g * qa[0] + f * qb[0], g * qa[1] + f * qb[1], g * qa[2] + f * qb[2],
-                    g * qa[3] + f * qb[3]))
-        return (g * ax + f * bx, g * ay + f * by, g * az + f * bz), q
+        a0, a1, a2, a3 = qa
+        b0, b1, b2, b3 = qb
+        if a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3 < 0.0:
+            b0, b1, b2, b3 = -b0, -b1, -b2, -b3
+        w, x, y, z = g * a0 + f * b0, g * a1 + f * b1, g * a2 + f * b2, g * a3 + f * b3
+        kq = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+        return (g * ax + f * bx, g * ay + f * by, g * az + f * bz), (w * kq, x * kq, y * kq, z * kq)
 
     def _reject(self, why: str) -> bool:
         self.rejected_count += 1
@@ -641,25 +739,42 @@ class Estimator:
             True when (at least its position) was fused or used for a reset; False
             when rejected (see :attr:`last_reject_reason`), the estimate unchanged.
         """
-        t = _number("fuse: t", t)
+        if type(t) is not float or not _isfinite(t):
+            t = _number("fuse: t", t)
+        # Plain floats pass as they are; anything else goes through float() (as before).
         try:
-            ts = float(meas.t_sample)
-            zx, zy, zz = (float(v) for v in meas.pos)
+            ts = meas.t_sample
+            if type(ts) is not float:
+                ts = float(ts)
+            zx, zy, zz = meas.pos
+            if type(zx) is not float or type(zy) is not float or type(zz) is not float:
+                zx, zy, zz = float(zx), float(zy), float(zz)
             mq = meas.quat
             if mq is not None:
-                mq = tuple(float(v) for v in mq)
+                if type(mq) is tuple and len(mq) == 4:
+                    q0, q1, q2, q3 = mq
+                    if (type(q0) is not float or type(q1) is not float or type(q2) is not float
+                            or type(q3) is not float):
+                        mq = (float(q0), float(q1), float(q2), float(q3))
+                else:
+                    mq = tuple(float(v) for v in mq)
         except (TypeError, ValueError, AttributeError):
             return self._reject("malformed measurement")
-        if not math.isfinite(ts):
+        if not _isfinite(ts):
             return self._reject("t_sample not finite")
-        if not (math.isfinite(zx) and math.isfinite(zy) and math.isfinite(zz)):
+        if not (_isfinite(zx) and _isfinite(zy) and _isfinite(zz)):
             return self._reject("position not finite")
         if mq is not None:
-            if len(mq) != 4 or not all(math.isfinite(v) for v in mq):
+            if len(mq) != 4:
                 return self._reject("quaternion not finite")
-            if abs(sum(v * v for v in mq) - 1.0) > 2e-3:
+            q0, q1, q2, q3 = mq
+            if not (_isfinite(q0) and _isfinite(q1) and _isfinite(q2) and _isfinite(q3)):
+                return self._reject("quaternion not finite")
+            n2 = q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3
+            if abs(n2 - 1.0) > 2e-3:
                 return self._reject("quaternion not unit")
-            mq = _qnorm(mq)
+            k = 1.0 / math.sqrt(n2)          # _qnorm(mq)
+            mq = (q0 * k, q1 * k, q2 * k, q3 * k)
         if ts > t + 1e-6:
             return self._reject("t_sample in the future")
         if t - ts > self.max_delay + 1e-9:
@@ -742,9 +857,12 @@ class Estimator:
         tau = t_state - ts
         hh = 0.5 * tau * tau
         p, v = self._p, self._v
-        for i in range(3):
-            p[i] += dp[i] + dv[i] * tau - dc[i] * hh
-            v[i] += dv[i] - dc[i] * tau
+        p[0] += dp[0] + dv[0] * tau - dc[0] * hh
+        v[0] += dv[0] - dc[0] * tau
+        p[1] += dp[1] + dv[1] * tau - dc[1] * hh
+        v[1] += dv[1] - dc[1] * tau
+        p[2] += dp[2] + dv[2] * tau - dc[2] * hh
+        v[2] += dv[2] - dc[2] * tau
         q_now = self._q
         if dc[0] or dc[1] or dc[2]:
             db = _rot_t(q_now, dc)
