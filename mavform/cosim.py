@@ -28,9 +28,12 @@ import numpy as np
 from .bus import CommandTracker, FleetCommander, InProcessBus, Kind, VehicleState
 from .groundstation import GroundStation, StationConfig
 from .link import MemoryLink, setup_signing
+from sitl.world import tick_before
 
 #: MAVLink datagrams kept for a hung station (an OS socket buffer's worth).
 HUNG_BUFFER = 2000
+#: The ground stations' cycle, in ticks (50 Hz).
+GS_EVERY = 20
 
 
 @dataclass
@@ -67,6 +70,10 @@ class CoSim:
         MAVLink 2 signing (32 bytes) on every station link and vehicle.
     """
 
+    #: Step the ticks on which only the vehicles move in runs (:meth:`quiet_ticks`,
+    #: :meth:`sitl.world.World.run_quiet`): the same results; False: tick by tick.
+    quiet_runs = True
+
     def __init__(self, world, stations: list[StationConfig], log_factory: Callable | None = None,
                  bus=None, commander_period: float | None = None,
                  signing_key: bytes | None = None):
@@ -90,8 +97,9 @@ class CoSim:
             self.links.append(link)
             self.stations.append(gs)
             self.station_vehicle.append(vi)
-        self.subs = [self.bus.subscribe((Kind.FRAME, Kind.STATE, Kind.COMMAND, Kind.HEARTBEAT))
-                     for _ in self.stations]
+        # A station reads only its leader's state from the bus (GroundStation.bus_states):
+        # a leader takes none, a follower its leader's (not O(N^2) deliveries).
+        self.subs = [self._subscribe(gs.cfg.leader_name) for gs in self.stations]
         self._by_vehicle = {vi: k for k, vi in enumerate(self.station_vehicle)}
         self.trace = Trace()
         self.wall_s = 0.0
@@ -114,6 +122,12 @@ class CoSim:
             self.commander = FleetCommander(self.bus, issuer="cosim", period=commander_period,
                                             clock=lambda: self.world.t)
         self.on_fault: Callable[[float, str], None] | None = None
+
+    def _subscribe(self, leader: str | None):
+        if leader is None:
+            return self.bus.subscribe((Kind.FRAME, Kind.COMMAND, Kind.HEARTBEAT))
+        return self.bus.subscribe((Kind.FRAME, Kind.STATE, Kind.COMMAND, Kind.HEARTBEAT),
+                                  vehicle=leader)
 
     # ---------------------------------------------------------- fault hooks
     def station_index(self, name_or_sysid) -> int:
@@ -245,7 +259,17 @@ class CoSim:
         bus = self.bus
         pending_bus = True
         stations = list(enumerate(self.stations))
-        for tick in range(n_ticks):
+        # Ticks on which nothing but the vehicles moves are stepped in runs
+        # (World.run_quiet); not with per-tick hooks or a bus with its own thread.
+        runs = hooks is None and self.quiet_runs and isinstance(bus, InProcessBus)
+        tick = 0
+        while tick < n_ticks:
+            if runs and not pending_bus:
+                q = self.quiet_ticks(n_ticks - tick - 1)
+                if q > 0:
+                    world.run_quiet(q)
+                    tick += q
+            tick += 1
             world.step()
             t = world.t
             if hooks is not None:
@@ -267,7 +291,7 @@ class CoSim:
                 self._route_world_output()
             if self.impair:
                 self._route_delayed(t)
-            gs_cycle = world.ticks % 20 == 0
+            gs_cycle = world.ticks % GS_EVERY == 0
             for k, gs in stations:
                 if k in self.dead:
                     continue
@@ -309,6 +333,32 @@ class CoSim:
                 if stop_when_done and self.done():
                     break
         self.wall_s += time.perf_counter() - wall0
+
+    def quiet_ticks(self, limit: int) -> int:
+        """How many of the next ticks (at most ``limit``) no ground station, bus
+        message, fleet heartbeat or link fault needs: :meth:`World.quiet_ticks`
+        narrowed to before the next station cycle (every 20 ms), heartbeat, hung
+        station's resumption or delayed datagram."""
+        if limit <= 0:
+            return 0
+        w = self.world
+        q = w.quiet_ticks(limit)
+        if q <= 0:
+            return 0
+        t0 = w.ticks + 1
+        stop = min(t0 + q, -(-t0 // GS_EVERY) * GS_EVERY)
+        dt = w.dt
+        c = self.commander
+        if c is not None and self.commander_alive and self.bus_up:
+            nh = c._next_hb
+            if nh is None:
+                return 0
+            stop = min(stop, tick_before(nh, dt))
+        for until in self.hung_until.values():
+            stop = min(stop, tick_before(until, dt))
+        if self.impair and any(imp.pending for imp in self.impair.values()):
+            return 0
+        return max(0, stop - t0)
 
     def _dispatch(self, gs: GroundStation, t: float, m, k: int = 0) -> None:
         from .bus import FleetCommand, FleetHeartbeat

@@ -79,6 +79,7 @@ from collections.abc import Callable
 import numpy as np
 
 from sitl.fast import speed_up_world
+from sitl.world import tick_before
 
 from .bus import InProcessBus
 from .cosim import CoSim, Trace
@@ -432,8 +433,14 @@ class ShardWorld:
         w.ticks += 1
         tick = w.ticks
         t = w.t = tick * w.dt
-        for v in self._lv:
-            v.step()
+        if w.use_kernel:
+            from sitl.kernel import advance
+
+            for v in self._lv:
+                advance(v, 1)
+        else:
+            for v in self._lv:
+                v.step()
         m = self.mocap
         if m.schedule(t):
             self._caps.append(t)
@@ -456,6 +463,43 @@ class ShardWorld:
                     out.append((i, link, data))
         if self._caps and self._caps[0] + m.latency <= (tick + 1) * w.dt + T_EPS:
             self._eot = True              # that frame is released next tick: capture now
+
+    def quiet_ticks(self, limit: int) -> int:
+        """As :meth:`sitl.world.World.quiet_ticks`, for this shard: also not the tick
+        before a scheduled capture's release (its barrier makes the frame)."""
+        t0 = self.w.ticks + 1
+        stop = t0 + limit
+        ce = self._ce
+        stop = min(stop, -(-t0 // ce) * ce)
+        m = self.mocap
+        te = m.next_event()
+        if self._caps:
+            te = min(te, self._caps[0] + m.latency - self.dt)
+        stop = min(stop, tick_before(te, self.dt))
+        if self._lap and stop > t0:
+            tel = self._tel
+            due = min(ap.poll_due() for _, ap in self._lap)
+            stop = min(stop, -(-max(t0, tick_before(due, self.dt)) // tel) * tel)
+        return max(0, stop - t0)
+
+    def run_quiet(self, k: int) -> None:
+        """Step the local vehicles ``k`` quiet ticks (after a barrier still owed)."""
+        if k <= 0:
+            return
+        if self._eot:
+            self.barrier(None)
+        w = self.w
+        if w.use_kernel:
+            from sitl.kernel import advance
+
+            for v in self._lv:
+                advance(v, k)
+        else:
+            for v in self._lv:
+                for _ in range(k):
+                    v.step()
+        w.ticks += k
+        w.t = w.ticks * w.dt
 
     def _ground(self, t: float) -> None:
         """Hard ground impacts of the local vehicles (as World._contacts); recorded for

@@ -745,6 +745,14 @@ class Autopilot:
         out, self._out = self._out, []
         return out
 
+    def poll_due(self) -> float:
+        """The earliest time (s) at which :meth:`poll` has something to send: -inf while
+        output or vehicle events wait, else the next stream's due time. A poll before
+        it sends nothing and changes nothing but the time of the last poll."""
+        if self._out or self.vehicle._events:
+            return -math.inf
+        return self._next_due - 1e-9
+
     def _error(self, exc: BaseException) -> None:
         self.handler_errors += 1
         tb = exc.__traceback__

@@ -333,6 +333,8 @@ def speed_up(vehicle) -> None:
 
 
 def speed_up_world(world) -> None:
-    """:func:`speed_up` every vehicle of a :class:`sitl.world.World`."""
+    """:func:`speed_up` every vehicle of a :class:`sitl.world.World`, and step them
+    with :func:`sitl.kernel.advance` (the same results; compiled when numba is there)."""
     for v in world.vehicles:
         speed_up(v)
+    world.use_kernel = True

@@ -482,6 +482,19 @@ class MocapSystem:
             return True
         return False
 
+    def next_event(self) -> float:
+        """The earliest time (s) at which :meth:`step` may capture or release a frame:
+        the next capture instant or the oldest queued frame's release, whichever is
+        first (``-inf`` before the first call: that call captures). Calls of
+        :meth:`step` strictly before it do nothing, so a caller may skip them."""
+        if self._t_first is None:
+            return -math.inf
+        te = self._t_first + self._n_next * self.period
+        q = self._queue
+        if q and q[0][0] < te:
+            te = q[0][0]
+        return te
+
     def capture_frame(self, t: float) -> None:
         """Capture every body now (poses read from their pose functions) as the frame of
         instant ``t`` (s) and queue it for release at ``t + latency``."""

@@ -26,6 +26,26 @@ from .vehicle import Vehicle, VehicleConfig
 VEHICLE_RADIUS = 0.1725 + 0.1016
 #: Touchdown speed above which a ground contact is a crash (m/s).
 HARD_IMPACT = 3.0
+#: Margin (s) below an event time within which a tick counts as the event's own.
+QUIET_EPS = 2e-9
+
+
+def tick_before(t_event: float, dt: float) -> int:
+    """The first tick ``T`` (``T * dt`` s) that an event due at ``t_event`` (s) may act
+    on, rounded early: every tick before it is certainly quiet for that event."""
+    if t_event == math.inf:
+        return 1 << 62
+    if not math.isfinite(t_event):
+        return -(1 << 62)
+    return math.ceil((t_event - QUIET_EPS) / dt)
+
+
+def _kernel_advance():
+    from .kernel import advance
+
+    return advance
+
+
 #: MOCAP capture volume of PAPER.md (x, y, z ranges, NED m).
 PAPER_VOLUME = ((-1.5, 2.5), (-1.5, 2.5), (-3.0, 0.0))
 
@@ -105,6 +125,9 @@ class World:
         self.events: list[tuple[float, int, int, str]] = []   # t, sysid, severity, text
         self.min_separation = math.inf
         self._contact_every = 10
+        #: Step vehicles with :func:`sitl.kernel.advance` (same results, compiled when
+        #: numba is installed); :func:`sitl.fast.speed_up_world` turns it on.
+        self.use_kernel = False
 
     # ----------------------------------------------------------------- links
     def deliver(self, index: int, link: str, data: bytes, sender=None) -> None:
@@ -126,8 +149,13 @@ class World:
         """Advance the world by 1 ms."""
         self.ticks += 1
         self.t = self.ticks * self.dt
-        for v in self.vehicles:
-            v.step()
+        if self.use_kernel:
+            advance = _kernel_advance()
+            for v in self.vehicles:
+                advance(v, 1)
+        else:
+            for v in self.vehicles:
+                v.step()
         frames = self.mocap.step(self.t)
         if frames:
             self.frames.extend(frames)
@@ -135,6 +163,41 @@ class World:
             self._contacts()
         if self.autopilots and self.ticks % self.cfg.telemetry_every == 0:
             self.poll_links()
+
+    def quiet_ticks(self, limit: int) -> int:
+        """How many of the next ticks (at most ``limit``) :meth:`step` would spend on the
+        vehicles alone: no MOCAP capture or release, no contact check, no autopilot
+        poll with anything to send (:meth:`Autopilot.poll_due`). :meth:`run_quiet`
+        may step those at once: the same result, but for the time stamp an empty
+        poll would have left (used only to re-phase a stream whose interval is set)."""
+        t0 = self.ticks + 1
+        stop = t0 + limit
+        ce = self._contact_every
+        stop = min(stop, -(-t0 // ce) * ce)
+        dt = self.dt
+        stop = min(stop, tick_before(self.mocap.next_event(), dt))
+        if self.autopilots and stop > t0:
+            te = self.cfg.telemetry_every
+            due = min(ap.poll_due() for ap in self.autopilots)
+            # The first poll tick (a multiple of telemetry_every) at or after it.
+            stop = min(stop, -(-max(t0, tick_before(due, dt)) // te) * te)
+        return max(0, stop - t0)
+
+    def run_quiet(self, k: int) -> None:
+        """Step the vehicles ``k`` ticks, nothing else: only for ticks that
+        :meth:`quiet_ticks` counted (then it equals ``k`` calls of :meth:`step`)."""
+        if k <= 0:
+            return
+        if self.use_kernel:
+            advance = _kernel_advance()
+            for v in self.vehicles:
+                advance(v, k)
+        else:
+            for v in self.vehicles:
+                for _ in range(k):
+                    v.step()
+        self.ticks += k
+        self.t = self.ticks * self.dt
 
     def poll_links(self) -> None:
         t = self.t
