@@ -79,7 +79,7 @@ from collections.abc import Callable
 import numpy as np
 
 from sitl.fast import speed_up_world
-from sitl.world import tick_before
+from sitl.world import NUMPY_PAIRS, pair_candidates, tick_before
 
 from .bus import InProcessBus
 from .cosim import CoSim, Trace
@@ -88,8 +88,6 @@ DONE_PHASES = ("done", "aborted")
 #: Bound on any vehicle's acceleration (m/s^2) used to predict, at a barrier, whether
 #: two vehicles can be in contact at the next check (the airframe reaches ~4 g).
 A_MAX = 200.0
-#: Vehicles above which the pairwise contact check is screened with numpy first.
-NUMPY_PAIRS = 12
 #: A barrier polls this long (s) before it blocks, when every worker has a CPU: the
 #: other shard is usually a few microseconds away, and waking a blocked process costs more.
 SPIN_S = 50e-6
@@ -632,19 +630,7 @@ class ShardWorld:
     def _candidates(self, lim: float):
         """Pairs (in the single-process loop order) that may lower the minimum
         separation or touch: screened with numpy, decided exactly by the caller."""
-        vs = self.vehicles
-        P = np.array([v.quad.pos for v in vs], dtype=float)
-        og = np.array([bool(v.quad.on_ground) for v in vs])
-        iu, ju = self._iu
-        d = P[iu] - P[ju]
-        d = np.sqrt((d * d).sum(axis=1))
-        air = ~(og[iu] & og[ju])
-        if not air.any():
-            return []
-        da = np.where(air, d, np.inf)
-        thr = max(min(float(da.min()), self.w.min_separation), lim) * (1.0 + 1e-9) + 1e-12
-        idx = np.nonzero(da <= thr)[0]
-        return list(zip(iu[idx].tolist(), ju[idx].tolist()))
+        return pair_candidates(self.vehicles, self._iu, self.w.min_separation, lim)
 
     def _predict(self, next_tick: int) -> None:
         """Can any pair touch at the contact check of ``next_tick``? Then check there in

@@ -40,6 +40,28 @@ def tick_before(t_event: float, dt: float) -> int:
     return math.ceil((t_event - QUIET_EPS) / dt)
 
 
+#: Above this many vehicles the pair checks are screened with numpy first.
+NUMPY_PAIRS = 12
+
+
+def pair_candidates(vehicles, iu, min_separation: float, lim: float) -> list[tuple[int, int]]:
+    """The vehicle pairs ``(i, j)``, ``i < j``, in loop order, that may lower
+    ``min_separation`` (m) or touch (closer than ``lim`` m), screened with numpy
+    (``iu = numpy.triu_indices(n, 1)``); the caller decides each exactly."""
+    P = np.array([v.quad.pos for v in vehicles], dtype=float)
+    og = np.array([bool(v.quad.on_ground) for v in vehicles])
+    i_, j_ = iu
+    d = P[i_] - P[j_]
+    d = np.sqrt((d * d).sum(axis=1))
+    air = ~(og[i_] & og[j_])
+    if not air.any():
+        return []
+    da = np.where(air, d, np.inf)
+    thr = max(min(float(da.min()), min_separation), lim) * (1.0 + 1e-9) + 1e-12
+    idx = np.nonzero(da <= thr)[0]
+    return list(zip(i_[idx].tolist(), j_[idx].tolist()))
+
+
 def _kernel_advance():
     from .kernel import advance
 
@@ -128,6 +150,7 @@ class World:
         #: Step vehicles with :func:`sitl.kernel.advance` (same results, compiled when
         #: numba is installed); :func:`sitl.fast.speed_up_world` turns it on.
         self.use_kernel = False
+        self._iu = None
 
     # ----------------------------------------------------------------- links
     def deliver(self, index: int, link: str, data: bytes, sender=None) -> None:
@@ -221,18 +244,23 @@ class World:
         if n < 2:
             return
         lim = 2.0 * self.cfg.contact_radius
-        for i in range(n):
+        if n > NUMPY_PAIRS:
+            if self._iu is None or len(self._iu[0]) != n * (n - 1) // 2:
+                self._iu = np.triu_indices(n, 1)
+            pairs = pair_candidates(vs, self._iu, self.min_separation, lim)
+        else:
+            pairs = ((i, j) for i in range(n) for j in range(i + 1, n))
+        for i, j in pairs:
             pi = vs[i].quad.pos
-            for j in range(i + 1, n):
-                pj = vs[j].quad.pos
-                d = math.sqrt((pi[0] - pj[0]) ** 2 + (pi[1] - pj[1]) ** 2 + (pi[2] - pj[2]) ** 2)
-                airborne = not (vs[i].quad.on_ground and vs[j].quad.on_ground)
-                if airborne and d < self.min_separation:
-                    self.min_separation = d
-                if d < lim and airborne and not (vs[i].crashed and vs[j].crashed):
-                    why = f"contact between vehicles {vs[i].sysid} and {vs[j].sysid} ({d:.2f} m)"
-                    self._crash(vs[i], why)
-                    self._crash(vs[j], why)
+            pj = vs[j].quad.pos
+            d = math.sqrt((pi[0] - pj[0]) ** 2 + (pi[1] - pj[1]) ** 2 + (pi[2] - pj[2]) ** 2)
+            airborne = not (vs[i].quad.on_ground and vs[j].quad.on_ground)
+            if airborne and d < self.min_separation:
+                self.min_separation = d
+            if d < lim and airborne and not (vs[i].crashed and vs[j].crashed):
+                why = f"contact between vehicles {vs[i].sysid} and {vs[j].sysid} ({d:.2f} m)"
+                self._crash(vs[i], why)
+                self._crash(vs[j], why)
 
     def _crash(self, v: Vehicle, why: str) -> None:
         if v.crashed:
