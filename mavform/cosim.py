@@ -71,7 +71,7 @@ class CoSim:
     """
 
     #: Step the ticks on which only the vehicles move in runs (:meth:`quiet_ticks`,
-    #: :meth:`sitl.world.World.run_quiet`): the same results; False: tick by tick.
+    #: :meth:`sitl.world.World.step` with ``quiet``): the same results; False: tick by tick.
     quiet_runs = True
 
     def __init__(self, world, stations: list[StationConfig], log_factory: Callable | None = None,
@@ -260,17 +260,17 @@ class CoSim:
         pending_bus = True
         stations = list(enumerate(self.stations))
         # Ticks on which nothing but the vehicles moves are stepped in runs
-        # (World.run_quiet); not with per-tick hooks or a bus with its own thread.
+        # (World.step(quiet=k)); not with per-tick hooks or a bus with its own thread.
         runs = hooks is None and self.quiet_runs and isinstance(bus, InProcessBus)
         tick = 0
         while tick < n_ticks:
             if runs and not pending_bus:
                 q = self.quiet_ticks(n_ticks - tick - 1)
-                if q > 0:
-                    world.run_quiet(q)
-                    tick += q
-            tick += 1
-            world.step()
+                tick += q + 1
+                world.step(q)
+            else:
+                tick += 1
+                world.step()
             t = world.t
             if hooks is not None:
                 hooks(t)

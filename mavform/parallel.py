@@ -423,22 +423,25 @@ class ShardWorld:
         return out
 
     # ------------------------------------------------------------------------ step
-    def step(self) -> None:
-        """Advance this shard by 1 ms (see :meth:`sitl.world.World.step`)."""
+    def step(self, quiet: int = 0) -> None:
+        """Advance this shard by 1 ms, after ``quiet`` quiet ticks (see
+        :meth:`sitl.world.World.step`)."""
         if self._eot:
             self.barrier(None)
         w = self.w
-        w.ticks += 1
+        k = quiet + 1
+        w.ticks += k
         tick = w.ticks
         t = w.t = tick * w.dt
         if w.use_kernel:
             from sitl.kernel import advance
 
             for v in self._lv:
-                advance(v, 1)
+                advance(v, k)
         else:
             for v in self._lv:
-                v.step()
+                for _ in range(k):
+                    v.step()
         m = self.mocap
         if m.schedule(t):
             self._caps.append(t)
@@ -479,25 +482,6 @@ class ShardWorld:
             due = min(ap.poll_due() for _, ap in self._lap)
             stop = min(stop, -(-max(t0, tick_before(due, self.dt)) // tel) * tel)
         return max(0, stop - t0)
-
-    def run_quiet(self, k: int) -> None:
-        """Step the local vehicles ``k`` quiet ticks (after a barrier still owed)."""
-        if k <= 0:
-            return
-        if self._eot:
-            self.barrier(None)
-        w = self.w
-        if w.use_kernel:
-            from sitl.kernel import advance
-
-            for v in self._lv:
-                advance(v, k)
-        else:
-            for v in self._lv:
-                for _ in range(k):
-                    v.step()
-        w.ticks += k
-        w.t = w.ticks * w.dt
 
     def _ground(self, t: float) -> None:
         """Hard ground impacts of the local vehicles (as World._contacts); recorded for

@@ -168,17 +168,24 @@ class World:
         return out
 
     # ------------------------------------------------------------------ step
-    def step(self) -> None:
-        """Advance the world by 1 ms."""
-        self.ticks += 1
+    def step(self, quiet: int = 0) -> None:
+        """Advance the world by 1 ms; with ``quiet = k``, by ``k`` ticks that
+        :meth:`quiet_ticks` counted and then that 1 ms (the same as ``k + 1`` calls,
+        with the vehicles stepped ``k + 1`` ticks at once)."""
+        k = quiet + 1
+        self.ticks += k
         self.t = self.ticks * self.dt
         if self.use_kernel:
             advance = _kernel_advance()
             for v in self.vehicles:
-                advance(v, 1)
-        else:
+                advance(v, k)
+        elif k == 1:
             for v in self.vehicles:
                 v.step()
+        else:
+            for v in self.vehicles:
+                for _ in range(k):
+                    v.step()
         frames = self.mocap.step(self.t)
         if frames:
             self.frames.extend(frames)
@@ -190,7 +197,7 @@ class World:
     def quiet_ticks(self, limit: int) -> int:
         """How many of the next ticks (at most ``limit``) :meth:`step` would spend on the
         vehicles alone: no MOCAP capture or release, no contact check, no autopilot
-        poll with anything to send (:meth:`Autopilot.poll_due`). :meth:`run_quiet`
+        poll with anything to send (:meth:`Autopilot.poll_due`). ``step(quiet=k)``
         may step those at once: the same result, but for the time stamp an empty
         poll would have left (used only to re-phase a stream whose interval is set)."""
         t0 = self.ticks + 1
@@ -205,22 +212,6 @@ class World:
             # The first poll tick (a multiple of telemetry_every) at or after it.
             stop = min(stop, -(-max(t0, tick_before(due, dt)) // te) * te)
         return max(0, stop - t0)
-
-    def run_quiet(self, k: int) -> None:
-        """Step the vehicles ``k`` ticks, nothing else: only for ticks that
-        :meth:`quiet_ticks` counted (then it equals ``k`` calls of :meth:`step`)."""
-        if k <= 0:
-            return
-        if self.use_kernel:
-            advance = _kernel_advance()
-            for v in self.vehicles:
-                advance(v, k)
-        else:
-            for v in self.vehicles:
-                for _ in range(k):
-                    v.step()
-        self.ticks += k
-        self.t = self.ticks * self.dt
 
     def poll_links(self) -> None:
         t = self.t

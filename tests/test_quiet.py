@@ -1,5 +1,5 @@
 """Quiet-tick runs of the fast co-simulation: the ticks on which only the vehicles
-move are stepped at once (World.quiet_ticks / run_quiet, CoSim.quiet_ticks), and the
+move are stepped at once (World.quiet_ticks, World.step(quiet=k), CoSim.quiet_ticks), and the
 flight is the tick-by-tick flight, bit for bit."""
 
 from __future__ import annotations
@@ -32,8 +32,8 @@ def _flight(quiet: bool, n=3, seed=2, plan="box", duration=14.0, workers=1, fast
     sim = CoSim(world, cfgs, commander_period=0.2)
     runs = []
     if quiet:
-        orig = world.run_quiet
-        world.run_quiet = lambda k: (runs.append(k), orig(k))
+        orig = world.step
+        world.step = lambda quiet=0: (runs.append(quiet), orig(quiet))
     sim.run(duration, stop_when_done=False)
     if quiet:
         # Most ticks were stepped in runs (else this test tests nothing).
