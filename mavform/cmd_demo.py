@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -88,6 +89,13 @@ def run(args) -> int:
     if args.workers is not None and args.workers < 1:
         raise CliError(f"--workers must be >= 1, got {args.workers}", 2)
     err = Console(stderr=True)
+    from sitl import kernel
+
+    if not kernel.loaded():
+        # The first run on a machine compiles the simulator's 1 kHz kernel (~10 s).
+        with err.status("loading the simulator kernel (compiled on the first run only)",
+                        spinner="dots") if not args.json else contextlib.nullcontext():
+            kernel.jit_enabled()
     with Progress(TextColumn("[bold]flying[/]"), BarColumn(), TextColumn("{task.description}"),
                   TimeElapsedColumn(), console=err, transient=True, disable=args.json) as prog:
         task = prog.add_task("", total=1.0)

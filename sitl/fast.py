@@ -338,3 +338,6 @@ def speed_up_world(world) -> None:
     for v in world.vehicles:
         speed_up(v)
     world.use_kernel = True
+    from .kernel import jit_enabled
+
+    jit_enabled()      # compile or load it now (before a parallel run forks its workers)

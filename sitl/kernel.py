@@ -1302,6 +1302,11 @@ def jit_enabled() -> bool:
     return bool(_load())
 
 
+def loaded() -> bool:
+    """True once :func:`jit_enabled` has decided (compiled, loaded or turned off)."""
+    return _KERNEL is not None
+
+
 def stats() -> dict:
     """Counters since import (or :func:`reset_stats`): ``kernel_ticks`` stepped by the
     kernel, ``python_ticks`` stepped by ``vehicle.step()``, ``kernel_calls``; and the
