@@ -190,8 +190,15 @@ def bench_mavlink() -> list[dict]:
         rows.append(row(f"pymavlink decode {name}", d, "us"))
     rows.append(row("pymavlink encode + decode, mean over these messages",
                     statistics.mean(enc_all) + statistics.mean(dec_all), "us", None,
-                    note="pure-Python CRC (no fastcrc)"))
+                    note=_crc_note()))
     return rows
+
+
+def _crc_note() -> str:
+    from pymavlink.dialects.v20 import common as M
+
+    fast = getattr(M, "fastcrc", None) is not None or "fastcrc" in sys.modules
+    return "CRC by fastcrc" if fast else "pure-Python CRC (fastcrc not installed)"
 
 
 # ---------------------------------------------------------------------------- cosim
@@ -374,10 +381,16 @@ def machine() -> dict:
             pmv = version("pymavlink")
     except Exception:
         pmv = "?"
+    try:
+        from importlib.metadata import version
+
+        nb = version("numba")
+    except Exception:
+        nb = None
     idle = idle_cpus(0.5)
     return {"date": time.strftime("%Y-%m-%d %H:%M"), "cpu": model, "cores": os.cpu_count(),
             "python": platform.python_version(), "numpy": numpy.__version__, "pymavlink": pmv,
-            "load": [round(x, 2) for x in os.getloadavg()],
+            "numba": nb, "load": [round(x, 2) for x in os.getloadavg()],
             "idle_cpus": None if idle is None else round(idle, 2)}
 
 
@@ -403,7 +416,7 @@ def markdown(results: dict, mach: dict, elapsed: float, runs: dict | None = None
     """The README table. ``runs``: per section, the machine line of the run that measured
     it (when the table merges sections measured at different times)."""
     head = (f"Machine: {mach['cpu']}, {mach['cores']} cores (KVM guest), Python {mach['python']}, "
-            f"numpy {mach['numpy']}, pymavlink {mach['pymavlink']}.")
+            f"numpy {mach['numpy']}, pymavlink {mach['pymavlink']}, numba {mach.get('numba')}.")
     lines = [head, ""]
     runs = runs or {sec: {"machine": mach, "quick": QUICK, "elapsed_s": elapsed} for sec in results}
     seen = []

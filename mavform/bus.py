@@ -420,6 +420,10 @@ class FleetCommander:
         """Vehicles resume their plans after a hold."""
         return self.command(CommandKind.RESUME, reason, t)
 
+    def due(self, t: float) -> bool:
+        """True when :meth:`step` at ``t`` (s) would publish a heartbeat."""
+        return self._next_hb is None or t >= self._next_hb
+
     def step(self, t: float | None = None) -> FleetHeartbeat | None:
         """Publish a heartbeat when one is due at ``t`` (absolute deadlines); return it or None."""
         t = self.clock() if t is None else t

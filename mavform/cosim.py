@@ -259,6 +259,7 @@ class CoSim:
         bus = self.bus
         pending_bus = True
         stations = list(enumerate(self.stations))
+        links = self.links
         # Ticks on which nothing but the vehicles moves are stepped in runs
         # (World.step(quiet=k)); not with per-tick hooks or a bus with its own thread.
         runs = hooks is None and self.quiet_runs and isinstance(bus, InProcessBus)
@@ -284,14 +285,21 @@ class CoSim:
                 else:
                     self.bus_dropped += len(frames)
                 pending_bus = True
-            if self.commander is not None and self.commander_alive and self.bus_up:
-                if self.commander.step(t) is not None:
+            c = self.commander
+            if c is not None and self.commander_alive and self.bus_up and c.due(t):
+                if c.step(t) is not None:
                     pending_bus = True
             if world.outbox:
                 self._route_world_output()
             if self.impair:
                 self._route_delayed(t)
             gs_cycle = world.ticks % GS_EVERY == 0
+            if not (pending_bus or gs_cycle or self.hung_until):
+                # No station runs this tick: only send on what they wrote (to MAVLink).
+                for k, link in enumerate(links):
+                    if link.pending and k not in self.dead:
+                        self._route_station_output(k)
+                continue
             for k, gs in stations:
                 if k in self.dead:
                     continue

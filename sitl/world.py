@@ -62,9 +62,14 @@ def pair_candidates(vehicles, iu, min_separation: float, lim: float) -> list[tup
     return list(zip(i_[idx].tolist(), j_[idx].tolist()))
 
 
+_ADVANCE = None
+
+
 def _kernel_advance():
+    global _ADVANCE
     from .kernel import advance
 
+    _ADVANCE = advance
     return advance
 
 
@@ -176,7 +181,7 @@ class World:
         self.ticks += k
         self.t = self.ticks * self.dt
         if self.use_kernel:
-            advance = _kernel_advance()
+            advance = _ADVANCE or _kernel_advance()
             for v in self.vehicles:
                 advance(v, k)
         elif k == 1:
@@ -186,9 +191,11 @@ class World:
             for v in self.vehicles:
                 for _ in range(k):
                     v.step()
-        frames = self.mocap.step(self.t)
-        if frames:
-            self.frames.extend(frames)
+        m = self.mocap
+        if self.t >= m.next_event() - QUIET_EPS:      # else its step would do nothing
+            frames = m.step(self.t)
+            if frames:
+                self.frames.extend(frames)
         if self.ticks % self._contact_every == 0:
             self._contacts()
         if self.autopilots and self.ticks % self.cfg.telemetry_every == 0:
