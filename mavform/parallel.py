@@ -460,8 +460,9 @@ class ShardWorld:
         if self._lap and tick % self._tel == 0:
             out = self.outbox
             for i, ap in self._lap:
-                for link, data in ap.poll(t):
-                    out.append((i, link, data))
+                if t >= ap.poll_due():
+                    for link, data in ap.poll(t):
+                        out.append((i, link, data))
         if self._caps and self._caps[0] + m.latency <= (tick + 1) * w.dt + T_EPS:
             self._eot = True              # that frame is released next tick: capture now
 

@@ -655,6 +655,8 @@ class Autopilot:
             self.bad_frames += 1
             return
         self._st = None
+        if t > self._last_t:
+            self._last_t = t      # "now" for a stream re-phased by SET_MESSAGE_INTERVAL
         p = L.mav
         saved = dict(p.signing.stream_timestamps) if self.signing else None
         try:
@@ -748,7 +750,8 @@ class Autopilot:
     def poll_due(self) -> float:
         """The earliest time (s) at which :meth:`poll` has something to send: -inf while
         output or vehicle events wait, else the next stream's due time. A poll before
-        it sends nothing and changes nothing but the time of the last poll."""
+        it sends nothing and changes nothing (the time of the last poll is only read
+        after a :meth:`receive`, which sets it to its own)."""
         if self._out or self.vehicle._events:
             return -math.inf
         return self._next_due - 1e-9

@@ -223,8 +223,9 @@ class World:
     def poll_links(self) -> None:
         t = self.t
         for i, ap in enumerate(self.autopilots):
-            for link, data in ap.poll(t):
-                self.outbox.append((i, link, data))
+            if t >= ap.poll_due():       # else the poll would send nothing
+                for link, data in ap.poll(t):
+                    self.outbox.append((i, link, data))
 
     def run(self, duration: float) -> None:
         """Step for ``duration`` seconds (MAVLink output accumulates in the outbox)."""
