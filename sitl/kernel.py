@@ -34,9 +34,14 @@ What the kernel does
 * ``ext_force``, ``wind``, ``drag``, ``thrust_scale``, IMU bias random walk;
 * the subclasses of :mod:`sitl.fast` (same arithmetic).
 
+Commander ticks (``_tick % COMMANDER_EVERY == 0`` after the increment) run as
+``Vehicle.step`` does, in its two halves: the kernel runs the part before the commander
+(``Vehicle._step_sense``) and writes the state back, Python runs ``_commander()`` and
+``_battery()``, and the kernel runs the rest (``Vehicle._step_act``) from the state as
+the commander left it (re-packed), or Python runs ``_step_act()`` when the kernel cannot.
+
 What falls back to ``vehicle.step()`` (for that one tick)
 ---------------------------------------------------------
-* commander ticks (``_tick % COMMANDER_EVERY == 0`` after the increment);
 * a tick on which an on-board ``sensor`` (internal vision) captures or releases a
   measurement (the other ticks of such a vehicle run in the kernel);
 * the tick that refills the IMU's noise block (the refill draws from the shared
@@ -109,18 +114,23 @@ _HOT = 76
  EP0, EP1, EP2, EV0, EV1, EV2, EQ0, EQ1, EQ2, EQ3, ET,
  SH_TL, SH_P0, SH_P1, SH_P2, SH_V0, SH_V1, SH_V2, SH_A0, SH_A1, SH_A2, SH_YAW, SH_YR,
  RF_A0, RF_A1, RF_A2, RF_YAW, RF_YR,
- IN0, IN1, IN2, EPR0, EPR1, EPR2, RES0, RES1, RES2, RES3) = range(76, 142)
-_N_HF = 66
-(TICK, NOISE_I, IMU_N, BI, BN, ON_GROUND, SH_HAS_TL, EPR_OK, C_SAT) = range(142, 151)
-_N_HI = 9
-(GY0, GY1, GY2, AC0, AC1, AC2, EW0, EW1, EW2, EDT,
- RF_P0, RF_P1, RF_P2, RF_V0, RF_V1, RF_V2, U0, U1, U2, U3) = range(151, 171)
-_N_OF = 20
+ IN0, IN1, IN2, EPR0, EPR1, EPR2, RES0, RES1, RES2, RES3, EW0, EW1, EW2) = range(76, 145)
+_N_HF = 69
+(TICK, NOISE_I, IMU_N, BI, BN, ON_GROUND, SH_HAS_TL, EPR_OK, C_SAT, ACT_FIRST) = range(145, 155)
+_N_HI = 10
+(GY0, GY1, GY2, AC0, AC1, AC2, EDT,
+ RF_P0, RF_P1, RF_P2, RF_V0, RF_V1, RF_V2, U0, U1, U2, U3) = range(155, 172)
+_N_OF = 17
 (MU0, MU1, MU2, MU3, ARMED_OUT, MODE, M_SAT, F_POS, F_SHAPER, F_LAW, F_CTRL, F_INTEG, F_MIX,
- F_RESET, NDONE, REASON) = range(171, 187)
-_N_OI = 16
-XC = 187                 # scratch: the controller's error vector (15)
-ROWS = 202               # estimator ring-buffer entries written by the run (MAX_RUN x 8)
+ F_RESET, NDONE, REASON, NSENSE) = range(172, 189)
+_N_OI = 17
+XC = 189                 # scratch: the controller's error vector (15)
+# scratch: the results of one tick's sensing part (_sense), made live by _commit_sense
+(SC_T, SC_BG0, SC_BG1, SC_BG2, SC_BA0, SC_BA1, SC_BA2, SC_GY0, SC_GY1, SC_GY2,
+ SC_AC0, SC_AC1, SC_AC2, SC_EP0, SC_EP1, SC_EP2, SC_EV0, SC_EV1, SC_EV2,
+ SC_EQ0, SC_EQ1, SC_EQ2, SC_EQ3, SC_EW0, SC_EW1, SC_EW2, SC_EDT,
+ SC_TICK, SC_NI, SC_BI, SC_BN) = range(204, 235)
+ROWS = 235               # estimator ring-buffer entries written by the run (MAX_RUN x 8)
 MAX_RUN = COMMANDER_EVERY
 _NSLOTS = ROWS + 8 * MAX_RUN
 
@@ -132,12 +142,14 @@ KOFF = 38                # gain matrix, 4x15 row-major (zeros beyond 12 columns)
 _NCOLD = KOFF + 60
 
 # Why a run stopped (REASON).
-R_DONE, R_COMMANDER, R_SENSOR, R_REFILL, R_PREDICT, R_CTRL, R_OFFB, R_NUMERIC, R_STATIC = range(9)
+R_DONE, R_SENSED, R_SENSOR, R_REFILL, R_PREDICT, R_CTRL, R_OFFB, R_NUMERIC, R_STATIC = range(9)
 
-_IN = struct.Struct(f"<{_N_WF}d{_N_WI}q{_N_HF}d{_N_HI}q")
-_OUT = struct.Struct(f"<{_N_HF}d{_N_HI}q{_N_OF}d{_N_OI}q")
+# Native formats (8-byte items only, so no padding): the fastest struct conversions; the
+# buffer is read in place by the kernel on the same machine.
+_IN = struct.Struct(f"@{_N_WF}d{_N_WI}q{_N_HF}d{_N_HI}q")
+_OUT = struct.Struct(f"@{_N_HF}d{_N_HI}q{_N_OF}d{_N_OI}q")
 _OUT_OFF = 8 * _HOT
-_ROW = struct.Struct("<8d")
+_ROW = struct.Struct("@8d")
 _ROWS_OFF = 8 * ROWS
 assert _IN.size == 8 * (_HOT + _N_HF + _N_HI) and _OUT_OFF + _OUT.size == 8 * XC
 
@@ -263,15 +275,15 @@ def _motor(s, res, dither, ma, mbeta, mlo, mhi):
 
 
 # ------------------------------------------------------------------------ one tick
-def _tick(B, I, C, NZ, j):
-    """One ``Vehicle.step`` on the state in ``B``; commits only when it returns 0."""
+def _sense(B, I, NZ):
+    """The part of ``Vehicle.step`` before the commander (``_step_sense``: clock,
+    ``Imu.sample``, ``Estimator.predict``, the sensor, the tick count), its results
+    in the scratch slots ``SC_*`` (nothing live is changed)."""
     dt = B[DT]
     t = B[T] + dt
     if not math.isfinite(t):
         return R_NUMERIC
     tick = I[TICK] + 1
-    if tick % MAX_RUN == 0:
-        return R_COMMANDER
     if I[HAS_SENS] != 0 and (t < B[S_TLAST] or t >= B[S_THR] or not (B[S_REL] > t + T_EPS)):
         return R_SENSOR
 
@@ -366,6 +378,140 @@ def _tick(B, I, C, NZ, j):
     bn = I[BN]
     if bn < nbuf:
         bn += 1
+
+    # ------------------------------------------------- results (scratch, not live)
+    B[SC_T] = t
+    I[SC_TICK] = tick
+    I[SC_NI] = ni
+    B[SC_BG0] = bg0
+    B[SC_BG1] = bg1
+    B[SC_BG2] = bg2
+    B[SC_BA0] = ba0
+    B[SC_BA1] = ba1
+    B[SC_BA2] = ba2
+    B[SC_GY0] = gx
+    B[SC_GY1] = gy
+    B[SC_GY2] = gz
+    B[SC_AC0] = fx
+    B[SC_AC1] = fy
+    B[SC_AC2] = fz
+    B[SC_EP0] = ep0
+    B[SC_EP1] = ep1
+    B[SC_EP2] = ep2
+    B[SC_EV0] = ev0
+    B[SC_EV1] = ev1
+    B[SC_EV2] = ev2
+    B[SC_EQ0] = q0
+    B[SC_EQ1] = q1
+    B[SC_EQ2] = q2
+    B[SC_EQ3] = q3
+    B[SC_EW0] = ewx
+    B[SC_EW1] = ewy
+    B[SC_EW2] = ewz
+    B[SC_EDT] = edt
+    I[SC_BI] = bi
+    I[SC_BN] = bn
+    return R_DONE
+
+
+def _commit_sense(B, I):
+    """Make the scratch results of :func:`_sense` live (one estimator row more)."""
+    t = B[SC_T]
+    tick = I[SC_TICK]
+    ni = I[SC_NI]
+    bg0 = B[SC_BG0]
+    bg1 = B[SC_BG1]
+    bg2 = B[SC_BG2]
+    ba0 = B[SC_BA0]
+    ba1 = B[SC_BA1]
+    ba2 = B[SC_BA2]
+    gx = B[SC_GY0]
+    gy = B[SC_GY1]
+    gz = B[SC_GY2]
+    fx = B[SC_AC0]
+    fy = B[SC_AC1]
+    fz = B[SC_AC2]
+    ep0 = B[SC_EP0]
+    ep1 = B[SC_EP1]
+    ep2 = B[SC_EP2]
+    ev0 = B[SC_EV0]
+    ev1 = B[SC_EV1]
+    ev2 = B[SC_EV2]
+    q0 = B[SC_EQ0]
+    q1 = B[SC_EQ1]
+    q2 = B[SC_EQ2]
+    q3 = B[SC_EQ3]
+    ewx = B[SC_EW0]
+    ewy = B[SC_EW1]
+    ewz = B[SC_EW2]
+    edt = B[SC_EDT]
+    bi = I[SC_BI]
+    bn = I[SC_BN]
+    j = I[NSENSE]
+    B[T] = t
+    I[TICK] = tick
+    I[NOISE_I] = ni
+    I[IMU_N] = I[IMU_N] + 1
+    B[BG0] = bg0
+    B[BG1] = bg1
+    B[BG2] = bg2
+    B[BA0] = ba0
+    B[BA1] = ba1
+    B[BA2] = ba2
+    B[GY0] = gx
+    B[GY1] = gy
+    B[GY2] = gz
+    B[AC0] = fx
+    B[AC1] = fy
+    B[AC2] = fz
+    B[EP0] = ep0
+    B[EP1] = ep1
+    B[EP2] = ep2
+    B[EV0] = ev0
+    B[EV1] = ev1
+    B[EV2] = ev2
+    B[EQ0] = q0
+    B[EQ1] = q1
+    B[EQ2] = q2
+    B[EQ3] = q3
+    B[EW0] = ewx
+    B[EW1] = ewy
+    B[EW2] = ewz
+    B[ET] = t
+    B[EDT] = edt
+    r0 = ROWS + 8 * j
+    B[r0] = t
+    B[r0 + 1] = ep0
+    B[r0 + 2] = ep1
+    B[r0 + 3] = ep2
+    B[r0 + 4] = q0
+    B[r0 + 5] = q1
+    B[r0 + 6] = q2
+    B[r0 + 7] = q3
+    I[BI] = bi
+    I[BN] = bn
+    I[NSENSE] = j + 1
+
+
+def _act(B, I, C):
+    """The part of ``Vehicle.step`` after the commander (``_step_act``: ``_control``,
+    the motors, ``Quad.step``) on the clock and estimate in the scratch slots; commits
+    the airframe, controller and shaper state only when it returns ``R_DONE``."""
+    dt = B[DT]
+    t = B[SC_T]
+    ep0 = B[SC_EP0]
+    ep1 = B[SC_EP1]
+    ep2 = B[SC_EP2]
+    ev0 = B[SC_EV0]
+    ev1 = B[SC_EV1]
+    ev2 = B[SC_EV2]
+    q0 = B[SC_EQ0]
+    q1 = B[SC_EQ1]
+    q2 = B[SC_EQ2]
+    q3 = B[SC_EQ3]
+    ewx = B[SC_EW0]
+    ewy = B[SC_EW1]
+    ewz = B[SC_EW2]
     # state12()
     yaw = math.atan2(2.0 * (q0 * q3 + q1 * q2), 1.0 - 2.0 * (q2 * q2 + q3 * q3))
     sp = 2.0 * (q0 * q2 - q1 * q3)
@@ -1085,48 +1231,6 @@ def _tick(B, I, C, NZ, j):
                + (1 - 2 * (p1 * p1 + p2 * p2)) * saz - u13 * im)
 
     # ------------------------------------------------------------------- commit
-    B[T] = t
-    I[TICK] = tick
-    I[NOISE_I] = ni
-    I[IMU_N] = I[IMU_N] + 1
-    B[BG0] = bg0
-    B[BG1] = bg1
-    B[BG2] = bg2
-    B[BA0] = ba0
-    B[BA1] = ba1
-    B[BA2] = ba2
-    B[GY0] = gx
-    B[GY1] = gy
-    B[GY2] = gz
-    B[AC0] = fx
-    B[AC1] = fy
-    B[AC2] = fz
-    B[EP0] = ep0
-    B[EP1] = ep1
-    B[EP2] = ep2
-    B[EV0] = ev0
-    B[EV1] = ev1
-    B[EV2] = ev2
-    B[EQ0] = q0
-    B[EQ1] = q1
-    B[EQ2] = q2
-    B[EQ3] = q3
-    B[EW0] = ewx
-    B[EW1] = ewy
-    B[EW2] = ewz
-    B[ET] = t
-    B[EDT] = edt
-    r0 = ROWS + 8 * j
-    B[r0] = t
-    B[r0 + 1] = ep0
-    B[r0 + 2] = ep1
-    B[r0 + 3] = ep2
-    B[r0 + 4] = q0
-    B[r0 + 5] = q1
-    B[r0 + 6] = q2
-    B[r0 + 7] = q3
-    I[BI] = bi
-    I[BN] = bn
     I[MU0] = m0
     I[MU1] = m1
     I[MU2] = m2
@@ -1206,9 +1310,45 @@ def _tick(B, I, C, NZ, j):
     return R_DONE
 
 
+def _tick(B, I, C, NZ, act_only):
+    """One ``Vehicle.step`` on the state in ``B`` (``act_only``: only its part after the
+    commander, whose part before has run); commits only when it returns ``R_DONE``, or,
+    on a commander tick, the part before the commander when it returns ``R_SENSED``."""
+    if act_only != 0:
+        # The clock and the estimate as packed (the sensing and the commander have run).
+        B[SC_T] = B[T]
+        B[SC_EP0] = B[EP0]
+        B[SC_EP1] = B[EP1]
+        B[SC_EP2] = B[EP2]
+        B[SC_EV0] = B[EV0]
+        B[SC_EV1] = B[EV1]
+        B[SC_EV2] = B[EV2]
+        B[SC_EQ0] = B[EQ0]
+        B[SC_EQ1] = B[EQ1]
+        B[SC_EQ2] = B[EQ2]
+        B[SC_EQ3] = B[EQ3]
+        B[SC_EW0] = B[EW0]
+        B[SC_EW1] = B[EW1]
+        B[SC_EW2] = B[EW2]
+        return _act(B, I, C)
+    r = _sense(B, I, NZ)
+    if r != R_DONE:
+        return r
+    if I[SC_TICK] % MAX_RUN == 0:
+        _commit_sense(B, I)
+        return R_SENSED
+    r = _act(B, I, C)
+    if r != R_DONE:
+        return r
+    _commit_sense(B, I)
+    return R_DONE
+
+
 def _run(B, C, NZ):
-    """Run up to ``I[NRUN]`` ticks on ``B``; ``I[NDONE]`` ticks done, ``I[REASON]`` why
-    it stopped (R_DONE: all of them)."""
+    """Run up to ``I[NRUN]`` ticks on ``B`` (the first one from its commander on when
+    ``I[ACT_FIRST]``); ``I[NDONE]`` ticks done, ``I[NSENSE]`` sensing parts (estimator
+    rows), ``I[REASON]`` why it stopped (R_DONE: all of them; R_SENSED: the next tick
+    is a commander tick sensed up to the commander)."""
     I = B.view(np.int64)
     I[MODE] = -1
     I[ARMED_OUT] = I[ARMED]
@@ -1221,6 +1361,7 @@ def _run(B, C, NZ):
     I[F_MIX] = 0
     I[F_RESET] = 0
     I[NDONE] = 0
+    I[NSENSE] = 0
     # Limits the Python code would trip over (sqrt of a negative, a division by zero).
     if not (B[L_VXY] >= 0.0 and B[L_AXY] >= 0.0 and B[L_AUP] >= 0.0 and B[L_ADN] >= 0.0
             and B[L_YR] >= 0.0 and B[M_HI] >= B[M_LO] and C[MA] != 0.0
@@ -1232,10 +1373,12 @@ def _run(B, C, NZ):
         n = MAX_RUN
     done = 0
     reason = R_DONE
+    act = I[ACT_FIRST]
     for j in range(n):
-        reason = _tick(B, I, C, NZ, j)
+        reason = _tick(B, I, C, NZ, act)
         if reason != R_DONE:
             break
+        act = 0
         done += 1
     I[NDONE] = done
     I[REASON] = reason
@@ -1273,22 +1416,25 @@ _COMPILED: list = []
 
 def _compile(numba):
     """Jit the helpers and the kernel (cache=True: compiled once, then loaded)."""
-    global _hypot, _approach, _motor, _tick
+    global _hypot, _approach, _motor, _sense, _commit_sense, _act, _tick
     import time
 
     t0 = time.perf_counter()
     opts = {"cache": True, "error_model": "numpy", "nogil": True}
-    py = (_hypot, _approach, _motor, _tick)
+    py = (_hypot, _approach, _motor, _sense, _commit_sense, _act, _tick)
     try:
         _hypot = numba.njit(**opts)(py[0])
         _approach = numba.njit(**opts)(py[1])
         _motor = numba.njit(**opts)(py[2])
-        _tick = numba.njit(**opts)(py[3])
+        _sense = numba.njit(**opts)(py[3])
+        _commit_sense = numba.njit(**opts)(py[4])
+        _act = numba.njit(**opts)(py[5])
+        _tick = numba.njit(**opts)(py[6])
         run = numba.njit(**opts)(_run)
         B = np.frombuffer(bytearray(8 * _NSLOTS), dtype=np.float64)
         run(B, np.zeros(_NCOLD), np.zeros(6))      # compile (or load from the cache)
     except Exception as exc:  # noqa: BLE001 - any numba failure: run in Python
-        _hypot, _approach, _motor, _tick = py
+        _hypot, _approach, _motor, _sense, _commit_sense, _act, _tick = py
         _LOAD_INFO["reason"] = f"numba failed: {type(exc).__name__}: {exc}"
         return False
     _LOAD_INFO.update(reason="", numba=numba.__version__, load_s=time.perf_counter() - t0)
@@ -1332,17 +1478,20 @@ def _vehicle_class_ok(cls) -> bool:
     if ok is None:
         ok = _CLASS_OK[cls] = issubclass(cls, Vehicle) and all(
             getattr(cls, name) is getattr(Vehicle, name)
-            for name in ("step", "_control", "est_state"))
+            for name in ("step", "_step_sense", "_step_act", "_control", "est_state"))
     return ok
 
 
 class _Pack:
     """Kernel-side buffers of one vehicle."""
 
-    __slots__ = ("B", "C", "__weakref__", "key", "mem", "noise", "noise_src", "vref")
+    __slots__ = ("B", "C", "__weakref__", "c", "e", "imu", "key", "mc", "mem", "mx", "nb",
+                 "noise", "noise_src", "objs", "q", "ref", "sens", "sh", "tc", "tmx", "tq", "tv",
+                 "vref")
 
     def __init__(self, vehicle):
         self.vref = weakref.ref(vehicle)
+        self.objs = None
         self.mem = bytearray(8 * _NSLOTS)
         self.B = np.frombuffer(self.mem, dtype=np.float64)
         self.key = None
@@ -1352,6 +1501,7 @@ class _Pack:
 
 
 _PACKS: dict = {}
+_ZERO3 = (0.0, 0.0, 0.0)
 #: The parameters read per call are REAL32 (ParamStore returns their stored value).
 _REAL_PARAMS = {d.name for d in DEFINITIONS if d.type == REAL32} >= {
     "MFM_EXT_TOUT", "COM_OF_LOSS_T", "MPC_Z_VEL_MAX_DN"}
@@ -1411,33 +1561,89 @@ def _cold(pk: _Pack, v, q, c, mx) -> None:
     pk.C = C
 
 
-def _segment(v, n: int) -> int:
-    """Run up to ``n`` (< COMMANDER_EVERY) ticks of ``v`` in the kernel.
-
-    Returns the ticks done (the next one, if any of the ``n`` remain, must be stepped
-    in Python), or -1 when none of these ``n`` ticks can run in the kernel.
-    """
+def _validate(pk: _Pack, v) -> bool:
+    """Check the classes of ``v`` and its parts (the kernel transcribes exactly these)
+    and remember the objects, so later calls only compare identities."""
+    pk.objs = None
     ok = _CLASS_OK.get(type(v))
     if ok is None:
         ok = _vehicle_class_ok(type(v))
     if not ok:
-        return -1
-    d = v.__dict__
-    if "step" in d or "_control" in d:
-        return -1
+        return False
     q = v.quad
     imu = v.imu
     e = v.est
     sh = v.shaper
     c = v.ctrl
+    sens = v.sensor
+    if type(q) not in _QUADS or type(c) not in _CTRLS:
+        return False
     mx = c.mixer
     nb = imu._noise
     ref = sh.ref
-    if (type(q) not in _QUADS or type(imu) is not Imu or type(e) is not Estimator
-            or type(sh) is not ReferenceShaper or type(c) not in _CTRLS
+    if (type(imu) is not Imu or type(e) is not Estimator or type(sh) is not ReferenceShaper
             or type(mx) not in _MIXERS or type(nb) is not _Block or type(ref) is not Reference):
-        return -1
-    if "step" in q.__dict__:
+        return False
+    mc = None
+    if sens is not None:
+        mc = getattr(sens, "mocap", None)
+        if type(sens) is not PositionSensor or type(mc) is not MocapSystem:
+            return False
+    pk.tv = type(v)
+    pk.q = q
+    pk.tq = type(q)
+    pk.imu = imu
+    pk.e = e
+    pk.sh = sh
+    pk.c = c
+    pk.tc = type(c)
+    pk.mx = mx
+    pk.tmx = type(mx)
+    pk.nb = nb
+    pk.ref = ref
+    pk.sens = sens
+    pk.mc = mc
+    pk.objs = True
+    return True
+
+
+def _segment(v, n: int, act: bool) -> int:
+    """Run up to ``n`` (<= MAX_RUN) ticks of ``v`` in the kernel; with ``act``, the first
+    of them from its commander on (its sensing part and the commander have run).
+
+    Returns ``2 * done + sensed``: ``done`` ticks done; ``sensed`` (1) when the next tick
+    is a commander tick whose part before the commander has run (the commander is due,
+    then that tick's rest); otherwise, when ``done < n``, the next tick (or its rest)
+    must be stepped in Python. -1 when the kernel cannot step this vehicle now.
+    """
+    pk = _PACKS.get(id(v))
+    if pk is None or pk.vref() is not v:
+        pk = _pack_for(v)
+    q = v.quad
+    imu = v.imu
+    e = v.est
+    sh = v.shaper
+    c = v.ctrl
+    sens = v.sensor
+    # The same objects of the same classes as validated (cheap identity checks).
+    if (pk.objs is None or type(v) is not pk.tv or q is not pk.q or type(q) is not pk.tq
+            or imu is not pk.imu or e is not pk.e or sh is not pk.sh or c is not pk.c
+            or type(c) is not pk.tc or sens is not pk.sens):
+        if not _validate(pk, v):
+            return -1
+    mx = c.mixer
+    nb = imu._noise
+    ref = sh.ref
+    if (mx is not pk.mx or type(mx) is not pk.tmx or nb is not pk.nb or ref is not pk.ref
+            or type(imu) is not Imu or type(e) is not Estimator
+            or type(sh) is not ReferenceShaper or type(nb) is not _Block
+            or type(ref) is not Reference):
+        if not _validate(pk, v):
+            return -1
+        mx = pk.mx
+    d = v.__dict__
+    if "step" in d or "_control" in d or "_step_sense" in d or "_step_act" in d \
+            or "step" in q.__dict__:
         return -1
     if e._t is None or q._lag_dt != v.dt:
         return 0
@@ -1447,14 +1653,15 @@ def _segment(v, n: int) -> int:
     nav = v.nav
     if posctl and (nav == "LAND" or nav == "DESCEND"):
         return -1
-    sens = v.sensor
     if sens is None:
         has_sens = False
         s_thr = s_rel = s_tl = 0.0
     else:
-        mc = getattr(sens, "mocap", None)
-        if type(sens) is not PositionSensor or type(mc) is not MocapSystem:
-            return -1
+        mc = pk.mc
+        if sens.mocap is not mc or type(mc) is not MocapSystem or type(sens) is not PositionSensor:
+            if not _validate(pk, v):
+                return -1
+            mc = pk.mc
         if mc._t_first is None:
             return 0
         has_sens = True
@@ -1462,10 +1669,7 @@ def _segment(v, n: int) -> int:
         qq = mc._queue
         s_rel = qq[0][0] if qq else math.inf
         s_tl = mc._t_last - T_EPS if mc._t_last is not None else -math.inf
-    pk = _PACKS.get(id(v))
-    if pk is None or pk.vref() is not v:
-        pk = _pack_for(v)
-    key = (q.params, v.model, c, c._Ksparse, c._K, c.params, mx, mx._Mi, mx.p)
+    key = (q.params, v.model, c._Ksparse, c._K, c.params, mx._Mi, mx.p)
     if pk.key != key:
         try:
             _cold(pk, v, q, c, mx)
@@ -1479,30 +1683,37 @@ def _segment(v, n: int) -> int:
         pk.noise_src = buf
     noise = pk.noise
     L = sh.limits
-    is_offb = nav == "OFFBOARD" and posctl
-    has_act = is_offb and v._sp_act is not None
-    has_rates = is_offb and v._sp_rates is not None
-    params = v.params
-    # REAL32 parameters: ParamStore.__getitem__ returns the stored value itself.
-    pv = params._values if _REAL_PARAMS and type(params) is ParamStore else params
-    ext = pv["MFM_EXT_TOUT"] if has_act else 0.0
-    loss = pv["COM_OF_LOSS_T"] if has_rates else 0.0
-    vdn_obj = pv["MPC_Z_VEL_MAX_DN"] if posctl else L.vel_down
+    if posctl:
+        params = v.params
+        # REAL32 parameters: ParamStore.__getitem__ returns the stored value itself.
+        pv = params._values if _REAL_PARAMS and type(params) is ParamStore else params
+        vdn_obj = pv["MPC_Z_VEL_MAX_DN"]
+        if nav == "OFFBOARD":
+            is_offb = True
+            has_act = v._sp_act is not None
+            has_rates = v._sp_rates is not None
+            ext = pv["MFM_EXT_TOUT"] if has_act else 0.0
+            loss = pv["COM_OF_LOSS_T"] if has_rates else 0.0
+        else:
+            is_offb = has_act = has_rates = False
+            ext = loss = 0.0
+    else:
+        vdn_obj = L.vel_down
+        is_offb = has_act = has_rates = False
+        ext = loss = 0.0
     spp = sh._sp_p
     has_p = spp is not None
     if not has_p:
-        spp = (0.0, 0.0, 0.0)
+        spp = _ZERO3
     spy = sh._sp_yaw
     has_y = spy is not None
     if not has_y:
         spy = 0.0
-    spv = sh._sp_v
-    spa = sh._sp_a
     icfg = c.integral_cfg
     epr = c._e_prev
     epr_ok = epr is not None
     if not epr_ok:
-        epr = (0.0, 0.0, 0.0)
+        epr = _ZERO3
     sh_tl = sh._t_last
     sh_has = sh_tl is not None
     if not sh_has:
@@ -1516,8 +1727,7 @@ def _segment(v, n: int) -> int:
             *e._bg, *e._ba, e.g,
             L.vel_xy, L.vel_up, vdn_obj, L.acc_xy, L.acc_up, L.acc_down, L.tilt_max,
             L.yaw_rate, L.gain, sh.period,
-            sh._sp_t, spp[0], spp[1], spp[2], spv[0], spv[1], spv[2], spa[0], spa[1], spa[2],
-            spy, sh._sp_yaw_rate,
+            sh._sp_t, *spp, *sh._sp_v, *sh._sp_a, spy, sh._sp_yaw_rate,
             c.dt, icfg.gate_threshold, icfg.limit, mx._lo, mx._hi,
             v._t_act, ext, v._t_rates, v._t_pos, loss,
             s_thr, s_rel, s_tl,
@@ -1529,8 +1739,9 @@ def _segment(v, n: int) -> int:
             *e._p, *e._v, *e._q, e._t,
             sh_tl, *sh.p, *sh.v, *sh.a, sh.yaw, sh.yaw_rate,
             *ref.acc, ref.yaw, ref.yaw_rate,
-            *c.integ, *epr, *mx._res,
-            v._tick, nb.i, imu.count, e._bi, e._bn, q.on_ground, sh_has, epr_ok, c.saturated)
+            *c.integ, *epr, *mx._res, *e._w,
+            v._tick, nb.i, imu.count, e._bi, e._bn, q.on_ground, sh_has, epr_ok, c.saturated,
+            act)
     except (struct.error, TypeError, IndexError, AttributeError):
         return -1
     if len(e._buf) != e._nbuf or len(buf) != len(noise):
@@ -1544,110 +1755,109 @@ def _segment(v, n: int) -> int:
      ep0, ep1, ep2, ev0, ev1, ev2, eq0, eq1, eq2, eq3, et,
      shtl, shp0, shp1, shp2, shv0, shv1, shv2, sha0, sha1, sha2, shyaw, shyr,
      ra0, ra1, ra2, ryaw, ryr,
-     in0, in1, in2, epr0, epr1, epr2, res0, res1, res2, res3,
-     tick, ni, count, bi, bn, on_ground, shhas, eprok, csat,
-     gy0, gy1, gy2, ac0, ac1, ac2, ew0, ew1, ew2, edt,
+     in0, in1, in2, epr0, epr1, epr2, res0, res1, res2, res3, ew0, ew1, ew2,
+     tick, ni, count, bi, bn, on_ground, shhas, eprok, csat, _,
+     gy0, gy1, gy2, ac0, ac1, ac2, edt,
      rp0, rp1, rp2, rv0, rv1, rv2, u0, u1, u2, u3,
      m0, m1, m2, m3, armed_out, mode, msat, f_pos, f_shaper, f_law, f_ctrl, f_integ, f_mix,
-     f_reset, done, reason) = _OUT.unpack_from(mem, _OUT_OFF)
+     f_reset, done, reason, nsense) = _OUT.unpack_from(mem, _OUT_OFF)
     if reason == R_STATIC:
         return -1
-    if done == 0:
-        return 0
     _STATS[0] += done
-    # Vehicle.
-    v.t = t
-    v._tick = tick
-    v.mu = [m0, m1, m2, m3]
-    gyro = (gy0, gy1, gy2)
-    accel = (ac0, ac1, ac2)
-    v.last_gyro = imu.gyro = gyro
-    v.last_accel = imu.accel = accel
-    if not armed_out:
-        v.armed = False
-    if mode == 0:
-        v.control_mode = "idle"
-    elif mode == 1:
-        v.control_mode = "position"
-    # IMU.
-    nb.i = ni
-    imu.count = count
-    b = imu.gyro_bias
-    b[0], b[1], b[2] = bg0, bg1, bg2
-    b = imu.accel_bias
-    b[0], b[1], b[2] = ba0, ba1, ba2
-    # Estimator.
-    p = e._p
-    p[0], p[1], p[2] = ep0, ep1, ep2
-    p = e._v
-    p[0], p[1], p[2] = ev0, ev1, ev2
-    e._q = (eq0, eq1, eq2, eq3)
-    e._w = (ew0, ew1, ew2)
-    e._t = et
-    e._dt = edt
-    eb = e._buf
-    nbuf = e._nbuf
-    i = e._bi
-    for j in range(done):
-        eb[i] = _ROW.unpack_from(mem, _ROWS_OFF + 64 * j)
-        i += 1
-        if i == nbuf:
-            i = 0
-    e._bi = bi
-    e._bn = bn
-    # Sensor (nothing was due: only its clock and pose source moved).
-    if has_sens:
-        sens._quad = q
-        sens.mocap._t_last = t
-    # Shaper, reference, controller, mixer.
-    if f_pos:
-        L.vel_down = vdn_obj
-    if f_law:
-        sh._t_last = shtl if shhas else None
-        p = sh.p
-        p[0], p[1], p[2] = shp0, shp1, shp2
-        p = sh.v
-        p[0], p[1], p[2] = shv0, shv1, shv2
-        sh.a = [sha0, sha1, sha2]
-        sh.yaw = shyaw
-        sh.yaw_rate = shyr
-    if f_shaper:
-        ref.pos = (rp0, rp1, rp2)
-        ref.vel = (rv0, rv1, rv2)
-        ref.acc = (ra0, ra1, ra2)
-        ref.yaw = ryaw
-        ref.yaw_rate = ryr
-        v.ref = ref
-    if f_reset:
-        mx._res = [res0, res1, res2, res3]
-        c.integ = [in0, in1, in2]
-        c._e_prev = (epr0, epr1, epr2) if eprok else None
-        c.u = [u0, u1, u2, u3]
-        c.saturated = bool(csat)
-    if f_ctrl:
-        c.u = [u0, u1, u2, u3]
-        if type(c) is FastLQRController and not c.has_integral:
-            c._fast_setup()
-    if f_integ:
-        c.integ = [in0, in1, in2]
-        c._e_prev = (epr0, epr1, epr2) if eprok else None
-    if f_mix:
-        r = mx._res
-        r[0], r[1], r[2], r[3] = res0, res1, res2, res3
-        mx.saturated = bool(msat)
-        c.saturated = bool(csat)
-    # Airframe.
-    q.pos = [px, py, pz]
-    q.q = [q0, q1, q2, q3]
-    q.vel = [vx, vy, vz]
-    q.omega = [wx, wy, wz]
-    q.sigma = [s0, s1, s2, s3]
-    q.specific_force = [f0, f1, f2]
-    q.on_ground = bool(on_ground)
-    q.impact_speed = imp
-    if type(q) is FastQuad:
-        q._fast_consts()
-    return done
+    if nsense:
+        # ---- the sensing parts: clock, IMU, estimator (and the sensor's clock)
+        v.t = t
+        v._tick = tick
+        gyro = (gy0, gy1, gy2)
+        accel = (ac0, ac1, ac2)
+        v.last_gyro = imu.gyro = gyro
+        v.last_accel = imu.accel = accel
+        nb.i = ni
+        imu.count = count
+        wk = imu._walk
+        if wk[0] > 0.0 or wk[1] > 0.0:
+            b = imu.gyro_bias
+            b[0], b[1], b[2] = bg0, bg1, bg2
+            b = imu.accel_bias
+            b[0], b[1], b[2] = ba0, ba1, ba2
+        p = e._p
+        p[0], p[1], p[2] = ep0, ep1, ep2
+        p = e._v
+        p[0], p[1], p[2] = ev0, ev1, ev2
+        e._q = (eq0, eq1, eq2, eq3)
+        e._w = (ew0, ew1, ew2)
+        e._t = et
+        e._dt = edt
+        eb = e._buf
+        nbuf = e._nbuf
+        i = e._bi
+        for j in range(nsense):
+            eb[i] = _ROW.unpack_from(mem, _ROWS_OFF + 64 * j)
+            i += 1
+            if i == nbuf:
+                i = 0
+        e._bi = bi
+        e._bn = bn
+        if has_sens:
+            # Nothing was due: only its clock and pose source moved.
+            sens._quad = q
+            sens.mocap._t_last = t
+    if done:
+        # ---- the parts after the commander: control, motors, airframe
+        v.mu = [m0, m1, m2, m3]
+        if not armed_out:
+            v.armed = False
+        if mode == 0:
+            v.control_mode = "idle"
+        elif mode == 1:
+            v.control_mode = "position"
+        if f_pos:
+            L.vel_down = vdn_obj
+        if f_law:
+            sh._t_last = shtl if shhas else None
+            p = sh.p
+            p[0], p[1], p[2] = shp0, shp1, shp2
+            p = sh.v
+            p[0], p[1], p[2] = shv0, shv1, shv2
+            sh.a = [sha0, sha1, sha2]
+            sh.yaw = shyaw
+            sh.yaw_rate = shyr
+        if f_shaper:
+            ref.pos = (rp0, rp1, rp2)
+            ref.vel = (rv0, rv1, rv2)
+            ref.acc = (ra0, ra1, ra2)
+            ref.yaw = ryaw
+            ref.yaw_rate = ryr
+            v.ref = ref
+        if f_reset:
+            mx._res = [res0, res1, res2, res3]
+            c.integ = [in0, in1, in2]
+            c._e_prev = (epr0, epr1, epr2) if eprok else None
+            c.u = [u0, u1, u2, u3]
+            c.saturated = bool(csat)
+        if f_ctrl:
+            c.u = [u0, u1, u2, u3]
+            if type(c) is FastLQRController and not c.has_integral:
+                c._fast_setup()
+        if f_integ:
+            c.integ = [in0, in1, in2]
+            c._e_prev = (epr0, epr1, epr2) if eprok else None
+        if f_mix:
+            r = mx._res
+            r[0], r[1], r[2], r[3] = res0, res1, res2, res3
+            mx.saturated = bool(msat)
+            c.saturated = bool(csat)
+        q.pos = [px, py, pz]
+        q.q = [q0, q1, q2, q3]
+        q.vel = [vx, vy, vz]
+        q.omega = [wx, wy, wz]
+        q.sigma = [s0, s1, s2, s3]
+        q.specific_force = [f0, f1, f2]
+        q.on_ground = bool(on_ground)
+        q.impact_speed = imp
+        if type(q) is FastQuad:
+            q._fast_consts()
+    return 2 * done + (reason == R_SENSED)
 
 
 # ----------------------------------------------------------------------- public API
@@ -1675,27 +1885,41 @@ def advance(vehicle: Vehicle, k: int) -> None:
         for _ in range(k):
             vehicle.step()
         return
-    step = vehicle.step
+    act = False        # the current tick has run up to and including its commander
     while k > 0:
-        tick = vehicle._tick
-        r = (tick + 1) % COMMANDER_EVERY if type(tick) is int else 0
-        if r == 0:
-            step()
-            _STATS[1] += 1
-            k -= 1
+        n = k if k < MAX_RUN else MAX_RUN
+        r = _segment(vehicle, n, act)
+        if r < 0:
+            # Not in the kernel now: the rest of a commander tick, or whole ticks up to
+            # and including the next commander tick, in Python.
+            if act:
+                _STATS[1] += 1
+                act = False
+                vehicle._step_act()
+                k -= 1
+                continue
+            while k > 0:
+                vehicle.step()
+                _STATS[1] += 1
+                k -= 1
+                tick = vehicle._tick
+                if type(tick) is not int or tick % COMMANDER_EVERY == 0:
+                    break
             continue
-        n = COMMANDER_EVERY - r
-        if n > k:
-            n = k
-        done = _segment(vehicle, n)
-        if done < 0:
-            for _ in range(n):
-                step()
-            _STATS[1] += n
-            k -= n
-            continue
+        done = r >> 1
         k -= done
-        if done < n:
-            step()
+        if done:
+            act = False
+        if r & 1:
+            # The kernel stopped at a commander tick after its sensing part.
+            vehicle._commander()
+            vehicle._battery(vehicle.dt * COMMANDER_EVERY)
+            act = True
+        elif done < n:
             _STATS[1] += 1
+            if act:
+                act = False
+                vehicle._step_act()
+            else:
+                vehicle.step()
             k -= 1

@@ -750,6 +750,16 @@ class Vehicle:
     # ---------------------------------------------------------------- step
     def step(self) -> None:
         """Advance the vehicle by one control period (1 ms)."""
+        self._step_sense()
+        if self._tick % COMMANDER_EVERY == 0:
+            self._commander()
+            self._battery(self.dt * COMMANDER_EVERY)
+        self._step_act()
+
+    # The two halves of :meth:`step` around the commander (:mod:`sitl.kernel` runs them
+    # compiled, with the commander in Python between them).
+    def _step_sense(self) -> None:
+        """Clock, IMU, estimator prediction, position sensor, tick count."""
         self.t += self.dt
         t = self.t
         q = self.quad
@@ -760,9 +770,10 @@ class Vehicle:
             for m in self.sensor.step(t, q):
                 self.est.fuse(t, m)
         self._tick += 1
-        if self._tick % COMMANDER_EVERY == 0:
-            self._commander()
-            self._battery(self.dt * COMMANDER_EVERY)
+
+    def _step_act(self) -> None:
+        """Control (or idle motors when crashed) and the airframe's step."""
+        q = self.quad
         if self.crashed:
             mu = [0, 0, 0, 0]
             self.armed = False

@@ -311,6 +311,67 @@ def test_offboard_rates_and_actuators_fall_back_then_resume():
     assert kernel.stats()["kernel_ticks"] > 2000
 
 
+# ------------------------------------------------------------------ commander ticks
+@needs_jit
+@pytest.mark.parametrize("kmax", [1, 3, 12])
+def test_commander_ticks_run_in_the_kernel(kmax):
+    """A commander tick is sensed in the kernel, the commander runs in Python, the rest
+    of the tick in the kernel again (chunks ending on, starting at and crossing it)."""
+    kernel.reset_stats()
+    tw = Twins(seed=18, kmax=kmax, chunk_seed=100 + kmax)
+    _fly_offboard(tw, [((0.5, -0.5, -2.0), 1.0, 1.5)], settle=2.0)
+    st = kernel.stats()
+    total = st["kernel_ticks"] + st["python_ticks"]
+    # Only the first tick, the noise refills and the odd sensor tick in Python.
+    assert st["python_ticks"] < 0.01 * total, st
+
+
+@needs_jit
+def test_commander_switching_to_land_mid_advance():
+    """The commander (low battery -> AUTO.LAND) makes the rest of its tick ineligible: that
+    part runs in Python (``_step_act``), then the vehicle lands in Python."""
+    tw = Twins(seed=19, params={"COM_LOW_BAT_ACT": 2}, kmax=17, chunk_seed=7)
+    _fly_offboard(tw, [((0.0, 0.0, -1.5), 0.0, 0.5)], settle=2.0)
+    tw.both(lambda v: v.set_battery(0.06))
+    kernel.reset_stats()
+    tw.run(0.5)
+    assert tw.a.nav == "LAND" and tw.b.nav == "LAND"
+    assert kernel.stats()["python_ticks"] > 400
+    tw.run(4.0)
+
+
+@needs_jit
+def test_commander_takeoff_complete_and_rtl_in_k1_chunks():
+    """Mode changes made by the commander (takeoff complete -> LOITER, RTL phases) with one
+    tick per call: every commander tick is a sensed call and an act-first call."""
+    tw = Twins(seed=20, kmax=1)
+    tw.run(0.3)
+    tw.both(lambda v: v.set_mode(v.t, *LOITER))
+    tw.both(lambda v: v.arm(v.t))
+    tw.both(lambda v: v.takeoff(v.t, 1.0))
+    tw.run(4.0)
+    assert tw.a.nav == "LOITER"
+    tw.both(lambda v: v.set_mode(v.t, 4, 5))      # AUTO.RTL
+    tw.run(1.0)
+
+
+@needs_jit
+def test_overridden_halves_fall_back():
+    """An instance override of a step half is honoured (the kernel steps such a vehicle
+    in Python)."""
+    tw = Twins(seed=21)
+    calls = []
+    for v in tw.v:
+        act = v._step_act
+
+        def wrapped(act=act):
+            calls.append(1)
+            act()
+        v._step_act = wrapped
+    tw.run(0.3)
+    assert len(calls) == 2 * round(0.3 / tw.a.dt)
+
+
 # ------------------------------------------------------------------ fallback
 def test_jit_disabled_falls_back_and_matches(monkeypatch):
     monkeypatch.setattr(kernel, "_KERNEL", None)
