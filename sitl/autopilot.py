@@ -128,6 +128,17 @@ EXTENDED_SYS_STATE = 245
 ODOMETRY = 331
 GPS_GLOBAL_ORIGIN = 49
 
+#: Streams start (and re-start after SET_MESSAGE_INTERVAL) on this time grid (s), so
+#: that the 100/50/10/5/1 Hz ones are due together, on the vehicle's 10 ms commander
+#: ticks (PX4's mavlink module quantises them to its own loop in the same way).
+STREAM_GRID = 0.010
+
+
+def _on_grid(t: float) -> float:
+    """``t`` (s) rounded up to the next multiple of :data:`STREAM_GRID`."""
+    return math.ceil(t / STREAM_GRID - 1e-6) * STREAM_GRID
+
+
 #: PX4 ``configure_streams_to_default`` MAVLINK_MODE_ONBOARD (v1.16), Hz.
 #: GPS_RAW_INT is "unlimited" in PX4 (sent on every GPS update); 10 Hz here.
 ONBOARD_RATES: dict[int, float] = {
@@ -848,7 +859,7 @@ class Autopilot:
             for mid, e in L.sched.items():
                 due = e[0]
                 if due is None:
-                    due = e[0] = t
+                    due = e[0] = _on_grid(t)
                 if due <= teps:
                     msg = cache.get(mid, cache)
                     if msg is cache:
@@ -886,7 +897,7 @@ class Autopilot:
             else:
                 e[1] = interval
                 if e[0] is not None and e[0] > self._last_t + interval:
-                    e[0] = self._last_t + interval
+                    e[0] = _on_grid(self._last_t + interval)
         L.next_due = -math.inf
         self._next_due = -math.inf
 

@@ -280,12 +280,16 @@ class MocapSystem:
         Probability in [0, 1] that a body is not tracked in a frame, default 0.
     volume : ((xmin, xmax), (ymin, ymax), (zmin, zmax)) or None
         Capture volume (NED, m), default the paper's; None = unbounded.
+    t0 : float or None
+        Origin (s) of the capture grid ``t0 + k / rate_hz``; None (default): the
+        time of the first :meth:`step` (which always captures).
     """
 
     def __init__(self, rng: np.random.Generator, rate_hz: float = 50.0,
                  pos_noise: float = 0.0005, att_noise_deg: float = 0.1,
                  latency: float = 0.010, dropout: float = 0.0,
-                 volume: Sequence[Sequence[float]] | None = PAPER_VOLUME):
+                 volume: Sequence[Sequence[float]] | None = PAPER_VOLUME,
+                 t0: float | None = None):
         self.rng = _check_rng(rng)
         self.rate_hz = _positive("rate_hz", rate_hz)
         self.period = 1.0 / self.rate_hz
@@ -301,6 +305,9 @@ class MocapSystem:
         self._normal = _Block(self.rng, 3000)
         self._uniform = _Block(self.rng, 1000, kind="uniform")
         self._queue: deque = deque()
+        if t0 is not None and not math.isfinite(t0):
+            raise ValueError(f"t0 must be finite, got {t0!r}")
+        self._t0 = None if t0 is None else float(t0)
         self._t_first: float | None = None
         self._n_next = 0
         self._t_last: float | None = None
@@ -474,7 +481,12 @@ class MocapSystem:
         """True when a capture is due at ``t`` (s); the capture grid then moves past ``t``.
         Follow it with :meth:`capture_frame` for that ``t`` (now or later)."""
         if self._t_first is None:
-            self._t_first = t
+            # The first call captures; the grid starts at t0 (or here).
+            if self._t0 is None or self._t0 > t:
+                self._t_first = t
+            else:
+                self._t_first = self._t0
+                self._n_next = math.floor((t - self._t0) / self.period + T_EPS)
         t_next = self._t_first + self._n_next * self.period
         if t >= t_next - T_EPS:
             # Next grid instant strictly after t.

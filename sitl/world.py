@@ -139,7 +139,8 @@ class World:
         m = cfg.mocap
         self.mocap = MocapSystem(np.random.default_rng([cfg.seed, 0]), rate_hz=m.rate_hz,
                                  pos_noise=m.pos_noise, att_noise_deg=m.att_noise_deg,
-                                 latency=m.latency, dropout=m.dropout, volume=m.volume)
+                                 latency=m.latency, dropout=m.dropout, volume=m.volume,
+                                 t0=0.0)     # frames on the clock's own grid: 0, 20, 40 ms...
         for i, v in enumerate(self.vehicles):
             self.mocap.add_body(i + 1, (lambda q=v.quad: (q.pos, q.q)))
         self.autopilots = [Autopilot(v, links=tuple(cfg.links)) for v in self.vehicles] \

@@ -109,3 +109,31 @@ def test_tick_before():
     assert tick_before(0.0105, dt) == 11
     assert tick_before(math.inf, dt) > 1 << 60
     assert tick_before(-math.inf, dt) < 0
+
+
+def test_mocap_grid_origin():
+    """t0 = 0: after the first call (which captures), frames on the 20 ms grid."""
+    m = MocapSystem(np.random.default_rng(0), rate_hz=50.0, latency=0.01, t0=0.0)
+    m.add_body(1, lambda: ((0.0, 0.0, -1.0), (1.0, 0.0, 0.0, 0.0)))
+    caps = []
+    for tick in range(1, 200):
+        for f in m.step(tick * 0.001):
+            caps.append(round(f.t_capture * 1e3))
+    assert caps[:4] == [1, 20, 40, 60] and caps[-1] == 180
+    with pytest.raises(ValueError, match="t0"):
+        MocapSystem(np.random.default_rng(0), t0=math.nan)
+
+
+def test_streams_start_on_the_10_ms_grid():
+    """Streams are due on multiples of 10 ms (so most polls fall on commander ticks)."""
+    from sitl.autopilot import ATTITUDE, STREAM_GRID
+
+    w = World(WorldConfig(n=1, seed=1, links=("api",)))
+    times = []
+    for _ in range(300):
+        w.step()
+        for _, _, data in w.take_outbox():
+            if data[7] == ATTITUDE:           # MAVLink 2: msgid low byte
+                times.append(round(w.t * 1e3))
+    assert len(times) >= 25
+    assert all(t % round(STREAM_GRID * 1e3) == 0 for t in times)
