@@ -132,6 +132,45 @@ def bench_core() -> list[dict]:
     wall = median_time(hover60, 1, repeats=1 if QUICK else 3)
     rows.append(row("closed-loop hover (LQR + physics, 1 kHz, true state), real-time factor",
                     60.0 / wall, "x", None, "ge"))
+    rows.extend(_bench_vehicle_tick(rep))
+    return rows
+
+
+def _bench_vehicle_tick(rep: int) -> list[dict]:
+    """The whole on-board 1 kHz tick of a flying vehicle (IMU, estimator, shaper, LQR,
+    mixer, RK4, the commander every 10th tick): Vehicle.step vs sitl.kernel.advance."""
+    import bench_cosim as bc
+
+    from mavform.cosim import CoSim
+    from sitl import kernel
+    from sitl.fast import speed_up_world
+
+    def flying():
+        # A fresh vehicle in formation flight for each figure: on its own it holds
+        # (offboard loss) for a few seconds, then lands; a figure flies 1.4 s of it.
+        world, cfgs = bc.build(1, 0)
+        speed_up_world(world)
+        CoSim(world, cfgs, commander_period=0.2).run(6.0, stop_when_done=False)
+        return world.vehicles[0]
+
+    rows = []
+    v = flying()
+
+    def py(n, v=v):
+        for _ in range(n):
+            v.step()
+
+    rows.append(row("vehicle 1 kHz tick (IMU, estimator, shaper, LQR, mixer, RK4), Vehicle.step",
+                    median_time(py, 200, rep) * 1e6, "us"))
+    if kernel.jit_enabled():
+        for k in (1, 10):
+            def jit(n, k=k, v=flying()):
+                for _ in range(n // k):
+                    kernel.advance(v, k)
+
+            rows.append(row(f"vehicle 1 kHz tick, sitl.kernel.advance in {k}-tick calls, per tick",
+                            median_time(jit, 200, rep) * 1e6, "us",
+                            note="numba " + str(kernel.stats().get("numba"))))
     return rows
 
 
