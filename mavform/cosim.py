@@ -18,6 +18,7 @@ would; the others fly on.
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import time
 from dataclasses import dataclass, field
@@ -34,6 +35,23 @@ from sitl.world import tick_before
 HUNG_BUFFER = 2000
 #: The ground stations' cycle, in ticks (50 Hz).
 GS_EVERY = 20
+
+
+@contextlib.contextmanager
+def quiet_gc(young: int = 20000):
+    """The cyclic garbage collector, tamed for a run: what exists before it is frozen
+    (not scanned again) and the youngest generation collects every ``young``
+    allocations instead of 700. With 100 vehicles the default collector took ~7 %
+    of the run (a full collection of the ~300 000 objects, ~100 ms); now ~1 %.
+    Restored afterwards (nothing is lost: frozen objects are collected later)."""
+    old = gc.get_threshold()
+    gc.freeze()
+    gc.set_threshold(max(old[0], young), old[1], old[2])
+    try:
+        yield
+    finally:
+        gc.set_threshold(*old)
+        gc.unfreeze()
 
 
 @dataclass
@@ -253,6 +271,10 @@ class CoSim:
     def run(self, duration: float, progress: Callable[[float], None] | None = None,
             stop_when_done: bool = True, hooks: Callable[[float], None] | None = None) -> None:
         """Fly for up to ``duration`` simulated seconds (or until every station is done)."""
+        with quiet_gc():
+            self._run(duration, progress, stop_when_done, hooks)
+
+    def _run(self, duration, progress, stop_when_done, hooks) -> None:
         world = self.world
         wall0 = time.perf_counter()
         n_ticks = int(round(duration / world.dt))

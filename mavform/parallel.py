@@ -640,6 +640,8 @@ class ShardWorld:
                         self._mid_tick = next_tick
                         return
             return
+        from scipy.spatial.distance import pdist
+
         P = np.array([v.quad.pos for v in vs], dtype=float)
         V = np.array([v.quad.vel for v in vs], dtype=float)
         s = np.sqrt((V * V).sum(axis=1)) * h
@@ -647,8 +649,10 @@ class ShardWorld:
             iu, ju = np.triu_indices(n, 1)
         else:
             iu, ju = self._iu
-        d = P[iu] - P[ju]
-        d = np.sqrt((d * d).sum(axis=1))
+        # Two vehicles can only close in by s_i + s_j: a quick bound first.
+        d = pdist(P)
+        if float(d.min()) - 2.0 * float(s.max()) >= lim:
+            return
         if bool(np.any(d - s[iu] - s[ju] < lim)):
             self._mid_tick = next_tick
 

@@ -34,11 +34,11 @@ What the kernel does
 * ``ext_force``, ``wind``, ``drag``, ``thrust_scale``, IMU bias random walk;
 * the subclasses of :mod:`sitl.fast` (same arithmetic).
 
-Commander ticks (``_tick % COMMANDER_EVERY == 0`` after the increment) run as
-``Vehicle.step`` does, in its two halves: the kernel runs the part before the commander
-(``Vehicle._step_sense``) and writes the state back, Python runs ``_commander()`` and
-``_battery()``, and the kernel runs the rest (``Vehicle._step_act``) from the state as
-the commander left it (re-packed), or Python runs ``_step_act()`` when the kernel cannot.
+Commander ticks (``_tick % COMMANDER_EVERY == 0`` after the increment) end with the
+commander, as ``Vehicle.step`` does: the kernel runs the tick (``Vehicle._step_sense``
+and ``_step_act``), stops there and writes the state back, and Python runs
+``_commander()`` and ``_battery()``; the next call starts from the state the commander
+left. So a call never spans a mode change, and a commander tick costs no extra call.
 
 What falls back to ``vehicle.step()`` (for that one tick)
 ---------------------------------------------------------
@@ -1334,13 +1334,12 @@ def _tick(B, I, C, NZ, act_only):
     r = _sense(B, I, NZ)
     if r != R_DONE:
         return r
-    if I[SC_TICK] % MAX_RUN == 0:
-        _commit_sense(B, I)
-        return R_SENSED
     r = _act(B, I, C)
     if r != R_DONE:
         return r
     _commit_sense(B, I)
+    if I[SC_TICK] % MAX_RUN == 0:
+        return R_SENSED           # done, and the commander is due (in Python)
     return R_DONE
 
 
@@ -1376,6 +1375,9 @@ def _run(B, C, NZ):
     act = I[ACT_FIRST]
     for j in range(n):
         reason = _tick(B, I, C, NZ, act)
+        if reason == R_SENSED:
+            done += 1
+            break
         if reason != R_DONE:
             break
         act = 0
@@ -1911,10 +1913,9 @@ def advance(vehicle: Vehicle, k: int) -> None:
         if done:
             act = False
         if r & 1:
-            # The kernel stopped at a commander tick after its sensing part.
+            # The kernel stopped after a commander tick: its commander, in Python.
             vehicle._commander()
             vehicle._battery(vehicle.dt * COMMANDER_EVERY)
-            act = True
         elif done < n:
             _STATS[1] += 1
             if act:

@@ -749,15 +749,16 @@ class Vehicle:
 
     # ---------------------------------------------------------------- step
     def step(self) -> None:
-        """Advance the vehicle by one control period (1 ms)."""
+        """Advance the vehicle by one control period (1 ms); every 10th ends with the
+        commander (its decisions act from the next period on)."""
         self._step_sense()
+        self._step_act()
         if self._tick % COMMANDER_EVERY == 0:
             self._commander()
             self._battery(self.dt * COMMANDER_EVERY)
-        self._step_act()
 
-    # The two halves of :meth:`step` around the commander (:mod:`sitl.kernel` runs them
-    # compiled, with the commander in Python between them).
+    # The two halves of a period before the commander (:mod:`sitl.kernel` runs them
+    # compiled, and stops after a commander period for the commander in Python).
     def _step_sense(self) -> None:
         """Clock, IMU, estimator prediction, position sensor, tick count."""
         self.t += self.dt

@@ -48,15 +48,19 @@ def pair_candidates(vehicles, iu, min_separation: float, lim: float) -> list[tup
     """The vehicle pairs ``(i, j)``, ``i < j``, in loop order, that may lower
     ``min_separation`` (m) or touch (closer than ``lim`` m), screened with numpy
     (``iu = numpy.triu_indices(n, 1)``); the caller decides each exactly."""
-    P = np.array([v.quad.pos for v in vehicles], dtype=float)
-    og = np.array([bool(v.quad.on_ground) for v in vehicles])
+    from scipy.spatial.distance import pdist
+
     i_, j_ = iu
-    d = P[i_] - P[j_]
-    d = np.sqrt((d * d).sum(axis=1))
-    air = ~(og[i_] & og[j_])
-    if not air.any():
-        return []
-    da = np.where(air, d, np.inf)
+    # pdist: the distances of the pairs in triu_indices order (a screen only: the
+    # caller recomputes each candidate's distance exactly).
+    da = pdist(np.array([v.quad.pos for v in vehicles], dtype=float))
+    og = [v.quad.on_ground for v in vehicles]
+    if any(og):
+        og = np.array(og, dtype=bool)
+        air = ~(og[i_] & og[j_])
+        if not air.any():
+            return []
+        da = np.where(air, da, np.inf)
     thr = max(min(float(da.min()), min_separation), lim) * (1.0 + 1e-9) + 1e-12
     idx = np.nonzero(da <= thr)[0]
     return list(zip(i_[idx].tolist(), j_[idx].tolist()))
