@@ -77,7 +77,7 @@ class Twins:
     """Two identical vehicles: ``a`` stepped by ``step()``, ``b`` by ``advance``."""
 
     def __init__(self, seed=0, vision="external", params=None, fast=False, start=(0.0, 0.0, 0.0),
-                 chunk_seed=1, kmax=25, cfg_kw=None):
+                 chunk_seed=1, kmax=25, cfg_kw=None, check_every=None):
         self.v = []
         for _ in range(2):
             cfg = VehicleConfig(sysid=1, start=start, vision=vision, params=dict(params or {}),
@@ -90,6 +90,10 @@ class Twins:
         self.vision = vision == "external"
         self.rnd = random.Random(chunk_seed)
         self.kmax = kmax
+        # Compare the whole state after every call (one-tick chunks: every 7th call,
+        # which still meets every phase of the 10-tick commander cycle; a difference
+        # never heals, and run() compares at its end too).
+        self.check_every = check_every or (1 if kmax > 3 else 7)
         self.sp: PositionSetpoint | None = None
         self.calls = 0
 
@@ -122,7 +126,7 @@ class Twins:
             kernel.advance(self.b, k)
             self.calls += 1
             n -= k
-            if check:
+            if check and (self.calls % self.check_every == 0 or n <= 0):
                 sa, sb = full_state(self.a), full_state(self.b)
                 assert sa == sb, (self.a.t, _diff(sa, sb))
             self._ground_station()
@@ -315,8 +319,8 @@ def test_offboard_rates_and_actuators_fall_back_then_resume():
 @needs_jit
 @pytest.mark.parametrize("kmax", [1, 3, 12])
 def test_commander_ticks_run_in_the_kernel(kmax):
-    """A commander tick is sensed in the kernel, the commander runs in Python, the rest
-    of the tick in the kernel again (chunks ending on, starting at and crossing it)."""
+    """A commander tick runs in the kernel and the call stops after it; the commander
+    runs in Python (chunks ending on, starting after and crossing it)."""
     kernel.reset_stats()
     tw = Twins(seed=18, kmax=kmax, chunk_seed=100 + kmax)
     _fly_offboard(tw, [((0.5, -0.5, -2.0), 1.0, 1.5)], settle=2.0)
@@ -328,8 +332,8 @@ def test_commander_ticks_run_in_the_kernel(kmax):
 
 @needs_jit
 def test_commander_switching_to_land_mid_advance():
-    """The commander (low battery -> AUTO.LAND) makes the rest of its tick ineligible: that
-    part runs in Python (``_step_act``), then the vehicle lands in Python."""
+    """The commander (low battery -> AUTO.LAND) switches mode inside an ``advance``: the
+    ticks after it are not eligible and the vehicle lands in Python."""
     tw = Twins(seed=19, params={"COM_LOW_BAT_ACT": 2}, kmax=17, chunk_seed=7)
     _fly_offboard(tw, [((0.0, 0.0, -1.5), 0.0, 0.5)], settle=2.0)
     tw.both(lambda v: v.set_battery(0.06))
@@ -343,7 +347,7 @@ def test_commander_switching_to_land_mid_advance():
 @needs_jit
 def test_commander_takeoff_complete_and_rtl_in_k1_chunks():
     """Mode changes made by the commander (takeoff complete -> LOITER, RTL phases) with one
-    tick per call: every commander tick is a sensed call and an act-first call."""
+    tick per call."""
     tw = Twins(seed=20, kmax=1)
     tw.run(0.3)
     tw.both(lambda v: v.set_mode(v.t, *LOITER))

@@ -326,10 +326,10 @@ def test_signed_script_with_another_key_says_why(tmp_path):
 
 
 @pytest.mark.timeout(90)
-@pytest.mark.parametrize("output", ["motors", "rates"])
-def test_companion_lqr_signed_hands_the_link_over(tmp_path, output):
+def test_companion_lqr_signed_hands_the_link_over(tmp_path, output="rates"):
     """Phase 1 through the signing relay (MAVSDK), then the relay stops and the
-    companion opens the same port and signs itself (actuator and rate setpoints)."""
+    companion opens the same port and signs itself: signed SET_ATTITUDE_TARGET (MAVLink
+    2), OFFBOARD accepted. (Signed actuator setpoints: tests/test_signing.py.)"""
     key = tmp_path / "k"
     key.write_bytes(KEY)
     with sitl(1, speed=1.0, extra=("--signing-key", str(key))) as s:

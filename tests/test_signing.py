@@ -418,3 +418,17 @@ def test_signproxy_cli_help_and_bad_key(tmp_path):
                         "--client", "udpin://0.0.0.0:14599"], capture_output=True, text=True,
                        timeout=60, check=False)
     assert r.returncode == 2 and "only a 127.0.0.1 address" in r.stderr
+
+
+@pytest.mark.parametrize("key, reaches", [(KEY, True), (None, False), (OTHER, False)])
+def test_actuator_setpoints_only_when_signed(key, reaches):
+    """SET_ACTUATOR_CONTROL_TARGET (the companion's motor output) reaches the vehicle
+    only signed with its key."""
+    r = Rig()
+    r.run(0.2)
+    c = Client(r.w, key)
+    c.send(M.MAVLink_set_actuator_control_target_message(
+        1000, 0, 1, 1, [0.5, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]))
+    r.run(0.01)
+    assert (r.w.vehicles[0]._sp_act is not None) is reaches
+    assert r.ap.signing_refused == (0 if reaches else 1)
