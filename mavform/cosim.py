@@ -26,10 +26,11 @@ from typing import Callable
 
 import numpy as np
 
+from sitl.world import tick_before
+
 from .bus import CommandTracker, FleetCommander, InProcessBus, Kind, VehicleState
 from .groundstation import GroundStation, StationConfig
 from .link import MemoryLink, setup_signing
-from sitl.world import tick_before
 
 #: MAVLink datagrams kept for a hung station (an OS socket buffer's worth).
 HUNG_BUFFER = 2000

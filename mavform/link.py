@@ -248,6 +248,22 @@ def setup_signing(target, key: bytes, sign_outgoing: bool = True,
     return target
 
 
+def undo_stream_timestamp(signing, buf: bytes, saved: dict) -> None:
+    """Put back the stream time stamp that pymavlink recorded for a frame it then
+    refused for its signature (it records the stamp before it checks the hash, so a
+    forged frame with a future stamp would lock out the real sender). ``signing`` is
+    the parser's ``MAVLinkSigning``, ``buf`` the signed MAVLink 2 frame, ``saved`` a
+    copy of ``signing.stream_timestamps`` from before the frame was parsed."""
+    if len(buf) <= 13:
+        return
+    k = (buf[-13], buf[5], buf[6])          # (link id, system id, component id)
+    ts = signing.stream_timestamps
+    if k in saved:
+        ts[k] = saved[k]
+    else:
+        ts.pop(k, None)
+
+
 def signing_counts(target) -> dict:
     """pymavlink's signing counters of ``target`` (good, bad, unsigned accepted, refused)."""
     sg = getattr(target, "mav", target).signing

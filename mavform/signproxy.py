@@ -41,7 +41,14 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import all as mavall
 
-from .link import _SIGNING_EPOCH, load_signing_key, normalise_url, open_link, setup_signing
+from .link import (
+    _SIGNING_EPOCH,
+    load_signing_key,
+    normalise_url,
+    open_link,
+    setup_signing,
+    undo_stream_timestamp,
+)
 
 __all__ = ["SigningRelay", "free_udp_port", "main"]
 
@@ -302,14 +309,8 @@ class SigningRelay:
             buf[5] if len(buf) > 5 else -1)
         src = buf[5] if v2 else (buf[3] if len(buf) > 3 else -1)
         if signed and len(buf) > 13:
-            # pymavlink records a stream's time stamp before it checks the hash: undo it,
-            # so a forged frame with a future time stamp cannot lock out the vehicle.
-            k = (buf[-13], buf[5], buf[6])
-            ts = self._vrx.signing.stream_timestamps
-            if k in before:
-                ts[k] = before[k]
-            else:
-                ts.pop(k, None)
+            # A forged frame with a future time stamp must not lock out the vehicle.
+            undo_stream_timestamp(self._vrx.signing, buf, before)
             self.counts["refused_bad_signature"] += 1
             n = self.counts["refused_bad_signature"]
             self._say("bad", f"refused msg {msg_id} from {src}: bad signature (another key, "

@@ -42,6 +42,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavform.link import undo_stream_timestamp
+
 from .api import (
     NAN,
     ActuatorSetpoint,
@@ -615,12 +617,7 @@ class Autopilot:
         msg_id = (buf[7] | (buf[8] << 8) | (buf[9] << 16)) if len(buf) >= 10 else -1
         src = buf[5] if len(buf) >= 10 else 0
         if signed and saved is not None:
-            k = (buf[-13], buf[5], buf[6])
-            ts = L.mav.signing.stream_timestamps
-            if k in saved:
-                ts[k] = saved[k]
-            else:
-                ts.pop(k, None)
+            undo_stream_timestamp(L.mav.signing, buf, saved)
         # Short texts (<= 50 characters: one STATUSTEXT, as QGC shows it).
         if signed:
             self._refuse(t, "signing_bad", f"Signing: bad signature, msg {msg_id} from "
