@@ -598,19 +598,9 @@ class ShardWorld:
             pairs = ((i, j) for i in range(n) for j in range(i + 1, n))
         else:
             pairs = self._candidates(lim)
-        for i, j in pairs:
-            pi = vs[i].quad.pos
-            pj = vs[j].quad.pos
-            d = math.sqrt((pi[0] - pj[0]) ** 2 + (pi[1] - pj[1]) ** 2 + (pi[2] - pj[2]) ** 2)
-            airborne = not (vs[i].quad.on_ground and vs[j].quad.on_ground)
-            if airborne and d < w.min_separation:
-                w.min_separation = d
-            if d < lim and airborne and not (vs[i].crashed and vs[j].crashed):
-                if exact_only:
-                    self.late_contacts += 1   # the prediction failed: applied a tick late
-                why = f"contact between vehicles {vs[i].sysid} and {vs[j].sysid} ({d:.2f} m)"
-                w._crash(vs[i], why)
-                w._crash(vs[j], why)
+        contacts = w.check_pairs(pairs, lim)
+        if exact_only:
+            self.late_contacts += contacts    # the prediction failed: applied a tick late
 
     def _candidates(self, lim: float):
         """Pairs (in the single-process loop order) that may lower the minimum

@@ -1887,19 +1887,12 @@ def advance(vehicle: Vehicle, k: int) -> None:
         for _ in range(k):
             vehicle.step()
         return
-    act = False        # the current tick has run up to and including its commander
     while k > 0:
         n = k if k < MAX_RUN else MAX_RUN
-        r = _segment(vehicle, n, act)
+        r = _segment(vehicle, n, False)
         if r < 0:
-            # Not in the kernel now: the rest of a commander tick, or whole ticks up to
-            # and including the next commander tick, in Python.
-            if act:
-                _STATS[1] += 1
-                act = False
-                vehicle._step_act()
-                k -= 1
-                continue
+            # Not in the kernel now: whole ticks up to and including the next commander
+            # tick, in Python.
             while k > 0:
                 vehicle.step()
                 _STATS[1] += 1
@@ -1910,17 +1903,11 @@ def advance(vehicle: Vehicle, k: int) -> None:
             continue
         done = r >> 1
         k -= done
-        if done:
-            act = False
         if r & 1:
             # The kernel stopped after a commander tick: its commander, in Python.
             vehicle._commander()
             vehicle._battery(vehicle.dt * COMMANDER_EVERY)
         elif done < n:
             _STATS[1] += 1
-            if act:
-                act = False
-                vehicle._step_act()
-            else:
-                vehicle.step()
+            vehicle.step()
             k -= 1

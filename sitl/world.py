@@ -254,6 +254,14 @@ class World:
             pairs = pair_candidates(vs, self._iu, self.min_separation, lim)
         else:
             pairs = ((i, j) for i in range(n) for j in range(i + 1, n))
+        self.check_pairs(pairs, lim)
+
+    def check_pairs(self, pairs, lim: float) -> int:
+        """Decide the vehicle pairs ``(i, j)`` exactly, in order: the minimum separation
+        (while either is airborne) and contacts (closer than ``lim`` m: both crash).
+        Returns how many pairs were in contact."""
+        vs = self.vehicles
+        contacts = 0
         for i, j in pairs:
             pi = vs[i].quad.pos
             pj = vs[j].quad.pos
@@ -262,9 +270,11 @@ class World:
             if airborne and d < self.min_separation:
                 self.min_separation = d
             if d < lim and airborne and not (vs[i].crashed and vs[j].crashed):
+                contacts += 1
                 why = f"contact between vehicles {vs[i].sysid} and {vs[j].sysid} ({d:.2f} m)"
                 self._crash(vs[i], why)
                 self._crash(vs[j], why)
+        return contacts
 
     def _crash(self, v: Vehicle, why: str) -> None:
         if v.crashed:
