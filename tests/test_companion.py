@@ -186,8 +186,11 @@ def test_companion_hover_then_step(output, reference):
                             "--step-at", str(step_at)]
             else:
                 ref_args = ["--takeoff-alt", str(-HOLD[2])]
+            # A real-time test on a shared machine can see a ~100 ms scheduling stall; the
+            # state timeout has its own test below, so this flight allows 0.3 s.
             proc = companion(s["api"], "--output", output, "--takeoff", *ref_args,
-                             "--duration", str(duration), "--json")
+                             "--duration", str(duration), "--state-timeout", "0.3",
+                             "--json")
             if reference == "echo":
                 t_off = gcs.wait(lambda: gcs.t_mode("OFFBOARD"), 30, "OFFBOARD")
                 time.sleep(max(0.0, t_off + step_at - 0.5 - time.monotonic()))
