@@ -292,6 +292,19 @@ class CoSim:
                 q = self.quiet_ticks(n_ticks - tick - 1)
                 tick += q + 1
                 world.step(q)
+            elif runs and not self.hung_until and self.quiet_ticks(
+                    min(1, n_ticks - tick - 1)) == 1:
+                # Only the stations' bus poll is due next tick: they poll at its time
+                # (they read the bus alone) and the vehicles are stepped only if a
+                # station wrote to its vehicle; otherwise the tick joins the next run.
+                if self._poll_ahead((world.ticks + 1) * world.dt):
+                    tick += 1
+                    world.step()
+                    for k in range(len(stations)):
+                        if k not in self.dead:
+                            self._route_station_output(k)
+                pending_bus = False
+                continue
             else:
                 tick += 1
                 world.step()
@@ -365,6 +378,27 @@ class CoSim:
                     break
         self.wall_s += time.perf_counter() - wall0
 
+    def _poll_ahead(self, t: float) -> bool:
+        """The bus poll of a tick on which nothing else is due (see :meth:`_run`), made
+        before the vehicles are stepped to it: the same polls at the same time ``t``.
+        True when a station has MAVLink to send (the tick must then be stepped)."""
+        settle = getattr(self.world, "settle", None)
+        if settle is not None:
+            settle()            # a shard's owed barrier, which publishes held-back states
+        out = False
+        for k, gs in enumerate(self.stations):
+            if k in self.dead:
+                continue
+            try:
+                for m in self.subs[k].poll(t):
+                    self._dispatch(gs, t, m, k)
+            except Exception as exc:
+                self._station_error(k, exc)
+                continue
+            if self.links[k].pending:
+                out = True
+        return out
+
     def quiet_ticks(self, limit: int) -> int:
         """How many of the next ticks (at most ``limit``) no ground station, bus
         message, fleet heartbeat or link fault needs: :meth:`World.quiet_ticks`
@@ -384,7 +418,12 @@ class CoSim:
             nh = c._next_hb
             if nh is None:
                 return 0
-            stop = min(stop, tick_before(nh, dt))
+            # The first tick whose time (ticks * dt, as World.t) passes c.due(): exact,
+            # so that no tick is stepped alone just before the heartbeat.
+            th = tick_before(nh, dt)
+            while th * dt < nh:
+                th += 1
+            stop = min(stop, th)
         for until in self.hung_until.values():
             stop = min(stop, tick_before(until, dt))
         if self.impair and any(imp.pending for imp in self.impair.values()):

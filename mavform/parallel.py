@@ -484,6 +484,12 @@ class ShardWorld:
             stop = min(stop, -(-max(t0, tick_before(due, self.dt)) // tel) * tel)
         return max(0, stop - t0)
 
+    def settle(self) -> None:
+        """Make the barrier the last tick owes now (before a bus poll that
+        :meth:`CoSim._poll_ahead` makes ahead of the next tick's vehicle step)."""
+        if self._eot:
+            self.barrier(None)
+
     def _ground(self, t: float) -> None:
         """Hard ground impacts of the local vehicles (as World._contacts); recorded for
         the global crash list at the next exchange."""
