@@ -156,6 +156,11 @@ def test_flight_metrics_segments_and_settling():
 
 # ----------------------------------------------------------------------- end to end
 def companion(port: int, *args: str) -> subprocess.Popen:
+    """The companion against a real-time sitl. A shared CI machine can stall either
+    process for ~100 ms (the default --state-timeout), so these flights allow 0.3 s;
+    the timeout still ends the flight when the state stream really stops (tested)."""
+    if "--state-timeout" not in args:
+        args = ("--state-timeout", "0.3", *args)
     return python("-m", "mavform", "companion", "--connect", f"udpin://127.0.0.1:{port}", *args)
 
 
@@ -186,11 +191,8 @@ def test_companion_hover_then_step(output, reference):
                             "--step-at", str(step_at)]
             else:
                 ref_args = ["--takeoff-alt", str(-HOLD[2])]
-            # A real-time test on a shared machine can see a ~100 ms scheduling stall; the
-            # state timeout has its own test below, so this flight allows 0.3 s.
             proc = companion(s["api"], "--output", output, "--takeoff", *ref_args,
-                             "--duration", str(duration), "--state-timeout", "0.3",
-                             "--json")
+                             "--duration", str(duration), "--json")
             if reference == "echo":
                 t_off = gcs.wait(lambda: gcs.t_mode("OFFBOARD"), 30, "OFFBOARD")
                 time.sleep(max(0.0, t_off + step_at - 0.5 - time.monotonic()))
