@@ -362,6 +362,10 @@ def default_issuer() -> str:
     return f"{host}-{os.getpid()}"
 
 
+#: A heartbeat deadline is met this early (s): float rounding, not time.
+DEADLINE_EPS = 1e-9
+
+
 class FleetCommander:
     """Issues fleet commands and the periodic heartbeat on a bus.
 
@@ -394,6 +398,8 @@ class FleetCommander:
         self._cmd_seq = 0
         self._hb_seq = 0
         self._next_hb: float | None = None
+        self._hb_t0 = 0.0
+        self._hb_k = 0
         self.last: FleetCommand | None = None
 
     def command(self, command: CommandKind | str, reason: str = "", t: float | None = None) -> FleetCommand:
@@ -422,12 +428,17 @@ class FleetCommander:
 
     def due(self, t: float) -> bool:
         """True when :meth:`step` at ``t`` (s) would publish a heartbeat."""
-        return self._next_hb is None or t >= self._next_hb
+        return self._next_hb is None or t >= self._next_hb - DEADLINE_EPS
 
     def step(self, t: float | None = None) -> FleetHeartbeat | None:
-        """Publish a heartbeat when one is due at ``t`` (absolute deadlines); return it or None."""
+        """Publish a heartbeat when one is due at ``t`` (absolute deadlines); return it or None.
+
+        The deadlines are ``t0 + k * period`` from the first beat ``t0`` (re-phased
+        when the caller fell more than a period behind), due from
+        :data:`DEADLINE_EPS` before: a clock on a millisecond grid beats on its
+        grid (0.6 s is not missed by the float 3 * 0.2 = 0.6000000000000001)."""
         t = self.clock() if t is None else t
-        if self._next_hb is not None and t < self._next_hb:
+        if self._next_hb is not None and t < self._next_hb - DEADLINE_EPS:
             return None
         last = self.last
         hb = FleetHeartbeat(t, self._hb_seq, self.issuer, self.period,
@@ -435,9 +446,10 @@ class FleetCommander:
                             last.t if last else _NAN)
         self._hb_seq += 1
         if self._next_hb is None or t - self._next_hb > self.period:
-            self._next_hb = t + self.period  # first beat, or we fell behind: re-phase
+            self._hb_t0, self._hb_k = t, 1     # first beat, or we fell behind: re-phase
         else:
-            self._next_hb += self.period
+            self._hb_k += 1
+        self._next_hb = self._hb_t0 + self._hb_k * self.period
         self.bus.publish_heartbeat(hb)
         return hb
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from sitl.world import tick_before
 
-from .bus import CommandTracker, FleetCommander, InProcessBus, Kind, VehicleState
+from .bus import DEADLINE_EPS, CommandTracker, FleetCommander, InProcessBus, Kind, VehicleState
 from .groundstation import GroundStation, StationConfig
 from .link import MemoryLink, setup_signing
 
@@ -286,6 +286,11 @@ class CoSim:
         # Ticks on which nothing but the vehicles moves are stepped in runs
         # (World.step(quiet=k)); not with per-tick hooks or a bus with its own thread.
         runs = hooks is None and self.quiet_runs and isinstance(bus, InProcessBus)
+        c = self.commander
+        if c is not None and self.commander_alive and self.bus_up and c.due(world.t):
+            # The first beat at the start (t = 0): its period then keeps it on the ticks
+            # the stations run anyway (0.2 s: every 10th station cycle).
+            c.step(world.t)
         tick = 0
         while tick < n_ticks:
             if runs and not pending_bus:
@@ -420,8 +425,8 @@ class CoSim:
                 return 0
             # The first tick whose time (ticks * dt, as World.t) passes c.due(): exact,
             # so that no tick is stepped alone just before the heartbeat.
-            th = tick_before(nh, dt)
-            while th * dt < nh:
+            th = tick_before(nh - DEADLINE_EPS, dt)
+            while th * dt < nh - DEADLINE_EPS:
                 th += 1
             stop = min(stop, th)
         for until in self.hung_until.values():

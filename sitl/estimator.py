@@ -631,13 +631,28 @@ class Estimator:
         return True
 
     # ------------------------------------------------------------------ fuse
+    def _log_after(self, ti: float) -> list:
+        """The logged corrections made after ``ti`` (their ``T`` > ``ti``), oldest first.
+
+        The log is appended in time order, and each entry's ``T`` is the estimator's
+        time when it was made, which never decreases (IMU samples only move forward;
+        a reset clears the log). So the entries with ``T <= ti``, which no look-up
+        at ``ti`` applies, are a prefix of the log and are not visited."""
+        rel = []
+        for c in reversed(self._log):
+            if c[1] <= ti:
+                break
+            rel.append(c)
+        rel.reverse()
+        return rel
+
     def _corrected(self, e):
         """A buffer entry with the corrections logged after it was recorded applied:
         ``((px, py, pz), q)``."""
         ti = e[0]
         px, py, pz = e[1], e[2], e[3]
         q = (e[4], e[5], e[6], e[7])
-        for c in self._log:
+        for c in self._log_after(ti):
             tsk, Tk, dp, dv, dc, dq, cg = c
             if tsk <= ti < Tk:
                 s = ti - tsk
@@ -685,7 +700,7 @@ class Estimator:
         bx, by, bz = b[1], b[2], b[3]
         qa = (a[4], a[5], a[6], a[7])
         qb = (b[4], b[5], b[6], b[7])
-        for c in self._log:
+        for c in self._log_after(ta):
             tsk = c[0]
             if tsk > tb:
                 continue
