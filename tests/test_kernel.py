@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import random
+import struct
 
 import numpy as np
 import pytest
@@ -28,6 +29,15 @@ needs_jit = pytest.mark.skipif(not kernel.jit_enabled(), reason="numba kernel no
 
 
 # ------------------------------------------------------------------ full state
+_ROW = struct.Struct("<8d")
+
+
+def _rows_exact(rows) -> bytes:
+    """The estimator's delay buffer as bytes: bit-exact (-0.0, NaN payloads) like the
+    reprs, ~15x cheaper than repr of its 516 rows (the check runs after every chunk)."""
+    return b"".join(b"-" if r is None else _ROW.pack(*r) for r in rows)
+
+
 def _obj_state(o, names):
     return tuple((n, repr(getattr(o, n, "<absent>"))) for n in names)
 
@@ -51,7 +61,7 @@ def full_state(v: Vehicle) -> tuple:
         _obj_state(e, ("_p", "_v", "_q", "_w", "_t", "_dt", "_bg", "_ba", "_bi", "_bn",
                        "fused_count", "rejected_count", "att_rejected_count", "reset_count",
                        "imu_rejected_count", "last_fusion_t", "_last_att_t", "_aligned")),
-        ("buf", repr(e._buf), repr(list(e._log))),
+        ("buf", _rows_exact(e._buf), repr(list(e._log))),
         _obj_state(sh, ("_t_last", "p", "v", "a", "yaw", "yaw_rate", "_sp_t", "_sp_p", "_sp_v",
                         "_sp_a", "_sp_yaw", "_sp_yaw_rate")),
         ("limits", repr(sh.limits), repr(sh.ref)),
