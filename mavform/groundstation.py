@@ -806,7 +806,10 @@ class GroundStation:
         mav, s = self.mav, self.cfg.sysid
         for msg_id, hz in ((32, 50.0), (1, 5.0), (245, 5.0)):
             ml.set_message_interval(mav, s, msg_id, 1e6 / hz)
-        for msg_id in (30, 31, 33, 105, 331, 85, 147, 24):
+        # ATTITUDE, ATTITUDE_QUATERNION, GLOBAL_POSITION_INT, HIGHRES_IMU, ODOMETRY,
+        # POSITION_TARGET_LOCAL_NED, BATTERY_STATUS, GPS_RAW_INT, SERVO_OUTPUT_RAW,
+        # VFR_HUD, TIMESYNC (PX4 still answers a TIMESYNC request).
+        for msg_id in (30, 31, 33, 105, 331, 85, 147, 24, 36, 74, 111):
             ml.set_message_interval(mav, s, msg_id, -1)
         self._streams_set = True
 
