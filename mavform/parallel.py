@@ -25,7 +25,13 @@ world checks contacts every ``World._contact_every`` ticks) and exchange
   that is only equivalent when no contact can happen at T, so at each barrier
   every shard bounds how far any two vehicles can close in before the next check
   (speeds now, plus :data:`A_MAX`); when a pair could touch, the next check is
-  made at a mid-tick sync, exactly where the single process makes it;
+  made at a mid-tick sync, exactly where the single process makes it. When no
+  pair can touch within *two* contact ticks (vehicles apart, the usual case), the
+  barrier of the contact tick between is skipped: each shard keeps its vehicles'
+  poses of that tick, and the next barrier makes that tick's check first (its
+  ground crashes, then its pairs), so the minimum separation and the crash list
+  come out in the single process's order; a barrier is still made at once when
+  vehicle states wait to be published;
 * ground stations' :class:`~mavform.bus.VehicleState` messages (published every
   100 ms): held back and published into every shard's bus at the barrier of the
   same tick, in the global station order, so every station polls them at the same
@@ -52,7 +58,8 @@ The vehicles are also switched to the bit-identical fast classes of
 :mod:`sitl.fast` (``fast=True``, the default; :func:`make_cosim` does the same for
 one process).
 
-Costs: one barrier per 10 ms of simulated time (a few kB of pickled floats posted
+Costs: one barrier per 20 ms of simulated time while the vehicles are apart (per
+10 ms, and mid-tick syncs, when two are close; a few kB of pickled floats posted
 on a shared-memory :class:`_Board`, read by spinning then sleeping: no system call
 on the fast path; pipes between every pair of processes as the fallback and for
 commands, reports and errors; a few tens of microseconds on idle CPUs);
@@ -391,6 +398,9 @@ class ShardWorld:
         self._eot = False                 # a barrier is owed at the end of this tick
         self._pairs_tick = -1             # contact tick whose pair check waits for the barrier
         self._mid_tick = -1               # contact tick that needs a mid-tick sync
+        self._skip_tick = -1              # contact tick whose barrier is skipped (see _predict)
+        self._late: list = []             # (tick, local poses) of skipped contact ticks
+        self.skipped = 0
         self.global_done = False
         self.mid_syncs = 0
         self.late_contacts = 0            # contacts found at a barrier (should never happen)
@@ -426,7 +436,7 @@ class ShardWorld:
     def step(self, quiet: int = 0) -> None:
         """Advance this shard by 1 ms, after ``quiet`` quiet ticks (see
         :meth:`sitl.world.World.step`)."""
-        if self._eot:
+        if self._eot or self._deferred():
             self.barrier(None)
         w = self.w
         k = quiet + 1
@@ -454,9 +464,16 @@ class ShardWorld:
             self._ground(t)
             if self._mid_tick == tick:
                 self._mid_sync(t)
+                self._eot = True
+            elif self._skip_tick == tick:
+                # No pair can touch before the next barrier: this tick's pair check is
+                # made there, from these poses (every shard skips the same ticks).
+                self._late.append((tick, [(i, tuple(v.quad.pos), v.quad.on_ground, v.crashed)
+                                          for i, v in zip(self.local, self._lv)]))
+                self.skipped += 1
             else:
                 self._pairs_tick = tick
-            self._eot = True
+                self._eot = True
         if self._lap and tick % self._tel == 0:
             out = self.outbox
             for i, ap in self._lap:
@@ -487,8 +504,14 @@ class ShardWorld:
     def settle(self) -> None:
         """Make the barrier the last tick owes now (before a bus poll that
         :meth:`CoSim._poll_ahead` makes ahead of the next tick's vehicle step)."""
-        if self._eot:
+        if self._eot or self._deferred():
             self.barrier(None)
+
+    def _deferred(self) -> bool:
+        """Vehicle states wait for a barrier (one is owed even at a skipped contact tick:
+        the stations poll them next tick)."""
+        cs = self.cosim
+        return cs is not None and bool(cs.bus.deferred)
 
     def _ground(self, t: float) -> None:
         """Hard ground impacts of the local vehicles (as World._contacts); recorded for
@@ -520,11 +543,11 @@ class ShardWorld:
                 if crashed and not vs[i].crashed:
                     vs[i].crashed = True
 
-    def _apply_ground_crashes(self, items) -> None:
+    def _apply_ground_crashes(self, rows) -> None:
+        """Record ground crashes ``(t, i, why)`` (sorted by time and vehicle) in the world."""
         from sitl.api import Severity
 
         w = self.w
-        rows = sorted((c for it in items for c in it["gcrash"]), key=lambda c: (c[0], c[1]))
         for t, i, why in rows:
             v = self.vehicles[i]
             if i not in self._lset:
@@ -539,7 +562,8 @@ class ShardWorld:
         items = self.comm.allgather({"poses": self._poses(), "gcrash": self._gcrash})
         self._gcrash = []
         self._apply_poses(items)
-        self._apply_ground_crashes(items)
+        self._apply_ground_crashes(sorted((c for it in items for c in it["gcrash"]),
+                                          key=lambda c: (c[0], c[1])))
         self._pairs(exact_only=False)
 
     def barrier(self, local_done: bool | None) -> bool:
@@ -552,8 +576,10 @@ class ShardWorld:
             states = [(self._gidx_by_name.get(s.name, 1 << 30), s) for s in cs.bus.deferred]
             cs.bus.deferred = []
         item = {"poses": self._poses(), "snaps": self._snaps, "gcrash": self._gcrash,
-                "states": states, "done": local_done}
+                "states": states, "done": local_done, "late": self._late}
         self._gcrash = []
+        late = self._late
+        self._late = []
         items = self.comm.allgather(item)
         # MOCAP captures, each from every vehicle's pose at its instant.
         if self._caps:
@@ -570,14 +596,26 @@ class ShardWorld:
                     quad.pos, quad.q = pos, q
             self._caps = []
             self._snaps = []
+        gcrash = sorted((c for it in items for c in it["gcrash"]), key=lambda c: (c[0], c[1]))
+        for k, (lt, _) in enumerate(late):
+            # A skipped contact tick, in the single process's order: its ground
+            # crashes, then its pair check on every vehicle's pose of that tick.
+            t_lt = lt * self.dt + T_EPS
+            self._apply_ground_crashes([c for c in gcrash if c[0] <= t_lt])
+            gcrash = [c for c in gcrash if c[0] > t_lt]
+            self._late_pairs([p for it in items for p in it["late"][k][1]])
         self._apply_poses(items)
-        self._apply_ground_crashes(items)
+        self._apply_ground_crashes(gcrash)
         tick = self.w.ticks
         if self._pairs_tick == tick:
             self._pairs(exact_only=True)
         self._pairs_tick = -1
         if tick % self._ce == 0:
-            self._predict(tick + self._ce)
+            # No pair can touch within two contact ticks (the common case): the next
+            # barrier is skipped. Else: may one touch at the next, in a mid-tick sync?
+            self._predict(tick + 2 * self._ce, skip=True)
+            if self._skip_tick != tick + self._ce:
+                self._predict(tick + self._ce)
         if cs is not None:
             allstates = sorted((s for it in items for s in it["states"]), key=lambda s: s[0])
             for _, s in allstates:
@@ -587,8 +625,9 @@ class ShardWorld:
         return self.global_done
 
     def finish(self) -> None:
-        """Settle a barrier still owed by the last tick (every shard calls it)."""
-        if self._eot:
+        """Settle a barrier still owed by the last tick, or the pair checks of skipped
+        contact ticks (every shard calls it)."""
+        if self._eot or self._late:
             self.barrier(None)
 
     # -------------------------------------------------------------------- contacts
@@ -613,9 +652,28 @@ class ShardWorld:
         separation or touch: screened with numpy, decided exactly by the caller."""
         return pair_candidates(self.vehicles, self._iu, self.w.min_separation, lim)
 
-    def _predict(self, next_tick: int) -> None:
+    def _late_pairs(self, poses) -> None:
+        """The pair check of a skipped contact tick, from every vehicle's ``(i, pos,
+        on_ground, crashed)`` of that tick (the current state is put back after)."""
+        vs = self.vehicles
+        saved = [(v, v.quad.pos, v.quad.on_ground, v.crashed) for v in vs]
+        for i, pos, og, crashed in poses:
+            v = vs[i]
+            v.quad.pos, v.quad.on_ground, v.crashed = pos, og, crashed
+        try:
+            self._pairs(exact_only=True)
+        finally:
+            for v, pos, og, crashed in saved:
+                crashed = crashed or v.crashed      # a (late) contact crash stays
+                v.quad.pos, v.quad.on_ground, v.crashed = pos, og, crashed
+
+    def _predict(self, next_tick: int, skip: bool = False) -> None:
         """Can any pair touch at the contact check of ``next_tick``? Then check there in
-        a mid-tick sync. Every shard decides the same from the same exchanged data."""
+        a mid-tick sync. Every shard decides the same from the same exchanged data.
+
+        With ``skip``: can any pair touch by ``next_tick`` (two contact ticks ahead)?
+        If not, the barrier of the contact tick between is skipped: its pair check is
+        made at the next barrier from the poses of that tick, in the same order."""
         vs = self.vehicles
         n = len(vs)
         if n < 2:
@@ -633,8 +691,11 @@ class ShardWorld:
                     pj = qs[j].pos
                     dx, dy, dz = pi[0] - pj[0], pi[1] - pj[1], pi[2] - pj[2]
                     if sq(dx * dx + dy * dy + dz * dz) - reach[i] - reach[j] < lim:
-                        self._mid_tick = next_tick
+                        if not skip:
+                            self._mid_tick = next_tick
                         return
+            if skip:
+                self._skip_tick = self.w.ticks + self._ce
             return
         from scipy.spatial.distance import pdist
 
@@ -647,9 +708,12 @@ class ShardWorld:
             iu, ju = self._iu
         # Two vehicles can only close in by s_i + s_j: a quick bound first.
         d = pdist(P)
-        if float(d.min()) - 2.0 * float(s.max()) >= lim:
+        if float(d.min()) - 2.0 * float(s.max()) >= lim or not bool(
+                np.any(d - s[iu] - s[ju] < lim)):
+            if skip:
+                self._skip_tick = self.w.ticks + self._ce
             return
-        if bool(np.any(d - s[iu] - s[ju] < lim)):
+        if not skip:
             self._mid_tick = next_tick
 
 
@@ -711,7 +775,7 @@ class _ShardCoSim(CoSim):
                 "station_errors": dict(getattr(self, "station_errors", {})),
                 "dead": sorted(self.gidx[k] for k in getattr(self, "dead", ())),
                 "rounds": sw.comm.rounds, "wait_s": sw.comm.wait_s, "mid_syncs": sw.mid_syncs,
-                "late_contacts": sw.late_contacts, "t": sw.w.t, "ticks": sw.w.ticks,
+                "skipped": sw.skipped, "late_contacts": sw.late_contacts, "t": sw.w.t, "ticks": sw.w.ticks,
                 "cpu_s": time.process_time(),
                 "fingerprints": {i: vehicle_fingerprint(v, sw.autopilots[i] if sw.autopilots
                                                         else None)
@@ -902,7 +966,7 @@ class ParallelCoSim:
         self.trace = Trace()
         self.wall_s = 0.0
         self.stats = {"workers": k, "rounds": 0, "wait_s": [0.0] * k, "cpu_s": [0.0] * k,
-                      "mid_syncs": 0, "late_contacts": 0}
+                      "mid_syncs": 0, "skipped": 0, "late_contacts": 0}
         self.station_errors: dict[str, str] = {}
         self.dead: set[int] = set()          # stations (global index) stopped for good
         self._fingerprints: dict[int, tuple] = {}
@@ -973,6 +1037,7 @@ class ParallelCoSim:
         st = self.stats
         st["rounds"] = reports[0]["rounds"]
         st["mid_syncs"] = reports[0]["mid_syncs"]
+        st["skipped"] = reports[0]["skipped"]
         st["late_contacts"] = reports[0]["late_contacts"]
         for r, rep in enumerate(reports):
             self._fingerprints.update(rep["fingerprints"])

@@ -108,6 +108,7 @@ def test_every_vehicle_state_equals_the_single_process(workers):
         assert [gs.phase for gs in par.stations] == [gs.phase for gs in single.stations]
         assert [gs.events for gs in par.stations] == [gs.events for gs in single.stations]
         assert par.stats["late_contacts"] == 0
+        assert par.stats["skipped"] > 0
         ta, tb = single.trace.arrays(), par.trace.arrays()
         assert np.array_equal(ta[0], tb[0]) and np.array_equal(ta[1], tb[1])
         assert ta[2] == tb[2]
@@ -141,6 +142,7 @@ def test_contacts_crashes_and_separation_equal_the_single_process(n, workers):
     with ParallelCoSim(wb, [], workers=workers) as par:
         par.run(1.2, stop_when_done=False)
         assert par.stats["mid_syncs"] > 0              # the close approach was checked in time
+        assert par.stats["skipped"] > 0                # and the far apart ticks at the next barrier
         assert par.stats["late_contacts"] == 0
         assert par.fingerprints() == world_fingerprints(wa)
     assert wb.crashes == wa.crashes and wb.events == wa.events
