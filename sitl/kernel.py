@@ -1488,14 +1488,15 @@ class _Pack:
     """Kernel-side buffers of one vehicle."""
 
     __slots__ = ("B", "C", "__weakref__", "c", "e", "imu", "key", "mc", "mem", "mx", "nb",
-                 "noise", "noise_src", "objs", "q", "ref", "sens", "sh", "tc", "tmx", "tq", "tv",
-                 "vref")
+                 "noise", "noise_src", "objs", "q", "ref", "rows", "sens", "sh", "tc", "tmx", "tq",
+                 "tv", "vref")
 
     def __init__(self, vehicle):
         self.vref = weakref.ref(vehicle)
         self.objs = None
         self.mem = bytearray(8 * _NSLOTS)
         self.B = np.frombuffer(self.mem, dtype=np.float64)
+        self.rows = memoryview(self.mem)[_ROWS_OFF:]     # the estimator rows the kernel wrote
         self.key = None
         self.C = np.zeros(_NCOLD)
         self.noise_src = None
@@ -1793,8 +1794,8 @@ def _segment(v, n: int, act: bool) -> int:
         eb = e._buf
         nbuf = e._nbuf
         i = e._bi
-        for j in range(nsense):
-            eb[i] = _ROW.unpack_from(mem, _ROWS_OFF + 64 * j)
+        for row in _ROW.iter_unpack(pk.rows[:64 * nsense]):
+            eb[i] = row
             i += 1
             if i == nbuf:
                 i = 0
@@ -1857,8 +1858,6 @@ def _segment(v, n: int, act: bool) -> int:
         q.specific_force = [f0, f1, f2]
         q.on_ground = bool(on_ground)
         q.impact_speed = imp
-        if type(q) is FastQuad:
-            q._fast_consts()
     return 2 * done + (reason == R_SENSED)
 
 
