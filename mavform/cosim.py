@@ -39,12 +39,16 @@ GS_EVERY = 20
 
 
 @contextlib.contextmanager
-def quiet_gc(young: int = 20000):
+def quiet_gc(young: int = 200000):
     """The cyclic garbage collector, tamed for a run: what exists before it is frozen
     (not scanned again) and the youngest generation collects every ``young``
     allocations instead of 700. With 100 vehicles the default collector took ~7 %
-    of the run (a full collection of the ~300 000 objects, ~100 ms); now ~1 %.
-    Restored afterwards (nothing is lost: frozen objects are collected later)."""
+    of the run (a full collection of the ~300 000 objects, ~100 ms); now ~0.7 %.
+    A young collection costs ~40 ms however rare it is (the estimators' ~50 000
+    delay-buffer rows are always young), so it is made rare: 200 000 net allocations
+    is one per ~10 s of a 100-vehicle flight, which makes no cyclic garbage (a full
+    collection after 4 s finds none). Restored afterwards (nothing is lost: frozen
+    objects are collected later)."""
     old = gc.get_threshold()
     gc.freeze()
     gc.set_threshold(max(old[0], young), old[1], old[2])
