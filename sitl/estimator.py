@@ -60,6 +60,9 @@ Structure
   is rejected for ``timeout`` s and then accepted, as in PX4.)
 * **Bad input** (NaN/inf, a non-unit quaternion, a time stamp from the future or
   older than the buffer) is rejected before anything changes.
+* **Speed.** With numba, the arithmetic of the common case (position and attitude
+  tracked, a quaternion given) runs compiled (:mod:`sitl.fusion`, the same floats);
+  everything else, and everything without numba, runs in the Python below.
 
 Frames and units: NED world, body FRD, SI units, radians; quaternions body-to-NED
 ``(w, x, y, z)``; times in seconds on the vehicle's clock (passed in, no clocks here).
@@ -68,6 +71,7 @@ Frames and units: NED world, body FRD, SI units, radians; quaternions body-to-NE
 from __future__ import annotations
 
 import math
+import struct
 from collections import deque
 from collections.abc import Sequence
 from operator import mul
@@ -75,10 +79,14 @@ from operator import mul
 import numpy as np
 import scipy.linalg
 
+from . import fusion as _fusion
 from .api import VisionMeasurement
 
 G = 9.81
 _isfinite = math.isfinite
+#: The inputs and outputs of :func:`sitl.fusion.core` (native doubles).
+_FIN = struct.Struct(f"@{_fusion.AGMIN + 1}d")
+_FOUT = struct.Struct(f"@{_fusion.NSLOTS - _fusion.CODE}d")
 
 
 # ------------------------------------------------------------------ small helpers
@@ -442,6 +450,7 @@ class Estimator:
         self._last_att_t: float | None = None
         self._reacq_until: float | None = None
         self._z_prev: tuple | None = None
+        self._farr = np.zeros(_fusion.NSLOTS)      # sitl.fusion.core's slots
         self._clear_history()
 
     @classmethod
@@ -742,6 +751,71 @@ class Estimator:
         self.last_reject_reason = why
         return False
 
+    #: Fuse the common case with :func:`sitl.fusion.core` when numba is there (the same
+    #: results; False: always in Python).
+    compiled_fusion = True
+    #: How many fusions the compiled core made.
+    compiled_count = 0
+
+    def _fuse_compiled(self, core, t, ts, t_state, r, mq, hq) -> bool:
+        """The common case of :meth:`fuse` (tracked position and attitude, a
+        quaternion) through :func:`sitl.fusion.core`: the same floats as the Python
+        code below. False, with nothing changed, when the position gate fails."""
+        pm, tm, ym = self.pos_model, self.tilt_model, self.yaw_model
+        P, Pt, Py = pm.P, tm.P, ym.P
+        p, v, q, ba, bg = self._p, self._v, self._q, self._ba, self._bg
+        nan = math.nan
+        _FIN.pack_into(
+            self._farr, 0, t, ts, t_state, r[0], r[1], r[2], mq[0], mq[1], mq[2], mq[3],
+            hq[0], hq[1], hq[2], hq[3], p[0], p[1], p[2], v[0], v[1], v[2],
+            q[0], q[1], q[2], q[3], ba[0], ba[1], ba[2], bg[0], bg[1], bg[2],
+            *P[0], *P[1], *P[2], nan if pm.ts is None else pm.ts,
+            *Pt[0], *Pt[1], nan if tm.ts is None else tm.ts,
+            *Py[0], *Py[1], nan if ym.ts is None else ym.ts,
+            pm.q[0], pm.q[1], pm.r, *pm.K, tm.q[0], tm.q[1], tm.r, *tm.K,
+            ym.q[0], ym.q[1], ym.r, *ym.K, self.gate, self.gate_min, self.att_gate_min)
+        core(self._farr)
+        (code, att_ok, p0, p1, p2, v0, v1, v2, q0, q1, q2, q3, a0, a1, a2, g0, g1, g2,
+         c00, c01, c02, c10, c11, c12, c20, c21, c22, pts,
+         t00, t01, t10, t11, tts, y00, y01, y10, y11, yts,
+         dp0, dp1, dp2, dv0, dv1, dv2, dc0, dc1, dc2, dq0, dq1, dq2, dq3,
+         cg0, cg1, cg2) = _FOUT.unpack_from(self._farr, 8 * _fusion.CODE)
+        if code != _fusion.FUSED:
+            return False
+        self.compiled_count += 1
+        p[0], p[1], p[2] = p0, p1, p2
+        v[0], v[1], v[2] = v0, v1, v2
+        ba[0], ba[1], ba[2] = a0, a1, a2
+        pm.P = [[c00, c01, c02], [c10, c11, c12], [c20, c21, c22]]
+        pm.ts = pts
+        dq = cg = None
+        if att_ok:
+            self._q = (q0, q1, q2, q3)
+            bg[0], bg[1], bg[2] = g0, g1, g2
+            tm.P = [[t00, t01], [t10, t11]]
+            tm.ts = tts
+            ym.P = [[y00, y01], [y10, y11]]
+            ym.ts = yts
+            dq = (dq0, dq1, dq2, dq3)
+            cg = (cg0, cg1, cg2)
+            self._aligned = True
+            self._last_att_t = t
+        else:
+            self.att_rejected_count += 1
+            self.last_reject_reason = "attitude innovation beyond the gate"
+        tau = t_state - ts
+        if self.delay_compensation and tau > 0.0:
+            self._log.append((ts, t_state, (dp0, dp1, dp2), (dv0, dv1, dv2), (dc0, dc1, dc2),
+                              dq, cg))
+        if self._bn and self._t is not None:
+            qn, pn = self._q, self._p
+            self._buf[(self._bi - 1) % self._nbuf] = (self._t, pn[0], pn[1], pn[2], *qn)
+        oldest = t_state - self.max_delay - 0.05
+        log = self._log
+        while log and log[0][1] < oldest:
+            log.popleft()
+        return True
+
     def fuse(self, t: float, meas: VisionMeasurement) -> bool:
         """Fuse one vision measurement at vehicle time ``t`` (s).
 
@@ -806,10 +880,21 @@ class Estimator:
             hp, hq = hist
         r = (zx - hp[0], zy - hp[1], zz - hp[2])
 
-        pm = self.pos_model
-        P_prior = pm.prior(ts)
         lf = self.last_fusion_t
         reacquire = lf is None or t - lf > self.timeout
+        if mq is not None and not reacquire and self.compiled_fusion:
+            la = self._last_att_t
+            if self._aligned and la is not None and t - la <= self.timeout:
+                core = _fusion.load()
+                if core is not None and self._fuse_compiled(core, t, ts, t_state, r, mq, hq):
+                    self._z_prev = (ts, (zx, zy, zz))
+                    self.fused_count += 1
+                    self.last_fusion_t = t
+                    return True
+                # The position gate failed: decided below, in Python (nothing changed).
+
+        pm = self.pos_model
+        P_prior = pm.prior(ts)
         vel_reset = False
         if not reacquire:
             lim = self.gate * self.gate * pm.innovation_var(P_prior)

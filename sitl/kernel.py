@@ -1439,6 +1439,9 @@ def _compile(numba):
         _hypot, _approach, _motor, _sense, _commit_sense, _act, _tick = py
         _LOAD_INFO["reason"] = f"numba failed: {type(exc).__name__}: {exc}"
         return False
+    from . import fusion
+
+    fusion.load()             # the vision fusion's core too, before any fork
     _LOAD_INFO.update(reason="", numba=numba.__version__, load_s=time.perf_counter() - t0)
     _COMPILED.append(run)
     return run
