@@ -803,10 +803,16 @@ class Estimator:
         else:
             self.att_rejected_count += 1
             self.last_reject_reason = "attitude innovation beyond the gate"
-        tau = t_state - ts
-        if self.delay_compensation and tau > 0.0:
-            self._log.append((ts, t_state, (dp0, dp1, dp2), (dv0, dv1, dv2), (dc0, dc1, dc2),
-                              dq, cg))
+        self._log_correction(ts, t_state, (dp0, dp1, dp2), (dv0, dv1, dv2), (dc0, dc1, dc2),
+                             dq, cg)
+        return True
+
+    def _log_correction(self, ts, t_state, dp, dv, dc, dq, cg) -> None:
+        """Log the correction made at ``ts`` for later look-ups into the buffer, make the
+        newest entry (recorded at ``t_state``, before this correction) the corrected
+        state, and drop the log entries no look-up can reach any more."""
+        if self.delay_compensation and t_state - ts > 0.0:
+            self._log.append((ts, t_state, dp, dv, dc, dq, cg))
         if self._bn and self._t is not None:
             qn, pn = self._q, self._p
             self._buf[(self._bi - 1) % self._nbuf] = (self._t, pn[0], pn[1], pn[2], *qn)
@@ -814,7 +820,6 @@ class Estimator:
         log = self._log
         while log and log[0][1] < oldest:
             log.popleft()
-        return True
 
     def fuse(self, t: float, meas: VisionMeasurement) -> bool:
         """Fuse one vision measurement at vehicle time ``t`` (s).
@@ -997,18 +1002,7 @@ class Estimator:
             self._aligned = True
             self._last_att_t = t
 
-        # Log the correction for later look-ups into the buffer, and make the newest
-        # entry (recorded at t_state, before this correction) the corrected state.
-        if self.delay_compensation and tau > 0.0:
-            self._log.append((ts, t_state, dp, dv, dc, dq, cg))
-        if self._bn and self._t is not None:
-            qn, pn = self._q, self._p
-            self._buf[(self._bi - 1) % self._nbuf] = (self._t, pn[0], pn[1], pn[2], *qn)
-        oldest = t_state - self.max_delay - 0.05
-        log = self._log
-        while log and log[0][1] < oldest:
-            log.popleft()
-
+        self._log_correction(ts, t_state, dp, dv, dc, dq, cg)
         self._z_prev = (ts, (zx, zy, zz))
         self.fused_count += 1
         self.last_fusion_t = t
