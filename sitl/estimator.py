@@ -253,6 +253,8 @@ class AxisModel:
             return [P[0][:], P[1][:], P[2][:]] if self.n == 3 else [P[0][:], P[1][:]]
         # ``_sandwich(self.phi(tau), P, self.qd(tau))`` unrolled: the same products and
         # sums in the same order (``sum`` starts from 0.0), so the same floats.
+        # sitl.fusion._prior3/_prior2 (and _update3/_update2 for update()) transcribe
+        # this for the compiled fusion: change both (tests/test_fusion.py compares them).
         qa, qb = self.q
         t2, t3 = tau * tau, tau * tau * tau
         if self.n == 3:

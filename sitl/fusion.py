@@ -47,6 +47,9 @@ FUSED, GATED = 0.0, 1.0
 ATT_OK = 71              # 1.0: the attitude part was fused, 0.0: rejected by its gate
 
 
+# The helpers below transcribe sitl.estimator (AxisModel.prior/update, _qexp, _qmul,
+# _rot_t) for numba, on array slots instead of lists: kept in step with them by
+# tests/test_fusion.py, which compares the two fusions float for float.
 def _prior3(F, o, tau, qa, qb, out):
     """``AxisModel.prior`` of a 3-state model stored at ``F[o:o+9]``, into ``out``."""
     p00, p01, p02 = F[o], F[o + 1], F[o + 2]
