@@ -43,6 +43,18 @@ class RigidBody:
         """Tracked, finite, and with a unit quaternion (within 1e-3)."""
         if not self.tracked:
             return False
+        p, q = self.pos, self.quat
+        if type(p) is tuple and type(q) is tuple and len(p) == 3 and len(q) == 4:
+            # Every frame of every body, checked by each station that reads it: a finite
+            # sum means every term is finite (an inf or a NaN, or an overflow, makes it
+            # non-finite, and those cases take the exact test below).
+            w, x, y, z = q
+            try:
+                s = p[0] + p[1] + p[2] + w + x + y + z
+            except TypeError:
+                s = math.nan
+            if s - s == 0.0:
+                return abs(w * w + x * x + y * y + z * z - 1.0) < 2e-3
         vals = (*self.pos, *self.quat)
         if not all(math.isfinite(v) for v in vals):
             return False

@@ -468,6 +468,9 @@ class Autopilot:
         self._next_due = -math.inf
         self._last_t = 0.0
         self._st: VehicleStatus | None = None
+        # LOCAL_POSITION_NED (50 Hz) needs three fields of the status: a vehicle that
+        # offers them alone (``local_position()``) spares building the whole status.
+        self._local = getattr(vehicle, "local_position", None)
         self._geo_cache: tuple | None = None
 
         # parameters
@@ -1024,11 +1027,17 @@ class Autopilot:
         )
 
     def _b_local_position_ned(self, t: float):
-        st = self._status()
-        if not st.pos_valid:
-            return None
-        x, y, z = st.pos
-        vx, vy, vz = st.vel
+        st = self._st
+        if st is None and self._local is not None:
+            valid, (x, y, z), (vx, vy, vz) = self._local()
+            if not valid:
+                return None
+        else:
+            st = self._status()
+            if not st.pos_valid:
+                return None
+            x, y, z = st.pos
+            vx, vy, vz = st.vel
         return _M.MAVLink_local_position_ned_message(
             int(t * 1000.0) & 0xFFFFFFFF, x, y, z, vx, vy, vz
         )

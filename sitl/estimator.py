@@ -72,6 +72,7 @@ from __future__ import annotations
 
 import math
 import struct
+from array import array
 from collections import deque
 from collections.abc import Sequence
 from operator import mul
@@ -87,6 +88,8 @@ _isfinite = math.isfinite
 #: The inputs and outputs of :func:`sitl.fusion.core` (native doubles).
 _FIN = struct.Struct(f"@{_fusion.AGMIN + 1}d")
 _FOUT = struct.Struct(f"@{_fusion.NSLOTS - _fusion.CODE}d")
+#: One row of the delay buffer (native doubles).
+_ROW = struct.Struct("@8d")
 
 
 # ------------------------------------------------------------------ small helpers
@@ -464,7 +467,9 @@ class Estimator:
         return cls(**kw)
 
     def _clear_history(self) -> None:
-        self._buf: list = [None] * self._nbuf
+        # The delay ring buffer: ``_nbuf`` rows (t, px, py, pz, qw, qx, qy, qz), flat, in a
+        # double array the compiled vehicle step writes in place (sitl.kernel).
+        self._buf: array = array("d", bytes(64 * self._nbuf))
         self._bi = 0
         self._bn = 0
         self._log: deque = deque()
@@ -634,7 +639,7 @@ class Estimator:
         self._t = t
         self._w = (wx, wy, wz)
         i = self._bi
-        self._buf[i] = (t, p[0], p[1], p[2], q0, q1, q2, q3)
+        _ROW.pack_into(self._buf, 64 * i, t, p[0], p[1], p[2], q0, q1, q2, q3)
         i += 1
         self._bi = 0 if i == self._nbuf else i
         if self._bn < self._nbuf:
@@ -685,24 +690,24 @@ class Estimator:
         if n == 0:
             return None
         N = self._nbuf
-        buf = self._buf
+        buf = self._buf               # row i: buf[8 i : 8 i + 8]; buf[8 i] is its time
         newest = (self._bi - 1) % N
-        e = buf[newest]
-        if ts >= e[0]:
-            return self._corrected(e)
-        k = int((e[0] - ts) / self._dt) if self._dt > 0 else 0
+        tn = buf[8 * newest]
+        if ts >= tn:
+            return self._corrected(_ROW.unpack_from(buf, 64 * newest))
+        k = int((tn - ts) / self._dt) if self._dt > 0 else 0
         k = min(max(k, 0), n - 1)
         # k = steps back from the newest to the last entry at or before ts.
-        while k < n - 1 and buf[(newest - k) % N][0] > ts:
+        while k < n - 1 and buf[8 * ((newest - k) % N)] > ts:
             k += 1
-        while k > 0 and buf[(newest - k + 1) % N][0] <= ts:
+        while k > 0 and buf[8 * ((newest - k + 1) % N)] <= ts:
             k -= 1
-        a = buf[(newest - k) % N]
+        a = _ROW.unpack_from(buf, 64 * ((newest - k) % N))
         if a[0] > ts and strict:
             return None
         if a[0] >= ts or k == 0:
             return self._corrected(a)     # exact hit, or older than the buffer
-        b = buf[(newest - k + 1) % N]
+        b = _ROW.unpack_from(buf, 64 * ((newest - k + 1) % N))
         ta, tb = a[0], b[0]
         f = (ts - ta) / (tb - ta)
         # self._corrected(a) and self._corrected(b) in one pass over the log (each
@@ -817,7 +822,8 @@ class Estimator:
             self._log.append((ts, t_state, dp, dv, dc, dq, cg))
         if self._bn and self._t is not None:
             qn, pn = self._q, self._p
-            self._buf[(self._bi - 1) % self._nbuf] = (self._t, pn[0], pn[1], pn[2], *qn)
+            _ROW.pack_into(self._buf, 64 * ((self._bi - 1) % self._nbuf), self._t,
+                           pn[0], pn[1], pn[2], *qn)
         oldest = t_state - self.max_delay - 0.05
         log = self._log
         while log and log[0][1] < oldest:

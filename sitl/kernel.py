@@ -72,6 +72,7 @@ import operator
 import os
 import struct
 import weakref
+from array import array
 
 import numpy as np
 
@@ -130,9 +131,8 @@ XC = 189                 # scratch: the controller's error vector (15)
  SC_AC0, SC_AC1, SC_AC2, SC_EP0, SC_EP1, SC_EP2, SC_EV0, SC_EV1, SC_EV2,
  SC_EQ0, SC_EQ1, SC_EQ2, SC_EQ3, SC_EW0, SC_EW1, SC_EW2, SC_EDT,
  SC_TICK, SC_NI, SC_BI, SC_BN) = range(204, 235)
-ROWS = 235               # estimator ring-buffer entries written by the run (MAX_RUN x 8)
 MAX_RUN = COMMANDER_EVERY
-_NSLOTS = ROWS + 8 * MAX_RUN
+_NSLOTS = 235
 
 # Cold constants (per airframe / controller / mixer), a separate float64 array.
 (QIM, QC1, QC2, QC3, QIJ1, QIJ2, QIJ3, QKFL, QKM, QKF, QG,
@@ -149,8 +149,6 @@ R_DONE, R_SENSED, R_SENSOR, R_REFILL, R_PREDICT, R_CTRL, R_OFFB, R_NUMERIC, R_ST
 _IN = struct.Struct(f"@{_N_WF}d{_N_WI}q{_N_HF}d{_N_HI}q")
 _OUT = struct.Struct(f"@{_N_HF}d{_N_HI}q{_N_OF}d{_N_OI}q")
 _OUT_OFF = 8 * _HOT
-_ROW = struct.Struct("@8d")
-_ROWS_OFF = 8 * ROWS
 assert _IN.size == 8 * (_HOT + _N_HF + _N_HI) and _OUT_OFF + _OUT.size == 8 * XC
 
 
@@ -414,8 +412,9 @@ def _sense(B, I, NZ):
     return R_DONE
 
 
-def _commit_sense(B, I):
-    """Make the scratch results of :func:`_sense` live (one estimator row more)."""
+def _commit_sense(B, I, E):
+    """Make the scratch results of :func:`_sense` live (one estimator row more, written
+    into the estimator's own ring buffer ``E``)."""
     t = B[SC_T]
     tick = I[SC_TICK]
     ni = I[SC_NI]
@@ -479,15 +478,15 @@ def _commit_sense(B, I):
     B[EW2] = ewz
     B[ET] = t
     B[EDT] = edt
-    r0 = ROWS + 8 * j
-    B[r0] = t
-    B[r0 + 1] = ep0
-    B[r0 + 2] = ep1
-    B[r0 + 3] = ep2
-    B[r0 + 4] = q0
-    B[r0 + 5] = q1
-    B[r0 + 6] = q2
-    B[r0 + 7] = q3
+    r0 = 8 * I[BI]
+    E[r0] = t
+    E[r0 + 1] = ep0
+    E[r0 + 2] = ep1
+    E[r0 + 3] = ep2
+    E[r0 + 4] = q0
+    E[r0 + 5] = q1
+    E[r0 + 6] = q2
+    E[r0 + 7] = q3
     I[BI] = bi
     I[BN] = bn
     I[NSENSE] = j + 1
@@ -1310,7 +1309,7 @@ def _act(B, I, C):
     return R_DONE
 
 
-def _tick(B, I, C, NZ, act_only):
+def _tick(B, I, C, NZ, E, act_only):
     """One ``Vehicle.step`` on the state in ``B`` (``act_only``: only its part after the
     commander, whose part before has run); commits only when it returns ``R_DONE``, or,
     on a commander tick, the part before the commander when it returns ``R_SENSED``."""
@@ -1337,16 +1336,17 @@ def _tick(B, I, C, NZ, act_only):
     r = _act(B, I, C)
     if r != R_DONE:
         return r
-    _commit_sense(B, I)
+    _commit_sense(B, I, E)
     if I[SC_TICK] % MAX_RUN == 0:
         return R_SENSED           # done, and the commander is due (in Python)
     return R_DONE
 
 
-def _run(B, C, NZ):
+def _run(B, C, NZ, E):
     """Run up to ``I[NRUN]`` ticks on ``B`` (the first one from its commander on when
     ``I[ACT_FIRST]``); ``I[NDONE]`` ticks done, ``I[NSENSE]`` sensing parts (estimator
-    rows), ``I[REASON]`` why it stopped (R_DONE: all of them; R_SENSED: the next tick
+    rows, written into ``E``: the estimator's delay ring buffer, flat, 8 doubles per
+    row), ``I[REASON]`` why it stopped (R_DONE: all of them; R_SENSED: the next tick
     is a commander tick sensed up to the commander)."""
     I = B.view(np.int64)
     I[MODE] = -1
@@ -1374,7 +1374,7 @@ def _run(B, C, NZ):
     reason = R_DONE
     act = I[ACT_FIRST]
     for j in range(n):
-        reason = _tick(B, I, C, NZ, act)
+        reason = _tick(B, I, C, NZ, E, act)
         if reason == R_SENSED:
             done += 1
             break
@@ -1434,7 +1434,7 @@ def _compile(numba):
         _tick = numba.njit(**opts)(py[6])
         run = numba.njit(**opts)(_run)
         B = np.frombuffer(bytearray(8 * _NSLOTS), dtype=np.float64)
-        run(B, np.zeros(_NCOLD), np.zeros(6))      # compile (or load from the cache)
+        run(B, np.zeros(_NCOLD), np.zeros(6), np.zeros(8))   # compile (or load the cache)
     except Exception as exc:  # noqa: BLE001 - any numba failure: run in Python
         _hypot, _approach, _motor, _sense, _commit_sense, _act, _tick = py
         _LOAD_INFO["reason"] = f"numba failed: {type(exc).__name__}: {exc}"
@@ -1491,15 +1491,16 @@ class _Pack:
     """Kernel-side buffers of one vehicle."""
 
     __slots__ = ("B", "C", "__weakref__", "c", "e", "imu", "key", "mc", "mem", "mx", "nb",
-                 "noise", "noise_src", "objs", "q", "ref", "rows", "sens", "sh", "tc", "tmx", "tq",
-                 "tv", "vref")
+                 "noise", "noise_src", "objs", "q", "ref", "ring", "ring_src", "sens", "sh", "tc",
+                 "tmx", "tq", "tv", "vref")
 
     def __init__(self, vehicle):
         self.vref = weakref.ref(vehicle)
         self.objs = None
         self.mem = bytearray(8 * _NSLOTS)
         self.B = np.frombuffer(self.mem, dtype=np.float64)
-        self.rows = memoryview(self.mem)[_ROWS_OFF:]     # the estimator rows the kernel wrote
+        self.ring_src = None       # the estimator's ring buffer (an array of doubles) ...
+        self.ring = None           # ... and the kernel's view of it
         self.key = None
         self.C = np.zeros(_NCOLD)
         self.noise_src = None
@@ -1750,10 +1751,16 @@ def _segment(v, n: int, act: bool) -> int:
             act)
     except (struct.error, TypeError, IndexError, AttributeError):
         return -1
-    if len(e._buf) != e._nbuf or len(buf) != len(noise):
+    ring = e._buf
+    if ring is not pk.ring_src:
+        if type(ring) is not array or ring.typecode != "d":
+            return -1
+        pk.ring = np.frombuffer(ring, dtype=np.float64)
+        pk.ring_src = ring
+    if len(ring) != 8 * e._nbuf or len(buf) != len(noise):
         return -1
 
-    _KERNEL(pk.B, pk.C, noise)
+    _KERNEL(pk.B, pk.C, noise, pk.ring)
     _STATS[2] += 1
 
     (t, px, py, pz, q0, q1, q2, q3, vx, vy, vz, wx, wy, wz, s0, s1, s2, s3, f0, f1, f2, imp,
@@ -1794,15 +1801,7 @@ def _segment(v, n: int, act: bool) -> int:
         e._w = (ew0, ew1, ew2)
         e._t = et
         e._dt = edt
-        eb = e._buf
-        nbuf = e._nbuf
-        i = e._bi
-        for row in _ROW.iter_unpack(pk.rows[:64 * nsense]):
-            eb[i] = row
-            i += 1
-            if i == nbuf:
-                i = 0
-        e._bi = bi
+        e._bi = bi             # (the kernel wrote the rows into e._buf itself)
         e._bn = bn
         if has_sens:
             # Nothing was due: only its clock and pose source moved.

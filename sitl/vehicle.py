@@ -261,6 +261,11 @@ class Vehicle:
             self._say(Severity.INFO, why)
 
     # ------------------------------------------------------------ VehicleAPI
+    def local_position(self) -> tuple[bool, list[float], list[float]]:
+        """``(pos_valid, pos, vel)`` of :meth:`status`, without building the rest."""
+        e = self.est
+        return e.pos_valid(self.t), e._p, e._v
+
     def status(self) -> VehicleStatus:
         x = self.est_state
         main, sub = NAV_MODES[self.nav]

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import random
-import struct
 
 import numpy as np
 import pytest
@@ -29,13 +28,10 @@ needs_jit = pytest.mark.skipif(not kernel.jit_enabled(), reason="numba kernel no
 
 
 # ------------------------------------------------------------------ full state
-_ROW = struct.Struct("<8d")
-
-
 def _rows_exact(rows) -> bytes:
-    """The estimator's delay buffer as bytes: bit-exact (-0.0, NaN payloads) like the
-    reprs, ~15x cheaper than repr of its 516 rows (the check runs after every chunk)."""
-    return b"".join(b"-" if r is None else _ROW.pack(*r) for r in rows)
+    """The estimator's delay buffer (an array of doubles) as bytes: bit-exact (-0.0, NaN
+    payloads) like the reprs, and far cheaper (the check runs after every chunk)."""
+    return rows.tobytes()
 
 
 def _obj_state(o, names):
