@@ -44,8 +44,10 @@ What falls back to ``vehicle.step()`` (for that one tick)
 ---------------------------------------------------------
 * a tick on which an on-board ``sensor`` (internal vision) captures or releases a
   measurement (the other ticks of such a vehicle run in the kernel);
-* the tick that refills the IMU's noise block (the refill draws from the shared
-  Generator, so it must happen exactly there, in Python);
+* a tick whose IMU random walk's draw refills the noise block (the refill draws from
+  the shared Generator, so it must happen exactly there, in Python). When the tick's
+  first draw refills, the refill is made just before the tick (nothing draws from the
+  Generator in between) and the tick runs in the kernel;
 * OFFBOARD ticks with live actuator or rate setpoints, LAND and DESCEND;
 * the first tick of a vehicle (estimator without a time, motor lag not cached);
 * anything that would raise or is unusual: non-finite estimate/reference/commands,
@@ -1389,7 +1391,7 @@ def _run(B, C, NZ, E):
 # ------------------------------------------------------------------ numba loading
 _KERNEL = None           # None: not tried yet; False: disabled/unavailable; else the jitted _run
 _LOAD_INFO: dict = {}
-_STATS = [0, 0, 0]       # kernel ticks, vehicle.step() ticks, kernel calls
+_STATS = [0, 0, 0, 0]    # kernel ticks, vehicle.step() ticks, kernel calls, refills ahead
 
 
 def _load():
@@ -1460,15 +1462,17 @@ def loaded() -> bool:
 
 def stats() -> dict:
     """Counters since import (or :func:`reset_stats`): ``kernel_ticks`` stepped by the
-    kernel, ``python_ticks`` stepped by ``vehicle.step()``, ``kernel_calls``; and the
-    load information (``load_s`` first compile or cache load, or why it is off)."""
+    kernel, ``python_ticks`` stepped by ``vehicle.step()``, ``kernel_calls``,
+    ``refills_ahead`` (IMU noise refills made just before a tick, which then ran in the
+    kernel); and the load information (``load_s`` first compile or cache load, or why
+    it is off)."""
     return {"kernel_ticks": _STATS[0], "python_ticks": _STATS[1], "kernel_calls": _STATS[2],
-            **_LOAD_INFO}
+            "refills_ahead": _STATS[3], **_LOAD_INFO}
 
 
 def reset_stats() -> None:
     """Zero the counters of :func:`stats`."""
-    _STATS[0] = _STATS[1] = _STATS[2] = 0
+    _STATS[0] = _STATS[1] = _STATS[2] = _STATS[3] = 0
 
 
 # -------------------------------------------------------------- per-vehicle packing
@@ -1686,7 +1690,12 @@ def _segment(v, n: int, act: bool) -> int:
         pk.key = key
     buf = nb.buf
     if buf is not pk.noise_src:
-        pk.noise = np.array(buf, dtype=np.float64)
+        na = nb.array
+        if na is not None and na[0] is buf and type(na[1]) is np.ndarray \
+                and na[1].dtype == np.float64:
+            pk.noise = na[1]            # drawn as this array (the same numbers as buf)
+        else:
+            pk.noise = np.array(buf, dtype=np.float64)
         pk.noise_src = buf
     noise = pk.noise
     L = sh.limits
@@ -1863,6 +1872,23 @@ def _segment(v, n: int, act: bool) -> int:
     return 2 * done + (reason == R_SENSED)
 
 
+def _refill_ahead(v) -> bool:
+    """Refill the IMU's noise block when the next tick's first draw would: that draw is
+    the first thing the tick takes from the vehicle's Generator (the clock moves, then
+    ``Imu.measure`` takes 6 numbers), so refilling just before it draws the same numbers
+    in the same order, and the tick can then run in the kernel instead of in Python.
+    True when it refilled."""
+    imu = v.imu
+    if type(imu) is not Imu:
+        return False
+    nb = imu._noise
+    if type(nb) is not _Block or nb.i + 6 <= len(nb.buf) or nb.size < 6:
+        return False
+    nb.refill()
+    _STATS[3] += 1
+    return True
+
+
 # ----------------------------------------------------------------------- public API
 def advance(vehicle: Vehicle, k: int) -> None:
     """Advance ``vehicle`` by ``k`` control periods: exactly ``k`` calls of
@@ -1877,9 +1903,9 @@ def advance(vehicle: Vehicle, k: int) -> None:
 
     Notes
     -----
-    Commander ticks, ticks with an on-board sensor measurement due, the IMU noise
-    refill and everything the kernel does not cover run ``vehicle.step()``; see the
-    module docstring. :func:`stats` counts both kinds of ticks.
+    Commander ticks, ticks with an on-board sensor measurement due, a refill of the
+    IMU noise inside a tick and everything the kernel does not cover run
+    ``vehicle.step()``; see the module docstring. :func:`stats` counts both kinds of ticks.
     """
     k = operator.index(k)
     kern = _KERNEL if _KERNEL is not None else _load()
@@ -1909,6 +1935,8 @@ def advance(vehicle: Vehicle, k: int) -> None:
             vehicle._commander()
             vehicle._battery(vehicle.dt * COMMANDER_EVERY)
         elif done < n:
+            if _refill_ahead(vehicle):
+                continue                 # the same tick, now in the kernel
             _STATS[1] += 1
             vehicle.step()
             k -= 1

@@ -44,7 +44,7 @@ class _Block:
     ``kind`` is "normal" (standard normal) or "uniform" ([0, 1)).
     """
 
-    __slots__ = ("rng", "size", "kind", "buf", "i")
+    __slots__ = ("rng", "size", "kind", "buf", "i", "array")
 
     def __init__(self, rng: np.random.Generator, size: int = 3000, kind: str = "normal"):
         self.rng = rng
@@ -52,12 +52,17 @@ class _Block:
         self.kind = kind
         self.buf: list[float] = []
         self.i = 0
+        #: ``(buf, the same numbers as a float64 array)`` after a refill (sitl.kernel reads
+        #: the array).
+        self.array: tuple | None = None
 
     def refill(self) -> None:
         if self.kind == "normal":
-            self.buf = self.rng.standard_normal(self.size).tolist()
+            a = self.rng.standard_normal(self.size)
         else:
-            self.buf = self.rng.random(self.size).tolist()
+            a = self.rng.random(self.size)
+        self.buf = a.tolist()
+        self.array = (self.buf, a)
         self.i = 0
 
     def take(self, n: int) -> int:

@@ -163,8 +163,10 @@ def test_takeoff_hover_position_steps_yaw_turns():
     _fly_offboard(tw, [((5.0, 0.0, -1.5), 0.0, 3.0), ((5.0, 4.0, -3.0), 2.5, 3.0),
                        ((0.0, 0.0, -1.0), -2.5, 3.0), ((1.0, -1.0, -2.0), 3.1, 2.0)])
     st = kernel.stats()
-    # Most ticks ran in the kernel (commander ticks and noise refills in Python).
+    # Most ticks ran in the kernel (the first, and commander-switching ones in Python);
+    # the IMU noise was refilled ahead of its tick (every 1000 ticks, twins compared).
     assert st["kernel_ticks"] > 0.85 * (st["kernel_ticks"] + st["python_ticks"]) - 2
+    assert st["refills_ahead"] >= 10, st
     # The big steps saturated the motors on the way.
     assert tw.calls > 100
 
@@ -260,9 +262,12 @@ def test_internal_vision_vehicle(fast):
 
 @needs_jit
 def test_fast_classes_bias_walk_and_no_dither():
+    kernel.reset_stats()
     tw = Twins(seed=11, fast=True, params={"MFM_DITHER": 0},
                cfg_kw={"imu": {"bias_walk": (1e-4, 1e-3)}})
     _fly_offboard(tw, [((2.0, -1.0, -2.5), -1.0, 3.0), ((0.0, 0.0, -1.5), 0.0, 2.0)])
+    # 12 draws a tick (noise and walk): refilled ahead every 500 ticks.
+    assert kernel.stats()["refills_ahead"] >= 10
 
 
 @needs_jit
