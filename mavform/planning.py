@@ -884,10 +884,11 @@ class SeparationFilter:
                         del self._far_since[key]
                 continue
             self._far_since.pop(key, None)
-            e_in = [-x / rho for x in r]                      # unit, towards the other
+            e_in = [-r[0] / rho, -r[1] / rho, -r[2] / rho]    # unit, towards the other
             vq = vqs[j]
-            vrel = [u[i] - vq[i] for i in range(3)]
-            appr = sum(vrel[i] * e_in[i] for i in range(3))   # closing speed (m/s)
+            vrel = [u[0] - vq[0], u[1] - vq[1], u[2] - vq[2]]
+            # closing speed (m/s); sum()'s order, from 0.0
+            appr = 0.0 + vrel[0] * e_in[0] + vrel[1] * e_in[1] + vrel[2] * e_in[2]
             if appr <= 1e-9:
                 continue
             shell = max(self.influence, self.horizon * appr)

@@ -29,6 +29,24 @@ from dataclasses import dataclass
 
 from .control import Reference
 
+_ZERO3 = (0.0, 0.0, 0.0)
+
+
+def _floats3(v) -> bool:
+    return type(v[0]) is float and type(v[1]) is float and type(v[2]) is float
+
+
+def _feed_forward(v) -> tuple[float, float, float]:
+    """A velocity or acceleration setpoint as three floats, NaN (not controlled) or
+    absent as 0."""
+    if v is None:
+        return _ZERO3
+    if type(v) is tuple and len(v) == 3 and _floats3(v):
+        a, b, c = v
+        return (0.0 if a != a else a, 0.0 if b != b else b, 0.0 if c != c else c)
+    nan = math.isnan
+    return tuple(0.0 if nan(x) else float(x) for x in (v or (0, 0, 0)))
+
 G = 9.81
 
 
@@ -134,12 +152,16 @@ class ReferenceShaper:
         """
         nan = math.isnan
         self._sp_t = t
-        if pos is not None and not any(nan(v) for v in pos):
+        if type(pos) is tuple and len(pos) == 3 and _floats3(pos):
+            # (the common case, 100 times a second per vehicle: three floats)
+            self._sp_p = None if pos[0] != pos[0] or pos[1] != pos[1] or pos[2] != pos[2] \
+                else pos
+        elif pos is not None and not any(nan(v) for v in pos):
             self._sp_p = (float(pos[0]), float(pos[1]), float(pos[2]))
         else:
             self._sp_p = None
-        self._sp_v = tuple(0.0 if (vel is None or nan(v)) else float(v) for v in (vel or (0, 0, 0)))
-        self._sp_a = tuple(0.0 if (acc is None or nan(v)) else float(v) for v in (acc or (0, 0, 0)))
+        self._sp_v = _feed_forward(vel)
+        self._sp_a = _feed_forward(acc)
         self._sp_yaw = None if (yaw is None or nan(yaw)) else float(yaw)
         self._sp_yaw_rate = 0.0 if (yaw_rate is None or nan(yaw_rate)) else float(yaw_rate)
 
@@ -168,11 +190,12 @@ class ReferenceShaper:
             h = 0.5  # don't extrapolate a stale setpoint far
         sv, sa = self._sp_v, self._sp_a
         # Setpoint extrapolated to now.
-        tv = [sv[i] + sa[i] * h for i in range(3)]
+        tv = [sv[0] + sa[0] * h, sv[1] + sa[1] * h, sv[2] + sa[2] * h]
         p, v = self.p, self.v
         if self._sp_p is not None:
             sp = self._sp_p
-            tp = [sp[i] + sv[i] * h + 0.5 * sa[i] * h * h for i in range(3)]
+            tp = [sp[0] + sv[0] * h + 0.5 * sa[0] * h * h, sp[1] + sv[1] * h + 0.5 * sa[1] * h * h,
+                  sp[2] + sv[2] * h + 0.5 * sa[2] * h * h]
             ex, ey, ez = tp[0] - p[0], tp[1] - p[1], tp[2] - p[2]
             exy = math.hypot(ex, ey)
             # Horizontal: approach along the error direction.
@@ -198,7 +221,8 @@ class ReferenceShaper:
             want[2] = -L.vel_up
         # Acceleration: feed-forward plus a fast velocity loop, limited.
         kv = 8.0
-        acc = [sa[i] + kv * (want[i] - v[i]) for i in range(3)]
+        acc = [sa[0] + kv * (want[0] - v[0]), sa[1] + kv * (want[1] - v[1]),
+               sa[2] + kv * (want[2] - v[2])]
         amax_xy = min(L.acc_xy, G * math.tan(L.tilt_max))
         axy = math.hypot(acc[0], acc[1])
         if axy > amax_xy:
@@ -209,9 +233,13 @@ class ReferenceShaper:
             acc[2] = L.acc_down
         elif acc[2] < -L.acc_up:
             acc[2] = -L.acc_up
-        for i in range(3):
-            p[i] += v[i] * dt + 0.5 * acc[i] * dt * dt
-            v[i] += acc[i] * dt
+        a0, a1, a2 = acc
+        p[0] += v[0] * dt + 0.5 * a0 * dt * dt
+        p[1] += v[1] * dt + 0.5 * a1 * dt * dt
+        p[2] += v[2] * dt + 0.5 * a2 * dt * dt
+        v[0] += a0 * dt
+        v[1] += a1 * dt
+        v[2] += a2 * dt
         self.a = acc
         # Yaw: rate-limited, shortest way round.
         if self._sp_yaw is not None:
