@@ -1688,12 +1688,12 @@ def _segment(v, n: int, act: bool) -> int:
             pk.key = None
             return -1
         pk.key = key
-    buf = nb.buf
+    buf = nb._arr            # the numbers as drawn (a float64 array) ...
+    if buf is None:
+        buf = nb._list       # ... or as set (a list)
     if buf is not pk.noise_src:
-        na = nb.array
-        if na is not None and na[0] is buf and type(na[1]) is np.ndarray \
-                and na[1].dtype == np.float64:
-            pk.noise = na[1]            # drawn as this array (the same numbers as buf)
+        if type(buf) is np.ndarray and buf.dtype == np.float64 and buf.ndim == 1:
+            pk.noise = buf
         else:
             pk.noise = np.array(buf, dtype=np.float64)
         pk.noise_src = buf
@@ -1882,7 +1882,7 @@ def _refill_ahead(v) -> bool:
     if type(imu) is not Imu:
         return False
     nb = imu._noise
-    if type(nb) is not _Block or nb.i + 6 <= len(nb.buf) or nb.size < 6:
+    if type(nb) is not _Block or nb.i + 6 <= len(nb) or nb.size < 6:
         return False
     nb.refill()
     _STATS[3] += 1

@@ -41,34 +41,57 @@ PoseFn = Callable[[], tuple]
 class _Block:
     """Random numbers drawn ``size`` at a time from a Generator, served as floats.
 
-    ``kind`` is "normal" (standard normal) or "uniform" ([0, 1)).
+    ``kind`` is "normal" (standard normal) or "uniform" ([0, 1)). A refill keeps the
+    Generator's float64 array (:attr:`array`, which the compiled vehicle step reads)
+    and makes the list of floats (:attr:`buf`) only when Python code asks for it:
+    6000 float objects per vehicle and second otherwise made and dropped unread.
     """
 
-    __slots__ = ("rng", "size", "kind", "buf", "i", "array")
+    __slots__ = ("rng", "size", "kind", "_list", "_arr", "i")
 
     def __init__(self, rng: np.random.Generator, size: int = 3000, kind: str = "normal"):
         self.rng = rng
         self.size = int(size)
         self.kind = kind
-        self.buf: list[float] = []
+        self._list: list[float] | None = []
+        self._arr: np.ndarray | None = None
         self.i = 0
-        #: ``(buf, the same numbers as a float64 array)`` after a refill (sitl.kernel reads
-        #: the array).
-        self.array: tuple | None = None
+
+    @property
+    def buf(self) -> list[float]:
+        """The current numbers as Python floats."""
+        b = self._list
+        if b is None:
+            b = self._list = self._arr.tolist()
+        return b
+
+    @buf.setter
+    def buf(self, values) -> None:
+        self._list = values
+        self._arr = None
+
+    @property
+    def array(self) -> np.ndarray | None:
+        """The current numbers as drawn (float64), None when they were set as a list."""
+        return self._arr
+
+    def __len__(self) -> int:
+        b = self._list
+        return len(b) if b is not None else len(self._arr)
 
     def refill(self) -> None:
         if self.kind == "normal":
             a = self.rng.standard_normal(self.size)
         else:
             a = self.rng.random(self.size)
-        self.buf = a.tolist()
-        self.array = (self.buf, a)
+        self._arr = a
+        self._list = None
         self.i = 0
 
     def take(self, n: int) -> int:
         """Reserve ``n`` numbers; returns the start index into :attr:`buf`."""
         i = self.i
-        if i + n > len(self.buf):
+        if i + n > len(self):
             self.refill()
             i = 0
         self.i = i + n
