@@ -28,7 +28,11 @@ import numpy as np
 
 from sitl.world import tick_before
 
-from .bus import DEADLINE_EPS, CommandTracker, FleetCommander, InProcessBus, Kind, VehicleState
+from .bus import (
+    DEADLINE_EPS, CommandTracker, FleetCommand, FleetCommander, FleetHeartbeat, InProcessBus, Kind,
+    VehicleState,
+)
+from .frames import MocapFrame
 from .groundstation import GroundStation, StationConfig
 from .link import MemoryLink, setup_signing
 
@@ -440,10 +444,7 @@ class CoSim:
         return max(0, stop - t0)
 
     def _dispatch(self, gs: GroundStation, t: float, m, k: int = 0) -> None:
-        from .bus import FleetCommand, FleetHeartbeat
-        from .frames import MocapFrame
-
-        if isinstance(m, MocapFrame):
+        if type(m) is MocapFrame or isinstance(m, MocapFrame):
             gs.on_frame(t, m)
         elif isinstance(m, VehicleState):
             if m.name != gs.cfg.name:

@@ -394,6 +394,75 @@ class _Link:
         return left > 0
 
 
+
+#: MAVLink message id -> the Autopilot method that handles it.
+_HANDLER_NAMES = {
+    0: "_h_heartbeat",
+    4: "_h_ping",
+    11: "_h_set_mode",
+    20: "_h_param_request_read",
+    21: "_h_param_request_list",
+    23: "_h_param_set",
+    43: "_h_mission_request_list",
+    45: "_h_mission_clear_all",
+    75: "_h_command_int",
+    76: "_h_command_long",
+    82: "_h_set_attitude_target",
+    84: "_h_set_position_target_local_ned",
+    86: "_h_set_position_target_global_int",
+    102: "_h_vision_position_estimate",
+    111: "_h_timesync",
+    138: "_h_att_pos_mocap",
+    139: "_h_set_actuator_control_target",
+    331: "_h_odometry",
+}
+_HANDLER_TABLES: dict = {}
+
+
+def _handler_table(cls) -> dict:
+    """Message id -> handler function of ``cls`` (its own overrides included), made once
+    per class: a table shared by every vehicle's autopilot, not one of bound methods
+    per instance (100 autopilots, 100 messages per second each)."""
+    table = _HANDLER_TABLES.get(cls)
+    if table is None:
+        table = _HANDLER_TABLES[cls] = {mid: getattr(cls, name)
+                                       for mid, name in _HANDLER_NAMES.items()}
+    return table
+
+
+#: Stream message id -> the Autopilot method that builds it.
+_BUILDER_NAMES = {
+    HEARTBEAT: "_b_heartbeat",
+    SYS_STATUS: "_b_sys_status",
+    EXTENDED_SYS_STATE: "_b_extended_sys_state",
+    ATTITUDE: "_b_attitude",
+    ATTITUDE_QUATERNION: "_b_attitude_quaternion",
+    LOCAL_POSITION_NED: "_b_local_position_ned",
+    GLOBAL_POSITION_INT: "_b_global_position_int",
+    HOME_POSITION: "_b_home_position",
+    BATTERY_STATUS: "_b_battery_status",
+    ODOMETRY: "_b_odometry",
+    POSITION_TARGET_LOCAL_NED: "_b_position_target_local_ned",
+    HIGHRES_IMU: "_b_highres_imu",
+    GPS_RAW_INT: "_b_gps_raw_int",
+    TIMESYNC: "_b_timesync",
+    VFR_HUD: "_b_vfr_hud",
+    SERVO_OUTPUT_RAW: "_b_servo_output_raw",
+    AUTOPILOT_VERSION: "_b_autopilot_version",
+    GPS_GLOBAL_ORIGIN: "_b_gps_global_origin",
+}
+_BUILDER_TABLES: dict = {}
+
+
+def _builder_table(cls) -> dict:
+    """Message id -> builder function of ``cls``, made once per class (as the handlers)."""
+    table = _BUILDER_TABLES.get(cls)
+    if table is None:
+        table = _BUILDER_TABLES[cls] = {mid: getattr(cls, name)
+                                       for mid, name in _BUILDER_NAMES.items()}
+    return table
+
+
 class Autopilot:
     """PX4-like MAVLink endpoint of one vehicle (functional core, no I/O).
 
@@ -512,46 +581,9 @@ class Autopilot:
         self.signing = False
         self.last_error: str | None = None
 
-        self._handlers = {
-            0: self._h_heartbeat,
-            4: self._h_ping,
-            11: self._h_set_mode,
-            20: self._h_param_request_read,
-            21: self._h_param_request_list,
-            23: self._h_param_set,
-            43: self._h_mission_request_list,
-            45: self._h_mission_clear_all,
-            75: self._h_command_int,
-            76: self._h_command_long,
-            82: self._h_set_attitude_target,
-            84: self._h_set_position_target_local_ned,
-            86: self._h_set_position_target_global_int,
-            102: self._h_vision_position_estimate,
-            111: self._h_timesync,
-            138: self._h_att_pos_mocap,
-            139: self._h_set_actuator_control_target,
-            331: self._h_odometry,
-        }
-        self._builders = {
-            HEARTBEAT: self._b_heartbeat,
-            SYS_STATUS: self._b_sys_status,
-            EXTENDED_SYS_STATE: self._b_extended_sys_state,
-            ATTITUDE: self._b_attitude,
-            ATTITUDE_QUATERNION: self._b_attitude_quaternion,
-            LOCAL_POSITION_NED: self._b_local_position_ned,
-            GLOBAL_POSITION_INT: self._b_global_position_int,
-            HOME_POSITION: self._b_home_position,
-            BATTERY_STATUS: self._b_battery_status,
-            ODOMETRY: self._b_odometry,
-            POSITION_TARGET_LOCAL_NED: self._b_position_target_local_ned,
-            HIGHRES_IMU: self._b_highres_imu,
-            GPS_RAW_INT: self._b_gps_raw_int,
-            TIMESYNC: self._b_timesync,
-            VFR_HUD: self._b_vfr_hud,
-            SERVO_OUTPUT_RAW: self._b_servo_output_raw,
-            AUTOPILOT_VERSION: self._b_autopilot_version,
-            GPS_GLOBAL_ORIGIN: self._b_gps_global_origin,
-        }
+        # Message id -> handler function of this class (one table per class, shared).
+        self._handlers = _handler_table(type(self))
+        self._builders = _builder_table(type(self))   # message id -> builder function
 
     # ------------------------------------------------------------------ public API
 
@@ -718,7 +750,7 @@ class Autopilot:
             h = self._handlers.get(mid)
             if h is not None:
                 try:
-                    h(t, L, m)
+                    h(self, t, L, m)
                 except Exception as exc:
                     self._error(exc)
         if valid and sender is not None:
@@ -867,7 +899,7 @@ class Autopilot:
                         msg = None
                         if b is not None:
                             try:
-                                msg = b(t)
+                                msg = b(self, t)
                             except Exception as exc:
                                 self._error(exc)
                         cache[mid] = msg
@@ -1557,7 +1589,7 @@ class Autopilot:
         if b is not None:
             self._st = None
             try:
-                msg = b(t)
+                msg = b(self, t)
             except Exception as exc:
                 self._error(exc)
         if msg is None:
