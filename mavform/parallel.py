@@ -15,10 +15,10 @@ world checks contacts every ``World._contact_every`` ticks) and exchange
 
 * the true pose of their vehicles at each MOCAP capture instant since the last
   barrier: every process holds the same seeded :class:`~sitl.sensors.MocapSystem`
-  and captures the frame from those poses *after* the barrier, but before the
-  frame is released (capture + latency; a barrier is added if the latency is
-  shorter than the barrier interval), so every shard publishes the very frames
-  the single process would, with the same noise draws;
+  and captures the frame from those poses *after* the barrier at the end of the
+  capture tick (there is always one), which queues it for its release (capture +
+  latency), so every shard publishes the very frames the single process would,
+  with the same noise draws;
 * pose, velocity, ground and crash flags at the barrier tick, for the
   vehicle-vehicle contact check and the minimum separation. The check of tick T
   is made at the end of tick T instead of after the vehicles' step of tick T;
@@ -454,9 +454,14 @@ class ShardWorld:
                     v.step()
         m = self.mocap
         if m.schedule(t):
+            # A capture: the barrier at the end of this tick exchanges the poses and
+            # makes the frame, queued for its release as in one process. (The capture
+            # tick is eventful anyway; a barrier just before the release would make
+            # one more eventful tick, a vehicle step per vehicle, per frame.)
             self._caps.append(t)
             self._snaps.append([(i, list(v.quad.pos), list(v.quad.q))
                                 for i, v in zip(self.local, self._lv)])
+            self._eot = True
         frames = m.release(t)
         if frames:
             self.frames.extend(frames)
@@ -480,12 +485,11 @@ class ShardWorld:
                 if t >= ap.poll_due():
                     for link, data in ap.poll(t):
                         out.append((i, link, data))
-        if self._caps and self._caps[0] + m.latency <= (tick + 1) * w.dt + T_EPS:
-            self._eot = True              # that frame is released next tick: capture now
 
     def quiet_ticks(self, limit: int) -> int:
-        """As :meth:`sitl.world.World.quiet_ticks`, for this shard: also not the tick
-        before a scheduled capture's release (its barrier makes the frame)."""
+        """As :meth:`sitl.world.World.quiet_ticks`, for this shard: a capture whose
+        frame the next barrier makes counts with its release, as the queued frame
+        does in one process."""
         t0 = self.w.ticks + 1
         stop = t0 + limit
         ce = self._ce
@@ -493,7 +497,7 @@ class ShardWorld:
         m = self.mocap
         te = m.next_event()
         if self._caps:
-            te = min(te, self._caps[0] + m.latency - self.dt)
+            te = min(te, self._caps[0] + m.latency)
         stop = min(stop, tick_before(te, self.dt))
         if self._lap and stop > t0:
             tel = self._tel
