@@ -48,9 +48,9 @@ def quiet_gc(young: int = 200000):
     (not scanned again) and the youngest generation collects every ``young``
     allocations instead of 700. With 100 vehicles the default collector took ~7 %
     of the run (a full collection of the ~300 000 objects, ~100 ms); now ~0.7 %.
-    A young collection costs ~40 ms however rare it is (the estimators' ~50 000
-    delay-buffer rows are always young), so it is made rare: 200 000 net allocations
-    is one per ~10 s of a 100-vehicle flight, which makes no cyclic garbage (a full
+    Young collections are made rare: 200 000 net allocations is one per ~5 s of a
+    100-vehicle flight (~20 ms each, 0.2 % of the run; ~40 ms when the estimators'
+    delay buffers were lists of row tuples), which makes no cyclic garbage (a full
     collection after 4 s finds none). Restored afterwards (nothing is lost: frozen
     objects are collected later)."""
     old = gc.get_threshold()
