@@ -394,7 +394,6 @@ class _Link:
         return left > 0
 
 
-
 #: MAVLink message id -> the Autopilot method that handles it.
 _HANDLER_NAMES = {
     0: "_h_heartbeat",
@@ -416,20 +415,6 @@ _HANDLER_NAMES = {
     139: "_h_set_actuator_control_target",
     331: "_h_odometry",
 }
-_HANDLER_TABLES: dict = {}
-
-
-def _handler_table(cls) -> dict:
-    """Message id -> handler function of ``cls`` (its own overrides included), made once
-    per class: a table shared by every vehicle's autopilot, not one of bound methods
-    per instance (100 autopilots, 100 messages per second each)."""
-    table = _HANDLER_TABLES.get(cls)
-    if table is None:
-        table = _HANDLER_TABLES[cls] = {mid: getattr(cls, name)
-                                       for mid, name in _HANDLER_NAMES.items()}
-    return table
-
-
 #: Stream message id -> the Autopilot method that builds it.
 _BUILDER_NAMES = {
     HEARTBEAT: "_b_heartbeat",
@@ -451,15 +436,18 @@ _BUILDER_NAMES = {
     AUTOPILOT_VERSION: "_b_autopilot_version",
     GPS_GLOBAL_ORIGIN: "_b_gps_global_origin",
 }
-_BUILDER_TABLES: dict = {}
+_TABLES: dict = {}
 
 
-def _builder_table(cls) -> dict:
-    """Message id -> builder function of ``cls``, made once per class (as the handlers)."""
-    table = _BUILDER_TABLES.get(cls)
+def _method_table(cls, names: dict) -> dict:
+    """Message id -> function of ``cls`` (its own overrides included) for ``names``
+    (message id -> method name), made once per class and table: shared by every
+    vehicle's autopilot, not a dict of bound methods per instance (100 autopilots,
+    ~100 messages per second each)."""
+    key = (cls, id(names))
+    table = _TABLES.get(key)
     if table is None:
-        table = _BUILDER_TABLES[cls] = {mid: getattr(cls, name)
-                                       for mid, name in _BUILDER_NAMES.items()}
+        table = _TABLES[key] = {mid: getattr(cls, name) for mid, name in names.items()}
     return table
 
 
@@ -582,8 +570,8 @@ class Autopilot:
         self.last_error: str | None = None
 
         # Message id -> handler function of this class (one table per class, shared).
-        self._handlers = _handler_table(type(self))
-        self._builders = _builder_table(type(self))   # message id -> builder function
+        self._handlers = _method_table(type(self), _HANDLER_NAMES)
+        self._builders = _method_table(type(self), _BUILDER_NAMES)   # id -> builder
 
     # ------------------------------------------------------------------ public API
 
