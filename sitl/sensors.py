@@ -42,8 +42,8 @@ class _Block:
     """Random numbers drawn ``size`` at a time from a Generator, served as floats.
 
     ``kind`` is "normal" (standard normal) or "uniform" ([0, 1)). A refill keeps the
-    Generator's float64 array (:attr:`array`, which the compiled vehicle step reads)
-    and makes the list of floats (:attr:`buf`) only when Python code asks for it:
+    Generator's float64 array (``_arr``, which the compiled vehicle step reads) and
+    makes the list of floats (:attr:`buf`) only when Python code asks for it:
     6000 float objects per vehicle and second otherwise made and dropped unread.
     """
 
@@ -69,11 +69,6 @@ class _Block:
     def buf(self, values) -> None:
         self._list = values
         self._arr = None
-
-    @property
-    def array(self) -> np.ndarray | None:
-        """The current numbers as drawn (float64), None when they were set as a list."""
-        return self._arr
 
     def __len__(self) -> int:
         b = self._list
