@@ -118,7 +118,7 @@ def run(minutes: float, out: Path | None, progress) -> dict:
                     "--api-port", str(api), "--api-local-port", str(local),
                     "--gcs-port", str(gcs), "--gcs-local-port", str(gcs_local),
                     "--bus", broker.url, "--start=0,0", "--start=-1,0",
-                    "--param", "BAT_CAPACITY=100000", "--json"]
+                    "--battery-mah", "100000", "--json"]
         reader = GcsReader(gcs)
         reader.start()
         procs["sitl"] = subprocess.Popen(sitl_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,

@@ -16,15 +16,16 @@ the command. Sequence:
 5. the 1 kHz loop: it streams "hold here" until the vehicle is in OFFBOARD (it
    switches itself with ``--offboard``/``--takeoff``, else it waits for the
    ground station or pilot), then flies the reference;
-6. exit (``--duration`` over, Ctrl-C, SIGTERM, or a fault): the vehicle is put
-   in HOLD (``--on-exit``) while the command stream is still fresh, then the
+6. exit (``--duration`` over, Ctrl-C, SIGTERM, or a fault): the vehicle is told
+   to LAND (``--on-exit``, default; or HOLD, which a MOCAP-only PX4 without a
+   global origin refuses) while the command stream is still fresh, then the
    stream stops. On a fault of the state stream the commands stop at once
-   (never stale commands) and HOLD is requested.
+   (never stale commands) and the exit mode is requested.
 
 Exit status: 0 done; 1 error (bad flags or files, no autopilot, no state
 stream, the stream stopped in flight, OFFBOARD refused); 3 the vehicle left
 OFFBOARD on its own (pilot, ground station or autopilot failsafe); 130
-interrupted (the vehicle was put in HOLD first).
+interrupted (the vehicle was put in its --on-exit mode first).
 """
 
 from __future__ import annotations
@@ -81,7 +82,7 @@ class CompanionConfig:
     takeoff: bool = False
     offboard: bool = False
     takeoff_alt: float = 1.0             # m above home, when no --hold
-    on_exit: str = "hold"
+    on_exit: str = "land"
     wait_landed: bool = False            # on_exit land: wait for the touchdown and disarm
     target_system: int | None = None
     connect_timeout: float = 5.0
@@ -1005,9 +1006,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="takeoff height above home without --hold (m)")
     p.add_argument("--offboard", action="store_true",
                    help="switch the vehicle to OFFBOARD (default: wait for the pilot/GCS to)")
-    p.add_argument("--on-exit", choices=("hold", "land", "none"), default="hold",
+    p.add_argument("--on-exit", choices=("hold", "land", "none"), default="land",
                    help="what the vehicle is told when the companion stops (land: and wait "
-                        "for the disarm)")
+                        "for the disarm; hold needs a global position on a MOCAP-only PX4)")
     p.add_argument("--target-system", type=int, metavar="ID",
                    help="the autopilot's system id (default: the first one heard)")
     p.add_argument("--connect-timeout", type=float, default=5.0, metavar="S")
@@ -1056,7 +1057,7 @@ def register(sub) -> None:
             "from --hold or from the POSITION_TARGET_LOCAL_NED the autopilot echoes; output "
             "motor commands (--output motors, the simulator's external-control mode) or body "
             "rates + thrust (--output rates, stock PX4 >= 1.14 in OFFBOARD). On exit, Ctrl-C or "
-            "a fault the vehicle is put in HOLD before the commands stop."),
+            "a fault the vehicle is told to LAND (--on-exit) before the commands stop."),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     add_arguments(p)

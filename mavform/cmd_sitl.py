@@ -34,6 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-gcs", action="store_true", help="no GCS link")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="parameter override for every vehicle (repeatable), e.g. MFM_CTRL_INT=1")
+    p.add_argument("--battery-mah", type=float, default=2200.0, metavar="MAH",
+                   help="capacity of the simulated pack (the firmware is told BAT1_CAPACITY)")
     p.add_argument("--mass-error", type=float, default=0.0, metavar="FRAC",
                    help="real mass = model mass x (1 + FRAC), e.g. 0.1")
     p.add_argument("--start", action="append", default=[], metavar="X,Y",
@@ -106,6 +108,8 @@ def check_args(args) -> dict:
         raise CliError(f"--mass-error must be in (-0.5, 1), got {args.mass_error}", 2)
     if args.seed < 0:
         raise CliError(f"--seed must be >= 0, got {args.seed}", 2)
+    if not 0 < args.battery_mah < math.inf:
+        raise CliError(f"--battery-mah must be a number > 0, got {args.battery_mah}", 2)
     n = args.vehicles
     for flag, port, count in (("--api-port", args.api_port, n),
                               ("--api-local-port", args.api_local_port, n),
@@ -181,7 +185,8 @@ def build_world(args):
     starts = default_starts(args.vehicles)
     starts[: len(args.starts)] = args.starts
     vcs = [VehicleConfig(sysid=i + 1, start=starts[i], vision=args.vision, params=dict(params),
-                         model=model, true_params=true, geofence=getattr(args, "fence", None))
+                         model=model, true_params=true, geofence=getattr(args, "fence", None),
+                         battery_mah=args.battery_mah)
            for i in range(args.vehicles)]
     world = World(WorldConfig(n=args.vehicles, seed=args.seed, vision=args.vision, vehicles=vcs))
     if getattr(args, "key", None) is not None:
@@ -198,6 +203,13 @@ def run(args) -> int:
 
     err = Console(stderr=True)
     world = build_world(args)
+    from sitl import kernel
+
+    # Compile (first run) or load the 1 kHz step and the vision fusion now, before the
+    # real-time loop: loaded lazily, the first vision message stalled it ~0.65 s.
+    with err.status("loading the simulator kernel (compiled on the first run only)",
+                    spinner="dots"):
+        kernel.jit_enabled()
     injector = None
     if args.faults:
         from .faults import FaultInjector
@@ -235,6 +247,14 @@ def run(args) -> int:
               f"{', MAVLink signing on' if args.key is not None else ''}")
     for line in server.endpoints():
         err.print("  " + line)
+    if args.vision == "external":
+        from sitl.params import EXTERNAL_VISION_PARAMS
+
+        ps = world.vehicles[0].params
+        err.print("  MOCAP-only airframe (as docs/real-drone.md sets on a real PX4): "
+                  + ", ".join(f"{k}={ps[k]:g}" for k in EXTERNAL_VISION_PARAMS))
+        err.print("  no global position until a client sends SET_GPS_GLOBAL_ORIGIN "
+                  "(Hold is not armable before that; the ground stations send it)")
     signal.signal(signal.SIGTERM, lambda *_: server.stop())
     wall0 = time.monotonic()
     try:

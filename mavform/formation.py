@@ -67,6 +67,8 @@ def station_configs(fleet: Fleet, **overrides) -> list[StationConfig]:
         kw = dict(name=v.name, role=v.role, sysid=v.system_id, own_body=v.body,
                   other_bodies=others, min_separation=fleet.min_distance,
                   geofence=fleet.fence)
+        if fleet.origin is not None:
+            kw["origin"] = fleet.origin
         if v.is_leader:
             plan = leader_plan(fleet, v.name)
             kw.update(plan=plan, takeoff_height=-plan.waypoints[0].pos[2])

@@ -34,7 +34,10 @@ own body jumped / frozen            vision to the vehicle stops at once; land
 leader lost / jumped / frozen       follower holds its place, then lands
 other body lost (leader's view)     hold, then land (``on_other_lost``)
 vehicle telemetry silent            hold, then land; landed = MOCAP on the floor
-vehicle left OFFBOARD by itself     land (the vehicle's own failsafe acted)
+MAVLink round trip > max_link_rtt   land (the vehicle's vision would be too late)
+vehicle left OFFBOARD, failsafe     land (the vehicle's own failsafe acted and said so)
+vehicle left OFFBOARD, no failsafe  stop commanding: a pilot (RC) or another station took
+                                    over (phase ``pilot``; MOCAP still forwarded)
 fleet heartbeat silent (dead-man)   hold, then land (``bus_timeout``)
 fleet land_all / hold_all           land / hold until resume
 =================================== ===========================================
@@ -53,8 +56,8 @@ from . import link as ml
 from .frames import MocapFrame, RigidBody
 from .shaping import ReferenceShaper, ShapingLimits
 
-PHASES = ("connect", "preflight", "arming", "takeoff", "mission", "hold", "landing", "done",
-          "aborted")
+PHASES = ("connect", "preflight", "arming", "takeoff", "mission", "hold", "landing", "pilot",
+          "done", "aborted")
 FLYING = ("takeoff", "mission", "hold")
 _ARMING_FLYING = ("arming",) + FLYING
 _ZERO3 = (0.0, 0.0, 0.0)
@@ -122,6 +125,17 @@ class StationConfig:
         (default); "default": leave every stream at the vehicle's own rate.
     pos_sigma, att_sigma : float
         MOCAP accuracy stated in the vision covariance (m, rad).
+    max_link_rtt : float
+        MAVLink round trip (s, the least of the last three TIMESYNC exchanges, one
+        every 0.5 s) above which the station lands: PX4 dates vision by its arrival, so half of it goes uncorrected
+        into the vehicle's estimate (default 0.15 s).
+    vision_rate : float
+        Most VISION_POSITION_ESTIMATE messages per second (Hz, default 50): a faster
+        MOCAP is decimated (PX4 recommends 30-50 Hz; every message costs link budget).
+    origin : (lat deg, lon deg, alt m AMSL)
+        The geodetic position of the MOCAP origin, sent to the vehicle before arming
+        (SET_GPS_GLOBAL_ORIGIN): a MOCAP-only PX4 has no global position without it
+        and refuses Hold, Return and arming in Hold.
     """
 
     name: str = "leader"
@@ -152,6 +166,9 @@ class StationConfig:
     pos_sigma: float = 0.001
     att_sigma: float = 0.005
     integral: bool | None = None
+    max_link_rtt: float = 0.15
+    vision_rate: float = 50.0
+    origin: tuple = ml.DEFAULT_ORIGIN
     shaping: ShapingLimits = field(default_factory=lambda: ShapingLimits(vel_xy=1.0, vel_up=0.7,
                                                                           vel_down=0.7, acc_xy=1.0))
 
@@ -176,13 +193,15 @@ class StationConfig:
             raise ValueError(f"streams must be 'station' or 'default', got {self.streams!r}")
         if self.on_other_lost not in ("hold", "ignore"):
             raise ValueError(f"on_other_lost must be 'hold' or 'ignore', got {self.on_other_lost!r}")
-        for name in ("mocap_timeout", "mocap_land_after", "other_timeout", "hold_time",
+        for name in ("max_link_rtt", "vision_rate", "mocap_timeout", "mocap_land_after",
+                     "other_timeout", "hold_time",
                      "telemetry_timeout", "jump_threshold", "max_speed", "landing_timeout"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a number > 0 (s or m), got {v!r}")
         if self.bus_timeout is not None and not self.bus_timeout > 0:
             raise ValueError(f"bus_timeout must be > 0 s or None, got {self.bus_timeout!r}")
+        self.origin = ml.check_origin(self.origin)
         if self.mocap_land_after < self.mocap_timeout:
             raise ValueError(f"mocap_land_after ({self.mocap_land_after}) must be >= "
                              f"mocap_timeout ({self.mocap_timeout})")
@@ -264,6 +283,14 @@ class GroundStation:
         self._acks: dict[int, int] = {}
         self._hb_out_t = -math.inf
         self._streams_set = False
+        self.link_rtt = math.nan        # s, MAVLink round trip (our TIMESYNC requests)
+        self._rtt_sent: set[int] = set()   # our TIMESYNC requests not answered yet
+        self._rtts: deque = deque(maxlen=3)
+        self._rtt_t = -math.inf
+        self._vision_tc = -math.inf
+        self._vision_period = 1.0 / cfg.vision_rate - 0.002   # 2 ms of capture jitter
+        self.origin_sent = 0            # SET_GPS_GLOBAL_ORIGIN messages sent
+        self._origin_t = -math.inf
         # Planning.
         from .plans import DEFAULT_GEOFENCE
 
@@ -386,9 +413,16 @@ class GroundStation:
             tr.t_capture = tc
             tr.t_received = t
             self.last_latency = t - tc
-            ml.vision_position_estimate(self.mav, int(tc * 1e6), b.pos, (roll, pitch, yaw),
-                                        cfg.pos_sigma, cfg.att_sigma)
-            self.vision_sent += 1
+            # At most vision_rate Hz (a faster MOCAP is decimated). The time stamp is
+            # the send time on this station's clock: PX4 maps it through timesync (or
+            # takes the arrival time before that converges), then subtracts
+            # EKF2_EV_DELAY, which is the MOCAP's own latency (capture -> station):
+            # both ways the vehicle dates the pose to its capture.
+            if tc - self._vision_tc >= self._vision_period:
+                self._vision_tc = tc
+                ml.vision_position_estimate(self.mav, int(t * 1e6), b.pos, (roll, pitch, yaw),
+                                            cfg.pos_sigma, cfg.att_sigma)
+                self.vision_sent += 1
         faults = self.other_faults
         for bid, tr in self.others.items():
             ob = frame.body(bid)
@@ -456,6 +490,15 @@ class GroundStation:
             self.tel_vel = (msg.vx, msg.vy, msg.vz)
         elif kind == "EXTENDED_SYS_STATE":
             self.landed_state = msg.landed_state
+        elif kind == "TIMESYNC":
+            if msg.tc1 == 0:        # PX4 asks for our time (its lib/timesync, 10 Hz)
+                self.mav.timesync_send(int(t * 1e9), msg.ts1)
+            elif msg.ts1 in self._rtt_sent:   # PX4's answer to our request: the round trip
+                self._rtt_sent.discard(msg.ts1)
+                self._rtts.append(t - msg.ts1 * 1e-9)
+                # The least of the last three: a sustained delay, not one late answer
+                # (a loaded machine, a Wi-Fi retry).
+                self.link_rtt = min(self._rtts)
         elif kind == "COMMAND_ACK":
             self._acks[msg.command] = msg.result
             if msg.result != 0:
@@ -609,6 +652,13 @@ class GroundStation:
         if t - self._hb_out_t >= 1.0:
             ml.heartbeat(self.mav)
             self._hb_out_t = t
+        if t - self._rtt_t >= 0.5:
+            ts1 = int(t * 1e9)
+            if len(self._rtt_sent) >= 8:       # a silent link: forget the oldest
+                self._rtt_sent.discard(min(self._rtt_sent))
+            self._rtt_sent.add(ts1)
+            self.mav.timesync_send(0, ts1)
+            self._rtt_t = t
         self._retry()
         own_ok = self.own.fresh(t, cfg.mocap_timeout)
         link_ok = t - self.hb_t <= max(cfg.telemetry_timeout, 3.0)
@@ -631,6 +681,7 @@ class GroundStation:
                     self._configure_streams()
                 self._goto("preflight", f"vehicle {cfg.sysid} connected")
         elif ph == "preflight":
+            self._send_origin(t)
             if own_ok and self.armable and link_ok:
                 self._start = self.own.pos
                 self.shaper.reset(self.own.pos, yaw=self.own.yaw)
@@ -675,6 +726,9 @@ class GroundStation:
                 self._land(f"{self.failsafe}: hold timed out")
         elif ph == "landing":
             self._landing(t)
+        elif ph == "pilot":
+            if link_ok and not self.armed:
+                self._goto("done", "disarmed (flown by the pilot)")
         self._log_row(t)
 
     # ---------------------------------------------------------- failsafes
@@ -703,6 +757,14 @@ class GroundStation:
                 self._failsafe("own_lost", f"own body lost in MOCAP ({age:.2f} s)", "land")
                 return
             self._failsafe("own_stale", f"own body not seen in MOCAP for {age:.2f} s", "hold")
+        # A slow link: PX4 dates vision by its arrival (its timesync cannot converge
+        # above 10 ms of round trip), so EKF2_EV_DELAY no longer covers the latency and
+        # the vehicle's estimate lags: land before the flight depends on it.
+        if self.link_rtt > cfg.max_link_rtt:
+            self._failsafe("link_rtt", f"MAVLink round trip {self.link_rtt * 1e3:.0f} ms > "
+                                       f"{cfg.max_link_rtt * 1e3:.0f} ms: vision reaches the "
+                                       "vehicle later than EKF2_EV_DELAY covers", "land")
+            return
         # The link to the vehicle.
         if not self._watch_link(t):
             self._failsafe("telemetry", f"vehicle telemetry lost ({t - self.rx_t:.1f} s)", "hold")
@@ -710,11 +772,18 @@ class GroundStation:
         elif self._vehicle_fs_text is not None and ph in FLYING and not self.killed:
             self._failsafe("vehicle_fs", f"vehicle failsafe ({self._vehicle_fs_text})", "land")
             return
-        # The vehicle left OFFBOARD by itself: its own failsafe (or a pilot) acted.
+        # The vehicle left OFFBOARD: its own failsafe acted (it said so) -> land; else a
+        # pilot or another ground station switched its mode: theirs now, no LAND over them.
         elif ph in FLYING and self.mode != "OFFBOARD" and not self.killed:
             said = [x for tt, x in self.statustext[-5:] if t - tt < 3.0 and "ailsafe" in x]
-            cause = f"vehicle left OFFBOARD ({self.mode}" + (f": {said[-1]}" if said else "") + ")"
-            self._failsafe("vehicle_mode", cause, "land")
+            if not said:
+                self.event("pilot", f"vehicle switched to {self.mode} by a pilot or another "
+                                    "ground station: this station stops commanding (MOCAP is "
+                                    "still forwarded)")
+                self._goto("pilot", f"vehicle in {self.mode}")
+                return
+            self._failsafe("vehicle_mode", f"vehicle left OFFBOARD ({self.mode}: {said[-1]})",
+                           "land")
             return
         self._check_bus(t)
         # Other bodies seen before and lost now: the separation filter would be blind to
@@ -801,6 +870,21 @@ class GroundStation:
         zs = [h[1] for h in hist]
         return t - self.phase_t > 3.0 and len(zs) > 50 and max(zs) - min(zs) < 0.01
 
+    def _send_origin(self, t: float) -> None:
+        """Before arming: give the vehicle the room's geodetic origin (a MOCAP-only PX4
+        has no global position without it, so Hold is not armable), and again every
+        2 s while the vehicle is not armable (a lost datagram; PX4 sends no ACK). Never
+        in flight: EKF2 would move its global frame under a flying vehicle."""
+        if self.origin_sent and (self.armable or t - self._origin_t < 2.0
+                                 or self.origin_sent >= 5):
+            return
+        ml.set_gps_global_origin(self.mav, self.cfg.sysid, self.cfg.origin)
+        if not self.origin_sent:
+            lat, lon, alt = self.cfg.origin
+            self.event("link", f"global origin sent: {lat:.6f} {lon:.6f} {alt:.1f} m")
+        self.origin_sent += 1
+        self._origin_t = t
+
     def _configure_streams(self) -> None:
         """Ask for what the station uses, at the rates it uses; silence the rest."""
         mav, s = self.mav, self.cfg.sysid
@@ -808,8 +892,8 @@ class GroundStation:
             ml.set_message_interval(mav, s, msg_id, 1e6 / hz)
         # ATTITUDE, ATTITUDE_QUATERNION, GLOBAL_POSITION_INT, HIGHRES_IMU, ODOMETRY,
         # POSITION_TARGET_LOCAL_NED, BATTERY_STATUS, GPS_RAW_INT, SERVO_OUTPUT_RAW,
-        # VFR_HUD, TIMESYNC (PX4 still answers a TIMESYNC request).
-        for msg_id in (30, 31, 33, 105, 331, 85, 147, 24, 36, 74, 111):
+        # VFR_HUD. Not TIMESYNC: PX4's requests are how it learns this station's clock.
+        for msg_id in (30, 31, 33, 105, 331, 85, 147, 24, 36, 74):
             ml.set_message_interval(mav, s, msg_id, -1)
         self._streams_set = True
 

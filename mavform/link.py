@@ -305,6 +305,41 @@ def land(mav, target: int) -> None:
                                                           math.nan])
 
 
+#: The geodetic origin a station gives a MOCAP-only vehicle when its fleet file names
+#: none: PX4 SITL's default home (lat, lon in deg, alt in m AMSL), so logs, QGC's map
+#: and a real PX4 all agree. A lab sets its own in the fleet file (``[fleet] origin``).
+DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
+
+
+def set_gps_global_origin(mav, target: int, origin=DEFAULT_ORIGIN, time_usec: int = 0) -> None:
+    """SET_GPS_GLOBAL_ORIGIN (48): the geodetic position of the local frame's (0, 0, 0).
+
+    A PX4 whose position comes only from external vision has no global position
+    until it gets one (``mavlink/mavlink_receiver.cpp`` hands it to EKF2, which then
+    reports GPS_GLOBAL_ORIGIN and HOME_POSITION): without it Hold, Return and
+    Mission are unavailable and arming in Hold is refused.
+    """
+    lat, lon, alt = (float(v) for v in origin)
+    mav.set_gps_global_origin_send(target, round(lat * 1e7), round(lon * 1e7),
+                                   round(alt * 1000.0), int(time_usec))
+
+
+def check_origin(origin) -> tuple[float, float, float]:
+    """``origin`` as (lat deg, lon deg, alt m AMSL), or ValueError naming what is wrong."""
+    try:
+        lat, lon, alt = (float(v) for v in origin)
+    except (TypeError, ValueError):
+        raise ValueError(f"origin must be [lat, lon, alt] (deg, deg, m AMSL), got {origin!r}") \
+            from None
+    if not (math.isfinite(lat) and -90.0 <= lat <= 90.0):
+        raise ValueError(f"origin latitude must be in -90..90 deg, got {lat!r}")
+    if not (math.isfinite(lon) and -180.0 <= lon <= 180.0):
+        raise ValueError(f"origin longitude must be in -180..180 deg, got {lon!r}")
+    if not (math.isfinite(alt) and -1000.0 <= alt <= 9000.0):
+        raise ValueError(f"origin altitude must be in -1000..9000 m AMSL, got {alt!r}")
+    return lat, lon, alt
+
+
 def set_message_interval(mav, target: int, msg_id: int, interval_us: float) -> None:
     command_long(mav, target, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, interval_us])
 

@@ -454,6 +454,10 @@ class Fleet:
         None: the defaults.
     min_distance, margin : float
         Separation (m) between any two vehicles, and the filter's extra margin (m).
+    origin : (lat deg, lon deg, alt m AMSL) or None
+        Where the room's MOCAP origin is on the Earth (``[fleet] origin``): the
+        stations give it to each MOCAP-only PX4 (SET_GPS_GLOBAL_ORIGIN) before
+        arming. None: :data:`mavform.link.DEFAULT_ORIGIN`.
     source : str
     """
 
@@ -465,6 +469,7 @@ class Fleet:
     capture_volume: Box | None = None
     min_distance: float = DEFAULT_MIN_DISTANCE
     margin: float = DEFAULT_MARGIN
+    origin: tuple | None = None
     source: str = "<fleet>"
 
     def __post_init__(self) -> None:
@@ -588,8 +593,15 @@ def fleet_from_dict(d: Mapping[str, Any], source: str = "<fleet>",
     if not isinstance(d, Mapping):
         raise ValueError(f"{source}: expected a table at the top level")
     _check_keys(d, ("fleet", "vehicle", "separation", "geofence", "capture_volume"), "", source)
-    head, kw = _head_table(d, "fleet", ("name", "description", "plan"), source)
+    head, kw = _head_table(d, "fleet", ("name", "description", "plan", "origin"), source)
     fleet_plan = _string(head["plan"], "fleet.plan", source) if "plan" in head else None
+    if "origin" in head:
+        from .link import check_origin
+
+        try:
+            kw["origin"] = check_origin(head["origin"])
+        except ValueError as exc:
+            raise ValueError(f"{source}: fleet.origin: {exc}") from None
     sep = d.get("separation", {})
     if not isinstance(sep, Mapping):
         raise ValueError(f"{source}: separation: must be a table ([separation])")

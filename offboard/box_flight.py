@@ -99,9 +99,10 @@ async def run(args) -> None:
     await common.wait_ready(tel, args.timeout * 3, NAME)
     ground, _ = await common.position_velocity(tel)
     first_z = plan.waypoints[0].pos[2]
-    await common.arm_and_takeoff(action, tel, max(0.3, ground[2] - first_z), 30.0, NAME)
+    await common.arm_and_takeoff(off, action, tel, max(0.3, ground[2] - first_z), 30.0, NAME)
     await fly_plan(off, tel, plan, args.rate, clock, NAME)
-    await off.stop()                 # Hold
+    # Land straight from OFFBOARD: no Hold in between (a MOCAP-only PX4 without an
+    # origin refuses Hold; Land needs only the local position).
     await common.land_and_wait(action, tel, name=NAME)
     sdk.destroy()
     STATE.clear()

@@ -13,9 +13,10 @@ safety path in one place:
   ``--signing-key FILE`` (:func:`add_signing_argument`) MAVSDK talks through a
   MAVLink 2 signing relay (:mod:`mavform.signproxy`) in a thread of this process:
   MAVSDK itself cannot sign.
-* :func:`wait_ready` waits for a local position and the arming checks: what a
-  MOCAP-only PX4 can give (it has no global position; MAVSDK's
-  ``health_all_ok`` would wait forever).
+* :func:`wait_ready` waits for a local position: what a MOCAP-only PX4 can give
+  (it has no global position; MAVSDK's ``health_all_ok`` would wait forever).
+* :func:`arm_and_takeoff` arms the way such a PX4 allows: a setpoint, OFFBOARD,
+  arm, then a climb in OFFBOARD (never AUTO.TAKEOFF, never arming in Hold).
 """
 
 from __future__ import annotations
@@ -128,11 +129,12 @@ async def position_velocity(tel, timeout: float = 5.0):
 
 
 async def wait_ready(tel, timeout: float = 30.0, name: str = "offboard") -> None:
-    """Local position valid and the arming checks passed (no global position needed)."""
-    await first(tel.subscribe_health(), lambda h: h.is_local_position_ok and h.is_armable,
-                timeout, "a local position and passing arming checks "
-                         "(is MOCAP/vision reaching the vehicle?)")
-    say(name, "vehicle ready (local position ok, armable)")
+    """Local position valid (no global position needed). Not MAVSDK's ``is_armable``:
+    PX4's prearm bit is about the *current* mode, and in Hold a MOCAP-only PX4 without
+    an origin is not armable though OFFBOARD is; arming is judged by its ACK."""
+    await first(tel.subscribe_health(), lambda h: h.is_local_position_ok,
+                timeout, "a local position (is MOCAP/vision reaching the vehicle?)")
+    say(name, "vehicle ready (local position ok)")
 
 
 async def act(coro, what: str):
@@ -142,10 +144,11 @@ async def act(coro, what: str):
     (a PX4 with a key drops unsigned commands and parameter writes without a reply).
     """
     from mavsdk.asyncio.plugins.action import ActionError
+    from mavsdk.asyncio.plugins.offboard import OffboardError
 
     try:
         return await coro
-    except ActionError as exc:
+    except (ActionError, OffboardError) as exc:
         result = getattr(exc.result, "name", str(exc.result))
         hint = ""
         if result in ("TIMEOUT", "PARAMETER_ERROR") and not RELAYS:
@@ -154,25 +157,38 @@ async def act(coro, what: str):
         raise ScriptError(f"{what} failed: {result}{hint}") from None
 
 
-async def arm_and_takeoff(action, tel, altitude: float, timeout: float = 30.0,
-                          name: str = "offboard") -> tuple:
-    """Arm, take off to ``altitude`` m above where the vehicle stands; returns the
-    ground position (n, e, d)."""
+async def arm_and_takeoff(offboard, action, tel, altitude: float, timeout: float = 30.0,
+                          name: str = "offboard", climb_speed: float = 0.5) -> tuple:
+    """Arm and climb ``altitude`` m above where the vehicle stands, in OFFBOARD; returns
+    the ground position (n, e, d). The vehicle is left in OFFBOARD, holding there.
+
+    The PX4 way for a MOCAP-only vehicle (what the ground stations do): a setpoint
+    first, OFFBOARD (accepted while disarmed), then arm, judged by the ACK. Not
+    AUTO.TAKEOFF, and not arming in Hold: Hold needs a global position, which a PX4
+    on vision alone has only once someone sent it an origin. The climb is a ramp at
+    ``climb_speed`` m/s (PX4 would fly a setpoint step at MPC_Z_VEL_MAX_UP, 3 m/s).
+    """
+    from mavsdk.asyncio.plugins.offboard import PositionNedYaw
+
     ground, _ = await position_velocity(tel)
-    await act(action.set_takeoff_altitude(float(altitude)), "setting MIS_TAKEOFF_ALT")
+    att = await first(tel.subscribe_attitude_euler(), what="attitude")
+    yaw = att.yaw_deg
+    n, e, d = ground
+    await offboard.set_position_ned(PositionNedYaw(n, e, d, yaw))
+    await act(offboard.start(), "switching to OFFBOARD")
     await act(action.arm(), "arming")
-    say(name, "armed")
-    await act(action.takeoff(), "takeoff")
-    say(name, f"taking off to {altitude:.2f} m")
-    target = ground[2] - altitude
+    say(name, f"armed in OFFBOARD; climbing to {altitude:.2f} m")
+    target = d - altitude
+    loop = asyncio.get_running_loop()
+    t0 = loop.time()
+    z = d
+    while z > target:
+        z = max(target, d - climb_speed * (loop.time() - t0))
+        await offboard.set_position_ned(PositionNedYaw(n, e, z, yaw))
+        await asyncio.sleep(0.05)
     await first(tel.subscribe_position_velocity_ned(),
                 lambda pv: abs(pv.position.down_m - target) < 0.1 and
                 abs(pv.velocity.down_m_s) < 0.2, timeout, "the takeoff height")
-    # PX4 ends its takeoff in Hold (AUTO.LOITER).
-    from mavsdk.asyncio.plugins.telemetry import FlightMode
-
-    await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 10.0,
-                "the end of the takeoff (Hold)")
     return ground
 
 
@@ -196,9 +212,9 @@ async def in_air(tel) -> bool:
 
 
 async def abort_land(system, name: str, why: str) -> None:
-    """The abort path: leave offboard (Hold), then land and wait, if in the air."""
+    """The abort path: land (straight from OFFBOARD: a MOCAP-only PX4 without an origin
+    refuses Hold) and wait, if in the air."""
     from mavsdk.asyncio.plugins.action import ActionAsync
-    from mavsdk.asyncio.plugins.offboard import OffboardAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
     action, tel = ActionAsync(system), TelemetryAsync(system)
@@ -209,10 +225,6 @@ async def abort_land(system, name: str, why: str) -> None:
         except Exception:
             pass
         return
-    try:
-        await OffboardAsync(system).stop()
-    except Exception:
-        pass
     await land_and_wait(action, tel, name=name)
 
 

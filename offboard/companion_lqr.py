@@ -48,6 +48,7 @@ def mavlink_url(url: str) -> str:
 
 async def run(args) -> None:
     from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.offboard import OffboardAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
     from mavform.cmd_companion import CompanionConfig, CompanionSession
@@ -67,7 +68,15 @@ async def run(args) -> None:
     STATE.update(sdk=sdk, system=system)
     action, tel = ActionAsync(system), TelemetryAsync(system)
     await common.wait_ready(tel, args.timeout * 3, NAME)
-    ground = await common.arm_and_takeoff(action, tel, args.altitude, 30.0, NAME)
+    off = OffboardAsync(system)
+    ground = await common.arm_and_takeoff(off, action, tel, args.altitude, 30.0, NAME)
+    # Hold while the link changes hands (MAVSDK's setpoints stop with it). A MOCAP-only
+    # PX4 has Hold only with an origin: mocap_forward.py sends one.
+    try:
+        await off.stop()
+    except Exception as exc:
+        raise ScriptError(f"Hold refused after the takeoff ({exc}): a MOCAP-only PX4 needs a "
+                          "global origin (mocap_forward.py --origin sends one)") from None
     if args.hold is None:
         pos, _ = await common.position_velocity(tel)
         session.cfg.hold = (pos[0], pos[1], ground[2] - args.altitude)

@@ -73,13 +73,15 @@ async def run(args) -> None:
     if plan is None:
         if not await common.in_air(tel_l):
             raise ScriptError("--leader-plan none: the leader must already be flying")
-        await common.arm_and_takeoff(act_f, tel_f, args.altitude, 30.0, NAME + " (follower)")
+        await common.arm_and_takeoff(off_f, act_f, tel_f, args.altitude, 30.0,
+                                     NAME + " (follower)")
     else:
         ground, _ = await common.position_velocity(tel_l)
         alt_l = max(0.3, ground[2] - plan.waypoints[0].pos[2])
         await asyncio.gather(
-            common.arm_and_takeoff(act_l, tel_l, alt_l, 30.0, NAME + " (leader)"),
-            common.arm_and_takeoff(act_f, tel_f, args.altitude, 30.0, NAME + " (follower)"))
+            common.arm_and_takeoff(off_l, act_l, tel_l, alt_l, 30.0, NAME + " (leader)"),
+            common.arm_and_takeoff(off_f, act_f, tel_f, args.altitude, 30.0,
+                                   NAME + " (follower)"))
 
     own, _ = await common.position_velocity(tel_f)
     planner = FollowerPlanner(offset=args.offset, yaw=math.radians(args.yaw), start=own,
@@ -153,9 +155,8 @@ async def run(args) -> None:
     finally:
         for task in tasks:
             task.cancel()
-    await off_f.stop()
+    # Land straight from OFFBOARD (a MOCAP-only PX4 without an origin refuses Hold).
     if plan is not None:
-        await off_l.stop()
         await asyncio.gather(common.land_and_wait(act_f, tel_f, name=NAME + " (follower)"),
                              common.land_and_wait(act_l, tel_l, name=NAME + " (leader)"))
     else:

@@ -133,7 +133,7 @@ async def watchdog(args, stats: dict) -> None:
         if age > args.timeout and not lost:
             lost = True
             say(NAME, f"no valid pose of body {args.body} for {age:.1f} s "
-                      "(PX4 loses its position after EKF2_EV_TOUT)")
+                      "(PX4 dead-reckons, then loses its position after EKF2_NOAID_TOUT)")
         elif age <= args.timeout and lost:
             lost = False
             say(NAME, f"body {args.body} tracked again")

@@ -27,13 +27,16 @@ STATE: dict = {}
 
 async def run(args) -> None:
     from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.offboard import OffboardAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
     sdk, system = await common.connect(args.connect, args.timeout, NAME, args.signing_key)
     STATE.update(sdk=sdk, system=system)
-    action, tel = ActionAsync(system), TelemetryAsync(system)
+    # Keep the Offboard plugin alive while hovering: it re-sends the last setpoint at
+    # 20 Hz (a plugin object that is collected stops streaming: offboard loss).
+    action, tel, off = ActionAsync(system), TelemetryAsync(system), OffboardAsync(system)
     await common.wait_ready(tel, args.timeout * 3, NAME)
-    ground = await common.arm_and_takeoff(action, tel, args.altitude, 30.0, NAME)
+    ground = await common.arm_and_takeoff(off, action, tel, args.altitude, 30.0, NAME)
     target = (ground[0], ground[1], ground[2] - args.altitude)
     say(NAME, f"hovering {args.hover:g} s at ({target[0]:.2f}, {target[1]:.2f}, {target[2]:.2f})")
     worst = 0.0

@@ -15,6 +15,8 @@ from typing import TYPE_CHECKING, Protocol
 if TYPE_CHECKING:
     from .params import ParamStore
 
+from mavform.link import DEFAULT_ORIGIN as PX4_SITL_ORIGIN
+
 NAN = float("nan")
 
 
@@ -158,9 +160,14 @@ class VehicleStatus:
     battery_consumed_mah: float = 0.0
     # What the position controller is tracking (POSITION_TARGET_LOCAL_NED).
     target: PositionSetpoint = field(default_factory=PositionSetpoint)
-    # Home, local NED (m), and the fixed geodetic origin of the local frame.
+    # Home, local NED (m), and the geodetic origin of the local frame: lat, lon (deg),
+    # alt (m AMSL), or None while the estimator has none (a MOCAP-only PX4 before
+    # SET_GPS_GLOBAL_ORIGIN): then there is no global position and no home position.
     home: tuple = (0.0, 0.0, 0.0)
-    origin: tuple = (47.397742, 8.545594, 488.0)   # lat, lon (deg), alt (m AMSL)
+    origin: tuple | None = PX4_SITL_ORIGIN
+    # A GPS receiver on board (PX4 SITL's simulated GPS); False for a MOCAP-only vehicle,
+    # which then sends no GPS_RAW_INT and no GPS health bit.
+    gps: bool = True
     # Last motor commands (0..200) for ACTUATOR_OUTPUT_STATUS / SERVO_OUTPUT_RAW.
     motors: tuple = (0, 0, 0, 0)
     # Capabilities the commander knows: sensors present and healthy.

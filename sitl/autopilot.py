@@ -58,6 +58,7 @@ from .api import (
     VisionMeasurement,
 )
 from .params import MAV_PARAM_TYPE, decode_value, encode_value
+from .timesync import Timesync
 
 __all__ = [
     "FLIGHT_SW_VERSION",
@@ -231,6 +232,13 @@ _VEHICLE_COMMANDS = frozenset(
 #: COMPONENT_METADATA (397), COMPONENT_INFORMATION_BASIC (396), PROTOCOL_VERSION (300).
 _UNSUPPORTED_REQUESTS = frozenset({300, 395, 396, 397, 435, 436, 437})
 
+# MAVLink FTP opcodes and NAK codes (mavlink/mavlink_ftp.h).
+_FTP_TERMINATE_SESSION, _FTP_RESET_SESSIONS = 1, 2
+_FTP_FILE_OPS = frozenset({3, 4, 6, 8, 9, 10, 11, 12, 13, 14, 16})  # list, open, remove, ...
+_FTP_SESSION_OPS = frozenset({5, 7, 15})                           # read, write, burst
+_FTP_ACK, _FTP_NAK = 128, 129
+_FTP_ERR_INVALID_SESSION, _FTP_ERR_UNKNOWN_COMMAND, _FTP_ERR_FILE_NOT_FOUND = 4, 7, 10
+
 _NAN3 = (NAN, NAN, NAN)
 _NAN21 = (NAN,) * 21
 _MAG_NED = (0.21, 0.015, 0.43)  # gauss, a plausible Zurich field for HIGHRES_IMU
@@ -362,6 +370,7 @@ class _Link:
         "profile",
         "sched",
         "stream",
+        "timesync",
     )
 
     def __init__(
@@ -382,6 +391,7 @@ class _Link:
         self.param_next: int | None = None  # -1 = _HASH_CHECK pending, None = idle
         self.param_due = 0.0
         self.next_due = -math.inf  # earliest entry of sched / param stream
+        self.timesync = Timesync()  # with this link's peer (lib/timesync)
 
     def reset_parser(self) -> bool:
         """Drop a partial frame left at the end of a datagram; True if there was one."""
@@ -404,6 +414,8 @@ _HANDLER_NAMES = {
     23: "_h_param_set",
     43: "_h_mission_request_list",
     45: "_h_mission_clear_all",
+    48: "_h_set_gps_global_origin",
+    110: "_h_file_transfer_protocol",
     75: "_h_command_int",
     76: "_h_command_long",
     82: "_h_set_attitude_target",
@@ -978,7 +990,9 @@ class Autopilot:
             | S.MAV_SYS_STATUS_SENSOR_3D_MAG
             | S.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
         )
-        pos = S.MAV_SYS_STATUS_SENSOR_GPS | S.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+        # The position source PX4 reports: its GPS (MAVSDK's is_global_position_ok), or
+        # external vision (is_local_position_ok only: no global-position bit exists).
+        pos = S.MAV_SYS_STATUS_SENSOR_GPS if st.gps else S.MAV_SYS_STATUS_SENSOR_VISION_POSITION
         control = (
             S.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
             | S.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
@@ -1094,8 +1108,10 @@ class Autopilot:
         return lat, lon, alt
 
     def _b_global_position_int(self, t: float):
+        # PX4 sends it only with a valid global position: an origin (GPS, or
+        # SET_GPS_GLOBAL_ORIGIN for external vision) and a valid local one.
         st = self._status()
-        if not st.pos_valid:
+        if not st.pos_valid or st.origin is None:
             return None
         n, e, d = st.pos
         lat, lon, alt = self._geo(st, n, e, d)
@@ -1116,8 +1132,10 @@ class Autopilot:
         )
 
     def _b_home_position(self, t: float):
+        # streams/HOME_POSITION.hpp: only while home_position.valid_hpos, i.e. once home
+        # has a global position (needs the origin).
         st = self._status()
-        if not st.pos_valid:
+        if not st.pos_valid or st.origin is None:
             return None
         hn, he, hd = st.home
         lat, lon, alt = self._geo(st, hn, he, hd)
@@ -1185,7 +1203,7 @@ class Autopilot:
 
     def _b_gps_global_origin(self, t: float):
         st = self._status()
-        if not st.pos_valid:
+        if st.origin is None:
             return None
         lat, lon, alt = self._geo(st, 0.0, 0.0, 0.0)
         return _M.MAVLink_gps_global_origin_message(lat, lon, alt, int(t * 1e6))
@@ -1209,7 +1227,8 @@ class Autopilot:
         ax, ay, az = st.accel
         gx, gy, gz = st.gyro
         mx, my, mz = _rotate_inv(st.quat, _MAG_NED) if st.att_valid else _MAG_NED
-        alt = st.origin[2] - st.pos[2] if st.pos_valid else st.origin[2]
+        alt0 = st.origin[2] if st.origin is not None else 0.0
+        alt = alt0 - st.pos[2] if st.pos_valid else alt0
         h = alt if -1000.0 < alt < 40000.0 else 0.0
         press = 1013.25 * (1.0 - 2.25577e-5 * h) ** 5.25588
         return _M.MAVLink_highres_imu_message(
@@ -1218,7 +1237,9 @@ class Autopilot:
 
     def _b_gps_raw_int(self, t: float):
         st = self._status()
-        if not st.pos_valid:
+        if not st.gps:
+            return None       # no GPS receiver: PX4 publishes no GPS_RAW_INT
+        if not st.pos_valid or st.origin is None:
             return _M.MAVLink_gps_raw_int_message(
                 int(t * 1e6),
                 _M.GPS_FIX_TYPE_NO_FIX,
@@ -1275,7 +1296,7 @@ class Autopilot:
         hdg = _i(math.degrees(st.euler[0]) % 360.0, 0, 0, 359)
         m = st.motors
         thr = _i(sum(m) / (2.0 * len(m)) if m else 0.0, 0, 0, 100)
-        alt = st.origin[2] - st.pos[2]
+        alt = (st.origin[2] if st.origin is not None else 0.0) - st.pos[2]
         return _M.MAVLink_vfr_hud_message(gs, gs, hdg, thr, alt, -vd)
 
     def _b_servo_output_raw(self, t: float):
@@ -1322,8 +1343,12 @@ class Autopilot:
             )
 
     def _h_timesync(self, t, L, m):
+        """``mavlink/mavlink_timesync.cpp``: answer a request (tc1 = 0); an answer to
+        ours feeds the link's time synchroniser."""
         if m.tc1 == 0:
             self._emit(L, _M.MAVLink_timesync_message(int(t * 1e9), m.ts1))
+        elif m.tc1 > 0:
+            L.timesync.update(t, m.tc1, m.ts1)
 
     def _target_ok(self, ts: int, tc: int) -> bool:
         return ts == self.sysid and (tc == COMPID or tc == 0)
@@ -1349,6 +1374,54 @@ class Autopilot:
                 m.get_srcSystem(), m.get_srcComponent(), _M.MAV_MISSION_ACCEPTED, m.mission_type
             ),
         )
+
+    def _h_set_gps_global_origin(self, t, L, m):
+        """SET_GPS_GLOBAL_ORIGIN (48): ``mavlink_receiver.cpp`` passes it to EKF2 as a
+        VEHICLE_CMD_SET_GPS_GLOBAL_ORIGIN; EKF2 takes it unless it fuses a GPS (its own
+        origin then stands). No ACK exists: the reply is GPS_GLOBAL_ORIGIN, once."""
+        if m.target_system != self.sysid:
+            self.ignored += 1
+            return
+        fn = getattr(self.vehicle, "set_origin", None)
+        if fn is None:
+            self.ignored += 1
+            return
+        lat, lon, alt = m.latitude / 1e7, m.longitude / 1e7, m.altitude / 1000.0
+        result, reason = self._call(fn, t, lat, lon, alt)
+        if result != Result.ACCEPTED:
+            self._refuse(t, "origin", reason or "Global origin ignored", Severity.WARNING)
+            return
+        self._st = None
+        msg = self._b_gps_global_origin(t)
+        if msg is not None:
+            self._emit_all(msg)
+
+    def _h_file_transfer_protocol(self, t, L, m):
+        """MAVLink FTP (``mavlink/mavlink_ftp.cpp``) over an empty file system: session
+        resets are ACKed, every other request gets a NAK (FileNotFound for opens and
+        listings, as PX4 answers MAVProxy's ``@PARAM/param.pck``; UnknownCommand
+        otherwise), so a client falls back to the parameter protocol at once instead
+        of waiting out its FTP timeouts."""
+        if m.target_system not in (0, self.sysid) or m.target_component not in (0, COMPID):
+            self.ignored += 1
+            return
+        req = bytes(m.payload)
+        if len(req) < 12:
+            return
+        seq = int.from_bytes(req[0:2], "little")
+        session, opcode = req[2], req[3]
+        if opcode in (_FTP_TERMINATE_SESSION, _FTP_RESET_SESSIONS):
+            reply, size, data = _FTP_ACK, 0, b""
+        else:
+            err = (_FTP_ERR_FILE_NOT_FOUND if opcode in _FTP_FILE_OPS else
+                   _FTP_ERR_INVALID_SESSION if opcode in _FTP_SESSION_OPS else
+                   _FTP_ERR_UNKNOWN_COMMAND)
+            reply, size, data = _FTP_NAK, 1, bytes((err,))
+        head = ((seq + 1) & 0xFFFF).to_bytes(2, "little") + bytes(
+            (session, reply, size, opcode, 0, 0)) + req[8:12]
+        payload = list((head + data).ljust(251, b"\0"))
+        self._emit(L, _M.MAVLink_file_transfer_protocol_message(
+            0, m.get_srcSystem(), m.get_srcComponent(), payload))
 
     # -- commands
 
@@ -1443,7 +1516,8 @@ class Autopilot:
         if result != Result.ACCEPTED:
             self.refusals += 1
             if reason:
-                self._statustext_all(Severity.CRITICAL, reason)
+                for line in reason.split("\n"):   # PX4's line, then its event's text
+                    self._statustext_all(Severity.CRITICAL, line)
 
     def _refusal_state(self) -> tuple:
         """What a refusal depended on. A repeat of a refused command is re-ACKed with
@@ -1529,12 +1603,18 @@ class Autopilot:
         return self._call(self.vehicle.set_mode, t, m_, s_)
 
     def _do_reposition(self, t, p, frame) -> tuple[int, str]:
+        """MAV_CMD_DO_REPOSITION (MAVSDK ``goto_location``): ``commander/Commander.cpp``
+        wants param2 = 1 (MAV_DO_REPOSITION_FLAGS_CHANGE_MODE) and switches to Hold
+        (refused when Hold cannot run: a global position is needed); the navigator
+        then flies to the point if armed."""
         fn = getattr(self.vehicle, "reposition", None)
         if fn is None:
             return Result.UNSUPPORTED, ""
+        if not _isfinite(p[1]) or int(p[1]) != 1:
+            return Result.UNSUPPORTED, ""
         st = self._status()
-        if not st.pos_valid:
-            return Result.TEMPORARILY_REJECTED, "Reposition: no position estimate"
+        if not st.pos_valid or st.origin is None:
+            return self._call(fn, t, None, NAN)     # the mode change alone (refused if armed)
         n, e, d = st.pos
         lat, lon, alt, yaw = p[4], p[5], p[6], p[3]
         if _isfinite(lat) and _isfinite(lon):
@@ -1565,7 +1645,8 @@ class Autopilot:
         if result != Result.ACCEPTED:
             self.refusals += 1
             if reason:
-                self._statustext_all(Severity.CRITICAL, reason)
+                for line in reason.split("\n"):   # PX4's line, then its event's text
+                    self._statustext_all(Severity.CRITICAL, line)
 
     def _ack_request(self, t, L, mid, src, comp, cmd) -> None:
         """REQUEST_MESSAGE-style command: ACK then the message, or DENIED/UNSUPPORTED."""
@@ -1611,7 +1692,7 @@ class Autopilot:
         d = self.params.definition(name)
         return _M.MAVLink_param_value_message(
             name.encode("ascii"),
-            encode_value(self.params[name], d.type),
+            encode_value(self.params.raw(name), d.type),
             MAV_PARAM_TYPE[d.type],
             len(self._pnames),
             self._pindex[name],
@@ -1621,7 +1702,8 @@ class Autopilot:
         h = 0
         for n in self._pnames:
             d = self.params.definition(n)
-            h = zlib.crc32(n.encode() + struct.pack("<f", encode_value(self.params[n], d.type)), h)
+            h = zlib.crc32(n.encode() + struct.pack("<f", encode_value(self.params.raw(n), d.type)),
+                           h)
         if (h & 0x7F800000) == 0x7F800000:
             h ^= 0x00800000  # keep it from being a NaN bit pattern (NaNs may not survive)
         val = struct.unpack("<f", struct.pack("<I", h))[0]
@@ -1965,14 +2047,13 @@ class Autopilot:
 
     # -- external vision
 
-    def _t_sample(self, t: float, usec: int) -> float:
-        ts = usec * 1e-6
-        # usec 0 means "no time stamp" (common in pymavlink scripts): arrival time, as
-        # PX4 before timesync converges. Taken as given it is up to 1 s old at boot and
-        # every such measurement is rejected as older than the estimator's buffer.
-        if usec > 0 and abs(ts - t) <= 1.0:
-            return min(t, ts)
-        return t - self._param("EKF2_EV_DELAY", 0.0) / 1000.0
+    def _t_sample(self, t: float, L: _Link, usec: int) -> float:
+        """When a vision sample was taken, on the vehicle's clock: ``mavlink_receiver.cpp``
+        stamps it ``timesync.sync_stamp(usec)`` (the arrival time until timesync with
+        this link's peer has converged), and EKF2 puts it EKF2_EV_DELAY earlier
+        (``estimator_interface.cpp`` ``setExtVisionData``)."""
+        ts = min(L.timesync.stamp(usec, t), t)
+        return ts - self._param("EKF2_EV_DELAY", 0.0) / 1000.0
 
     @staticmethod
     def _variances(cov, naive: bool = False) -> tuple[tuple, tuple]:
@@ -2021,7 +2102,7 @@ class Autopilot:
         self._vision(
             t,
             VisionMeasurement(
-                self._t_sample(t, m.usec), (x, y, z), quat, pv, av, int(m.reset_counter)
+                self._t_sample(t, L, m.usec), (x, y, z), quat, pv, av, int(m.reset_counter)
             ),
         )
 
@@ -2066,7 +2147,7 @@ class Autopilot:
         self._vision(
             t,
             VisionMeasurement(
-                t_sample=self._t_sample(t, m.time_usec),
+                t_sample=self._t_sample(t, L, m.time_usec),
                 pos=(x, y, z),
                 quat=quat,
                 pos_var=pv,

@@ -48,8 +48,10 @@ Structure
   simulator's touchdown, which stops the vehicle without an accelerometer impulse:
   at 0.5 m/s the innovation grows by 1 cm per measurement.)
 * **Timeout and re-acquisition.** ``pos_valid(t)`` is True while a measurement was
-  fused within ``timeout`` s (EKF2_EV_TOUT, default 0.3). The first measurement
-  after a timeout (or the first ever) *resets* the position (keeping the motion
+  fused within ``noaid_timeout`` s (EKF2_NOAID_TOUT, default 5 s: the estimate
+  dead-reckons on the IMU meanwhile). Fusion itself stops after ``timeout`` s
+  without a measurement (0.4 s, as EKF2's), and the first measurement after that
+  (or the first ever) *resets* the position (keeping the motion
   integrated since its capture) instead of being gated; for ``timeout`` s after
   such a reset, a measurement that fails the gate resets position and velocity
   (the velocity from the measured displacement since the previous measurement
@@ -358,8 +360,14 @@ class Estimator:
     Parameters
     ----------
     timeout : float
-        Vision timeout (s), EKF2_EV_TOUT: ``pos_valid`` goes False this long after
-        the last fused measurement, and the next one resets the position.
+        Vision fusion timeout (s), default 0.4: EKF2 stops fusing external vision
+        after 2 x EV_MAX_INTERVAL (200 ms) without data
+        (``ekf2/EKF/aid_sources/external_vision/ev_control.cpp``), and the next
+        measurement resets the position.
+    noaid_timeout : float
+        EKF2_NOAID_TOUT (s), default 5: ``pos_valid`` goes False this long after the
+        last fused measurement (``Ekf::updateHorizontalDeadReckoningStatus``); until
+        then the estimate dead-reckons on the IMU.
     gate : float
         Innovation gate (standard deviations), EKF2_EVP_GATE.
     gate_min : float
@@ -392,8 +400,8 @@ class Estimator:
 
     Attributes
     ----------
-    timeout : float
-        May be changed at run time (e.g. on an EKF2_EV_TOUT change).
+    timeout, noaid_timeout : float
+        May be changed at run time (e.g. on an EKF2_NOAID_TOUT change).
     fused_count, rejected_count, att_rejected_count, reset_count, imu_rejected_count : int
         Measurements fused (resets included) / rejected whole / attitude part
         rejected; position resets; IMU samples rejected.
@@ -403,7 +411,8 @@ class Estimator:
         Vehicle time (s) of the last fused measurement.
     """
 
-    def __init__(self, timeout: float = 0.3, gate: float = 5.0, gate_min: float = 0.05,
+    def __init__(self, timeout: float = 0.4, noaid_timeout: float = 5.0, gate: float = 5.0,
+                 gate_min: float = 0.05,
                  att_gate_min: float = 0.02, pos_noise: float = 0.001,
                  att_noise: float = 0.003, yaw_noise: float = 0.003,
                  accel_noise: float = 0.02, accel_bias_walk: float = 0.01,
@@ -412,6 +421,7 @@ class Estimator:
                  imu_rate_hz: float = 1000.0, delay_compensation: bool = True,
                  g: float = G):
         self.timeout = _number("timeout", timeout, 0.0, strict=True)
+        self.noaid_timeout = _number("noaid_timeout", noaid_timeout, 0.0, strict=True)
         self.gate = _number("gate", gate, 0.0, strict=True)
         self.gate_min = _number("gate_min", gate_min, 0.0)
         self.att_gate_min = _number("att_gate_min", att_gate_min, 0.0)
@@ -461,8 +471,8 @@ class Estimator:
     @classmethod
     def from_params(cls, params, **kwargs) -> Estimator:
         """An estimator configured from a :class:`sitl.params.ParamStore`
-        (EKF2_EV_TOUT, EKF2_EVP_GATE); other arguments as keywords."""
-        kw = {"timeout": params["EKF2_EV_TOUT"], "gate": params["EKF2_EVP_GATE"]}
+        (EKF2_NOAID_TOUT, EKF2_EVP_GATE); other arguments as keywords."""
+        kw = {"noaid_timeout": params["EKF2_NOAID_TOUT"] * 1e-6, "gate": params["EKF2_EVP_GATE"]}
         kw.update(kwargs)
         return cls(**kw)
 
@@ -522,9 +532,9 @@ class Estimator:
         return self._aligned and all(math.isfinite(v) for v in self._q)
 
     def pos_valid(self, t: float) -> bool:
-        """True while a measurement was fused within :attr:`timeout` s of ``t`` (s)."""
+        """True while a measurement was fused within :attr:`noaid_timeout` s of ``t`` (s)."""
         lf = self.last_fusion_t
-        return lf is not None and t - lf <= self.timeout
+        return lf is not None and t - lf <= self.noaid_timeout
 
     def state12(self) -> list[float]:
         """``[o1 o2 o3 yaw pitch roll v1 v2 v3 w1 w2 w3]`` (Eq. 6): NED position (m),

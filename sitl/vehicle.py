@@ -33,35 +33,23 @@ from mavform.control import GainSet, IntegralConfig, LQRController, Reference, d
 from mavform.model import QuadParams
 
 from .api import (
-    ActuatorSetpoint, AutoSub, LandedState, MainMode, PositionSetpoint, RateSetpoint, Result,
+    PX4_SITL_ORIGIN, ActuatorSetpoint, LandedState, PositionSetpoint, RateSetpoint, Result,
     Severity, VehicleStatus, VisionMeasurement,
 )
 from .dynamics import Quad
 from .estimator import Estimator
-from .params import ParamStore
+from .params import EXTERNAL_VISION_PARAMS, ParamStore
 from .sensors import Imu, PositionSensor
 from mavform.shaping import ReferenceShaper, ShapingLimits
 
-# Navigation states (what the commander flies); their PX4 main/sub mode.
-NAV_MODES = {
-    "POSCTL": (MainMode.POSCTL, 0),
-    "OFFBOARD": (MainMode.OFFBOARD, 0),
-    "LOITER": (MainMode.AUTO, AutoSub.LOITER),
-    "TAKEOFF": (MainMode.AUTO, AutoSub.TAKEOFF),
-    "LAND": (MainMode.AUTO, AutoSub.LAND),
-    "RTL": (MainMode.AUTO, AutoSub.RTL),
-    "DESCEND": (MainMode.AUTO, AutoSub.LAND),  # landing without a position: PX4 shows AUTO.LAND
-    "TERMINATION": (MainMode.MANUAL, 0),
-}
-_MODE_BY_PX4 = {
-    (int(MainMode.POSCTL), 0): "POSCTL",
-    (int(MainMode.OFFBOARD), 0): "OFFBOARD",
-    (int(MainMode.AUTO), int(AutoSub.LOITER)): "LOITER",
-    (int(MainMode.AUTO), int(AutoSub.TAKEOFF)): "TAKEOFF",
-    (int(MainMode.AUTO), int(AutoSub.LAND)): "LAND",
-    (int(MainMode.AUTO), int(AutoSub.RTL)): "RTL",
-}
-POSITION_MODES = ("POSCTL", "OFFBOARD", "LOITER", "TAKEOFF", "RTL")
+from .modes import BOOT_STATE, BY_PX4_MODE, FALLBACK_CHAIN, NAV  # noqa: E402
+
+#: COM_OBL_RC_ACT -> what the commander does (``failsafe/failsafe.cpp``
+#: ``fromOffboardLossActParam``): 0 Position, 1 Altitude and 2 Manual need a pilot's
+#: sticks; with no RC the simulator flies Position as a hold (centred sticks) and
+#: Altitude/Manual as Descend (not matched: PX4 would enter them, a pilot absent).
+OFFBOARD_LOSS_ACTIONS = {0: "POSCTL", 1: "POSCTL", 2: "DESCEND", 3: "RTL", 4: "LAND",
+                         5: "LOITER", 6: "TERMINATE", 7: "DISARM"}
 
 COMMANDER_EVERY = 10          # commander runs every 10 control steps (100 Hz)
 BATTERY_CELLS = 4
@@ -93,6 +81,8 @@ class VehicleConfig:
         Parameter overrides (PX4 names), e.g. {"MFM_CTRL_INT": 1}.
     motor_tau, drag : float
         Motor time constant (s) and linear drag (N s/m) of the airframe.
+    battery_mah : float
+        The pack's capacity (mAh); BAT1_CAPACITY is only what the firmware is told.
     sensor_rate_hz, sensor_latency : float
         On-board position sensor rate (Hz) and latency (s) in "internal" mode.
     imu : dict
@@ -114,12 +104,16 @@ class VehicleConfig:
     params: dict = field(default_factory=dict)
     motor_tau: float = 0.02
     drag: float = 0.0
+    battery_mah: float = 2200.0
     sensor_rate_hz: float = 50.0
     sensor_latency: float = 0.010
     imu: dict = field(default_factory=dict)
     geofence: tuple | None = None
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.battery_mah, (int, float)) and math.isfinite(self.battery_mah)
+                and self.battery_mah > 0):
+            raise ValueError(f"battery_mah must be a number > 0, got {self.battery_mah!r}")
         if not (1 <= int(self.sysid) <= 250):
             raise ValueError(f"sysid must be in 1..250, got {self.sysid!r}")
         if self.vision not in ("internal", "external"):
@@ -149,13 +143,14 @@ class Vehicle:
         self.sysid = int(cfg.sysid)
         self.dt = float(dt)
         self.rng = rng if rng is not None else np.random.default_rng(self.sysid)
-        self.params = ParamStore({"MAV_SYS_ID": self.sysid, **cfg.params})
+        airframe = EXTERNAL_VISION_PARAMS if cfg.vision == "external" else {}
+        self.params = ParamStore({"MAV_SYS_ID": self.sysid, **airframe, **cfg.params})
         self.model = cfg.model
         truth = cfg.true_params or cfg.model
         self.quad = Quad(truth, motor_tau=cfg.motor_tau, drag=cfg.drag, position=cfg.start,
                          yaw=cfg.yaw)
         self.imu = Imu(self.rng, **cfg.imu)
-        self.est = Estimator(timeout=self.params["EKF2_EV_TOUT"])
+        self.est = Estimator(noaid_timeout=self.params["EKF2_NOAID_TOUT"] * 1e-6)
         self.est.reset(cfg.start, cfg.yaw)
         self.sensor = None
         if cfg.vision == "internal":
@@ -181,9 +176,12 @@ class Vehicle:
         self.t = 0.0
         self._tick = 0
         self.armed = False
-        self.nav = "POSCTL"
+        self.nav = BOOT_STATE
         self.failsafe: str | None = None
         self._failsafe_t = 0.0
+        self._fs_action_t: float | None = None   # a failsafe's action after COM_FAIL_ACT_T
+        self._fs_action = ""
+        self._takeoff_alt: float | None = None
         self.landed = True
         self._land_t0: float | None = None
         self._landed_since = 0.0
@@ -192,6 +190,10 @@ class Vehicle:
         self.crashed = False
         self.home = tuple(cfg.start)
         self._home_set = False
+        # The geodetic origin of the local frame (lat, lon deg, alt m AMSL). PX4 SITL's
+        # GPS gives one at boot; a vehicle on external vision alone has none until a
+        # client sends SET_GPS_GLOBAL_ORIGIN (ekf2: no global position before that).
+        self.origin = PX4_SITL_ORIGIN if cfg.vision == "internal" else None
         self._events: list[tuple[int, str]] = []
         self._hold_target = tuple(cfg.start)
         self._takeoff_target = None
@@ -210,6 +212,7 @@ class Vehicle:
         self.control_mode = "idle"
         # Battery.
         self._bat_used_mah = 0.0
+        self.battery_capacity = float(cfg.battery_mah)
         self._bat_current = 0.0
         self._bat_warned = 0
         self.last_gyro = (0.0, 0.0, 0.0)
@@ -229,8 +232,8 @@ class Vehicle:
         elif name == "MFM_CTRL_INT":
             self.ctrl = self.ctrl_int if value else self.ctrl_plain
             self.ctrl.reset()
-        elif name == "EKF2_EV_TOUT":
-            self.est.timeout = float(value)
+        elif name == "EKF2_NOAID_TOUT":
+            self.est.noaid_timeout = float(value) * 1e-6
 
     @property
     def est_state(self) -> list[float]:
@@ -268,7 +271,8 @@ class Vehicle:
 
     def status(self) -> VehicleStatus:
         x = self.est_state
-        main, sub = NAV_MODES[self.nav]
+        ns = NAV[self.nav]
+        main, sub = ns.main, ns.sub
         if self.crashed:
             ls = LandedState.ON_GROUND
         elif self.landed:
@@ -294,19 +298,21 @@ class Vehicle:
             gyro=self.last_gyro, accel=self.last_accel,
             battery_voltage=self.battery_voltage, battery_current=self._bat_current,
             battery_remaining=rem, battery_consumed_mah=self._bat_used_mah,
-            target=target, home=self.home, motors=tuple(self.mu),
+            target=target, home=self.home, origin=self.origin, gps=self.sensor is not None,
+            motors=tuple(self.mu),
             sensors_healthy=not self.crashed, crashed=self.crashed,
         )
 
     def arm(self, t: float, force: bool = False) -> tuple[Result, str]:
         if self.armed:
             return Result.ACCEPTED, ""
-        if self.crashed:
-            return Result.TEMPORARILY_REJECTED, "Arming denied: vehicle crashed"
-        if not force:
-            reason = self.arming_check()
-            if reason:
-                return Result.TEMPORARILY_REJECTED, reason
+        # commander/Commander.cpp arm(): external arm commands are checked even when
+        # forced; a refusal is TEMPORARILY_REJECTED with this one line (the reason
+        # itself is a PX4 event, which we add as a second line).
+        reason = self.arming_check()
+        if reason:
+            return Result.TEMPORARILY_REJECTED, (
+                "Arming denied: Resolve system health failures first\n" + reason)
         x = self.est_state
         self.armed = True
         self._armed_t = self.t
@@ -321,23 +327,42 @@ class Vehicle:
             self._hold_target = (x[0], x[1], x[2])
             self.shaper.hold(self.t, self._hold_target, x[3])
         elif self.nav == "TAKEOFF":
-            self._start_takeoff(None)
+            self._start_takeoff(self._takeoff_alt)
         self._say(Severity.INFO, "Armed by external command")
         return Result.ACCEPTED, ""
 
-    def arming_check(self) -> str:
-        """Why arming would be refused now ('' when armable)."""
-        if self.crashed:
-            return "Arming denied: vehicle crashed"
+    def cannot_run(self, nav: str, arming: bool = False, pos_ok: bool | None = None) -> str:
+        """Why navigation state ``nav`` cannot run now ('' when it can), in PX4's words
+        (``commander/HealthAndArmingChecks/checks/modeCheck.cpp``). With ``arming``,
+        also what stops arming in it: manual control and ``prevent_arming``.
+        ``pos_ok`` overrides the position check (the failsafes' delayed view)."""
+        req = NAV[nav]
+        if arming and req.prevent_arming:
+            return "Mode not suitable for arming"
         if not self.est.att_valid:
-            return "Arming denied: attitude estimate not valid"
-        if not self._pos_valid():
-            return "Arming denied: no valid local position (vision/position source missing)"
-        if self.nav == "OFFBOARD" and not self._offboard_alive():
-            return "Arming denied: offboard signal lost"
-        if self.battery_remaining < self.params["BAT_CRIT_THR"]:
-            return "Arming denied: battery critically low"
+            return "No valid attitude estimate"
+        if pos_ok is None:
+            pos_ok = self._pos_valid()
+        if req.position and not pos_ok:
+            return "No valid local position estimate"
+        if req.global_position and not (pos_ok and self.origin is not None):
+            return "No valid global position estimate"
+        if req.home and not (self._home_set and self.origin is not None):
+            return "Home position not set"
+        if req.offboard and not self._offboard_alive(pos_ok):
+            return "No offboard signal"
+        if arming and req.manual:
+            return "No manual control input"
         return ""
+
+    def arming_check(self) -> str:
+        """Why arming would be refused now in the current mode ('' when armable): the
+        PREARM_CHECK bit of SYS_STATUS is this being empty."""
+        if self.crashed:
+            return "Vehicle crashed"
+        if self.battery_remaining < self.params["BAT_CRIT_THR"]:
+            return "Battery critically low"
+        return self.cannot_run(self.nav, arming=True)
 
     def disarm(self, t: float, force: bool = False) -> tuple[Result, str]:
         if not self.armed:
@@ -351,16 +376,33 @@ class Vehicle:
         self.armed = False
         self.mu = [0, 0, 0, 0]
         self.failsafe = None
+        self._fs_action_t = None
         self._say(Severity.INFO, why)
 
-    def takeoff(self, t: float, altitude: float | None = None) -> tuple[Result, str]:
+    def _switch(self, nav: str) -> tuple[Result, str]:
+        """A client's mode change (``UserModeIntention::change``): always while disarmed
+        (not out of TERMINATION); armed, only into a state that can run now."""
         if self.crashed:
-            return Result.TEMPORARILY_REJECTED, "Takeoff denied: vehicle crashed"
-        if not self._pos_valid():
-            return Result.TEMPORARILY_REJECTED, "Takeoff denied: no valid local position"
-        self.nav = "TAKEOFF"
+            return Result.TEMPORARILY_REJECTED, "Mode change denied: vehicle crashed"
+        if self.nav == "TERMINATION" and nav != "TERMINATION":
+            return Result.TEMPORARILY_REJECTED, "Mode change denied: flight terminated"
+        if self.armed and self.cannot_run(nav):
+            return Result.TEMPORARILY_REJECTED, (
+                f"Switching to {NAV[nav].label} is currently not available")
         self.failsafe = None
-        self._start_takeoff(altitude)
+        self._fs_action_t = None
+        return Result.ACCEPTED, ""
+
+    def takeoff(self, t: float, altitude: float | None = None) -> tuple[Result, str]:
+        """MAV_CMD_NAV_TAKEOFF: into AUTO.TAKEOFF; climbs MIS_TAKEOFF_ALT (or
+        ``altitude``, m above home) once armed."""
+        r = self._switch("TAKEOFF")
+        if r[0] != Result.ACCEPTED:
+            return r
+        self._takeoff_alt = altitude
+        self.nav = "TAKEOFF"
+        if self.armed:
+            self._start_takeoff(altitude)
         return Result.ACCEPTED, ""
 
     def _start_takeoff(self, altitude: float | None) -> None:
@@ -368,39 +410,80 @@ class Vehicle:
             else float(altitude)
         x = self.est_state
         base = self.home[2] if self._home_set else x[2]
-        self._takeoff_target = (x[0], x[1], base - alt)
+        # navigator/takeoff.cpp: never descends to the takeoff altitude.
+        self._takeoff_target = (x[0], x[1], min(base - alt, x[2]))
         self.shaper.hold(self.t, self._takeoff_target, x[3])
 
+    def set_origin(self, t: float, lat: float, lon: float, alt: float) -> tuple[Result, str]:
+        """SET_GPS_GLOBAL_ORIGIN: the geodetic position of the local frame's origin.
+
+        From then on the vehicle has a global position (Hold, Return and the geofence
+        can run; home gets a global position). EKF2 takes it whatever its sources
+        (``ekf2/EKF2.cpp``, ``Ekf::setEkfGlobalOrigin``); here a vehicle with its own
+        GPS (``vision="internal"``, PX4 SITL) keeps the GPS's origin, as EKF2 resets
+        it from the GPS again.
+        """
+        if self.sensor is not None:
+            return Result.DENIED, "Global origin ignored: the GPS sets it"
+        vals = (float(lat), float(lon), float(alt))
+        if not (all(math.isfinite(v) for v in vals) and -90.0 <= vals[0] <= 90.0
+                and -180.0 <= vals[1] <= 180.0 and -12000.0 <= vals[2] <= 100000.0):
+            return Result.DENIED, "Global origin ignored: invalid latitude/longitude/altitude"
+        first = self.origin is None
+        self.origin = vals
+        if first:
+            self._say(Severity.INFO, f"Global origin set: {vals[0]:.6f} {vals[1]:.6f} "
+                                     f"{vals[2]:.1f} m")
+        return Result.ACCEPTED, ""
+
+    def reposition(self, t: float, pos, yaw: float) -> tuple[Result, str]:
+        """DO_REPOSITION: into Hold (if it can run), then, armed and in the air, fly to
+        ``pos`` (NED m) and hold there (``navigator/navigator_main.cpp``); a point
+        beyond the geofence is not flown ("Reposition is outside geofence")."""
+        r = self._switch("LOITER")
+        if r[0] != Result.ACCEPTED:
+            return r
+        self._set_nav("LOITER")
+        if pos is None or not self.armed or self.landed:
+            return Result.ACCEPTED, ""
+        if self.origin is not None and self.fence_violation(pos):
+            self._say(Severity.CRITICAL, "Reposition is outside geofence")
+            return Result.ACCEPTED, ""
+        x = self.est_state
+        self._hold_target = tuple(pos)
+        self.shaper.hold(self.t, self._hold_target, yaw if math.isfinite(yaw) else x[3])
+        return Result.ACCEPTED, ""
+
     def land(self, t: float) -> tuple[Result, str]:
-        self._set_nav("LAND" if self._pos_valid() else "DESCEND")
+        """MAV_CMD_NAV_LAND: into AUTO.LAND, which needs a local position when armed."""
+        r = self._switch("LAND")
+        if r[0] != Result.ACCEPTED:
+            return r
+        self._set_nav("LAND")
         return Result.ACCEPTED, ""
 
     def set_mode(self, t: float, main: int, sub: int) -> tuple[Result, str]:
-        nav = _MODE_BY_PX4.get((int(main), int(sub)))
+        nav = BY_PX4_MODE.get((int(main), int(sub)))
         if nav is None:
-            if int(main) == MainMode.AUTO and int(sub) == AutoSub.MISSION:
-                return Result.TEMPORARILY_REJECTED, "Mode denied: no mission uploaded"
+            if (int(main), int(sub)) == (4, 4):
+                return Result.TEMPORARILY_REJECTED, (
+                    "Switching to Mission is currently not available")
             return Result.TEMPORARILY_REJECTED, (
-                f"Mode denied: main {main} sub {sub} needs a pilot (no RC on this vehicle)")
-        if self.crashed:
-            return Result.TEMPORARILY_REJECTED, "Mode denied: vehicle crashed"
+                f"Mode denied: main {main} sub {sub} is not simulated (no pilot on this vehicle)")
         if nav == "LAND":
             return self.land(t)
         if nav == "TAKEOFF":
             return self.takeoff(t, None)
-        if not self._pos_valid():
-            return Result.TEMPORARILY_REJECTED, f"Mode denied: {nav} needs a valid local position"
+        r = self._switch(nav)
+        if r[0] != Result.ACCEPTED:
+            return r
         if nav == "OFFBOARD":
-            if not self._offboard_ready():
-                return Result.TEMPORARILY_REJECTED, (
-                    "Switching to Offboard denied: no setpoint stream (send setpoints > 2 Hz first)")
-            self.failsafe = None
-            x = self.est_state
-            self.shaper.reset(x[0:3], x[6:9], x[3])
-            self.nav = "OFFBOARD"
+            if self.nav != "OFFBOARD":
+                x = self.est_state
+                self.shaper.reset(x[0:3], x[6:9], x[3])
+                self.nav = "OFFBOARD"
             self._apply_offboard_setpoint()
             return Result.ACCEPTED, ""
-        self.failsafe = None
         self._set_nav(nav)
         return Result.ACCEPTED, ""
 
@@ -437,14 +520,14 @@ class Vehicle:
         s = self._sp_times
         s[0], s[1], s[2] = s[1], s[2], self.t
 
-    def _offboard_alive(self) -> bool:
-        return self.t - self._sp_times[2] <= self.params["COM_OF_LOSS_T"]
-
-    def _offboard_ready(self) -> bool:
-        """The setpoint stream must be up before OFFBOARD is allowed: a setpoint within
-        the last 0.5 s (a stream faster than 2 Hz) and within COM_OF_LOSS_T. PX4 itself
-        only checks the loss timeout; MAVSDK's ``set_*`` then ``start()`` passes both."""
-        return self._offboard_alive() and self.t - self._sp_times[2] <= 0.5
+    def _offboard_alive(self, pos_ok: bool | None = None) -> bool:
+        """The offboard signal (``commander/HealthAndArmingChecks/checks/offboardCheck.cpp``):
+        a setpoint within COM_OF_LOSS_T, and a valid local position for position
+        setpoints (rates and motors need only the attitude)."""
+        if self.t - self._sp_times[2] > self.params["COM_OF_LOSS_T"]:
+            return False
+        pos_sp = self._t_pos >= max(self._t_rates, self._t_act)
+        return not pos_sp or (self._pos_valid() if pos_ok is None else pos_ok)
 
     def _apply_offboard_setpoint(self) -> None:
         sp = self._sp_pos
@@ -455,7 +538,7 @@ class Vehicle:
     # -------------------------------------------------------------- battery
     @property
     def battery_remaining(self) -> float:
-        cap = self.params["BAT_CAPACITY"]
+        cap = self.battery_capacity
         return max(0.0, 1.0 - self._bat_used_mah / cap)
 
     @property
@@ -468,7 +551,7 @@ class Vehicle:
         """Set the remaining charge (fraction 0..1) at once: a fault hook (a cell failing,
         a battery that was not charged) for the low-battery failsafes."""
         r = min(max(float(remaining), 0.0), 1.0)
-        self._bat_used_mah = (1.0 - r) * self.params["BAT_CAPACITY"]
+        self._bat_used_mah = (1.0 - r) * self.battery_capacity
 
     def _battery(self, dt: float) -> None:
         if self.armed:
@@ -486,74 +569,40 @@ class Vehicle:
         p = self.params
         x = self.est_state
         pos_ok = self._pos_valid()
-        # Position loss: hold on the IMU briefly, then land without a position.
-        if self.armed and not self.landed:
-            if not pos_ok:
-                if self._pos_lost_t is None:
-                    self._pos_lost_t = t
-                    self._say(Severity.CRITICAL, "Failsafe: local position lost, holding on IMU")
-                    self.failsafe = "position lost"
-                elif t - self._pos_lost_t > p["COM_POS_FS_DELAY"] and self.nav != "DESCEND":
-                    self._say(Severity.CRITICAL, "Failsafe: no position, descending")
-                    self._set_nav("DESCEND")
-            elif self._pos_lost_t is not None:
-                self._pos_lost_t = None
-                self._say(Severity.INFO, "Local position regained")
-                if self.nav == "DESCEND":
-                    self._set_nav("LAND")
-                elif self.failsafe == "position lost":
-                    self.failsafe = None
-        else:
+        # Position checks failing in the air: the failsafes act once they have failed
+        # for COM_POS_FS_DELAY s (commander_params.c; integer seconds). Meanwhile the
+        # vehicle flies on its last estimate (EKF2 dead-reckons until EKF2_NOAID_TOUT).
+        if self.armed and not self.landed and not pos_ok:
+            if self._pos_lost_t is None:
+                self._pos_lost_t = t
+                self._say(Severity.CRITICAL, "Local position estimate invalid")
+        elif self._pos_lost_t is not None:
             self._pos_lost_t = None
-        # Offboard loss.
-        if self.nav == "OFFBOARD" and not self._offboard_alive():
-            act = p["COM_OBL_RC_ACT"]
-            self.failsafe = "offboard lost"
-            self._failsafe_t = t
-            if self.landed or not self.armed:
-                self._set_nav("LOITER", None)
-                self._say(Severity.WARNING, "Failsafe: offboard signal lost")
-            elif act in (3,):
-                self._say(Severity.CRITICAL, "Failsafe: offboard signal lost, returning")
-                self._set_nav("RTL")
-            elif act == 4:
-                self._say(Severity.CRITICAL, "Failsafe: offboard signal lost, landing")
-                self._set_nav("LAND")
-            elif act == 6:
-                self._say(Severity.EMERGENCY, "Failsafe: offboard signal lost, terminating")
-                self._set_nav("TERMINATION")
-                self._disarm("Flight terminated")
-            elif act == 7:
-                self._say(Severity.CRITICAL, "Failsafe: offboard signal lost, disarming")
-                self._disarm("Disarmed by failsafe")
-            else:
-                self._say(Severity.CRITICAL, "Failsafe: offboard signal lost, holding")
-                self._set_nav("LOITER")
-        # A failsafe hold lasts COM_FAIL_HOLD_T, then the vehicle lands.
-        if self.failsafe == "offboard lost" and self.nav == "LOITER" and self.armed \
-                and not self.landed and t - self._failsafe_t > p["COM_FAIL_HOLD_T"]:
-            self._say(Severity.CRITICAL, "Failsafe: hold timed out, landing")
-            self._set_nav("LAND")
-        # External (companion) motor control lost.
+            if pos_ok:
+                self._say(Severity.INFO, "Local position estimate valid again")
+        pos_failed = self._pos_lost_t is not None and t - self._pos_lost_t >= p["COM_POS_FS_DELAY"]
+        if self.armed:
+            self._failsafes(t, x, not pos_failed)
+        # External (companion) motor control lost: the on-board controller takes over.
         if self._ext_active and t - self._t_act > p["MFM_EXT_TOUT"]:
             self._ext_active = False
             if self.nav == "OFFBOARD" and self.armed:
-                self._say(Severity.CRITICAL, "External control lost: on-board controller holds")
+                self._say(Severity.CRITICAL, "Failsafe activated: External control lost, "
+                                                   "on-board controller holds")
                 self.failsafe = "offboard lost"
                 self._failsafe_t = t
                 self.ctrl.reset()
                 self.shaper.reset(x[0:3], x[6:9], x[3])
-                self._set_nav("LOITER")
+                self._fall_back("LOITER", not pos_failed)
         # Battery.
         rem = self.battery_remaining
         if self.armed and rem < p["BAT_CRIT_THR"] and self._bat_warned < 2:
             self._bat_warned = 2
             act = p["COM_LOW_BAT_ACT"]
             self._say(Severity.CRITICAL, f"Battery critical ({rem * 100:.0f} %)")
-            if act == 3 and not self.landed:
-                self._set_nav("RTL")
-            elif act in (2, 3) and not self.landed:
-                self._set_nav("LAND")
+            if act in (2, 3) and not self.landed:
+                self.failsafe = "battery critical"
+                self._fall_back("RTL" if act == 3 else "LAND", pos_ok)
         elif self.armed and rem < p["BAT_LOW_THR"] and self._bat_warned < 1:
             self._bat_warned = 1
             self._say(Severity.WARNING, f"Battery low ({rem * 100:.0f} %)")
@@ -564,12 +613,8 @@ class Vehicle:
                 self._set_nav("LOITER", "Takeoff complete")
                 self._hold_target = self._takeoff_target
                 self.shaper.hold(t, self._hold_target, x[3])
-        elif self.nav == "RTL" and self.armed:
-            if self._rtl_phase == 0:
-                self.shaper.hold(t, (self.home[0], self.home[1], x[2]), x[3])
-                self._rtl_phase = 1
-            elif self._rtl_phase == 1 and math.hypot(x[0] - self.home[0], x[1] - self.home[1]) < 0.1:
-                self._set_nav("LAND", "Return: at home, landing")
+        elif self.nav == "RTL" and self.armed and not self.landed:
+            self._rtl(t, x)
         self._land_detector(x)
         # Auto-disarm.
         if self.armed and self.landed:
@@ -583,6 +628,97 @@ class Vehicle:
                     self._disarm("Auto-disarmed after landing")
                     if self.nav in ("LAND", "DESCEND", "RTL"):
                         self.nav = "LOITER"
+
+    # ------------------------------------------------------------ failsafes
+    def _runnable(self, first: str, pos_ok: bool) -> str:
+        """``first``, or the first state after it in PX4's fallback chain that can run
+        (``failsafe/framework.cpp`` ``getSelectedAction``); DESCEND needs no position."""
+        chain = FALLBACK_CHAIN[FALLBACK_CHAIN.index(first):] if first in FALLBACK_CHAIN \
+            else (first,) + FALLBACK_CHAIN
+        for nav in chain:
+            if nav == "DESCEND" or not self.cannot_run(nav, pos_ok=pos_ok):
+                return nav
+        return "DESCEND"
+
+    def _fall_back(self, first: str, pos_ok: bool, cause: str = "") -> None:
+        nav = self._runnable(first, pos_ok)
+        if nav != self.nav:
+            if cause:
+                self._say(Severity.CRITICAL,
+                          f"Failsafe activated: {cause}, switching to {NAV[nav].label}")
+            self._set_nav(nav)
+
+    def _failsafes(self, t: float, x, pos_ok: bool) -> None:
+        """The failsafe table of ``failsafe/failsafe.cpp`` for what the simulator has:
+        offboard loss (COM_OBL_RC_ACT, after COM_FAIL_ACT_T in Hold) and a state that
+        can no longer run (at once, down the fallback chain). Geofence and battery
+        are checked by their own functions."""
+        p = self.params
+        nav = self.nav
+        if self._fs_action_t is not None:
+            if t >= self._fs_action_t:
+                act, self._fs_action_t = self._fs_action, None
+                self._act(act, pos_ok)
+            elif nav == "DESCEND" or not self.cannot_run(nav, pos_ok=pos_ok):
+                return
+        if nav == "OFFBOARD" and self.cannot_run("OFFBOARD", pos_ok=pos_ok):
+            act = OFFBOARD_LOSS_ACTIONS.get(p["COM_OBL_RC_ACT"], "POSCTL")
+            self.failsafe = "offboard lost"
+            self._failsafe_t = t
+            delay = p["COM_FAIL_ACT_T"]
+            if self.landed or delay <= 0.1 or act in ("LOITER", "TERMINATE", "DISARM"):
+                self._say(Severity.CRITICAL, "Failsafe activated: no offboard signal")
+                self._act(act, pos_ok)
+            else:
+                # framework.cpp: a delayed action holds first ("for the user to realise").
+                self._say(Severity.CRITICAL, "Failsafe activated: no offboard signal, "
+                                             f"entering Hold for {delay:.0f} seconds")
+                self._fs_action, self._fs_action_t = act, t + delay
+                self._fall_back("LOITER", pos_ok)
+        elif nav == "DESCEND" and self.failsafe and not self.cannot_run("LAND"):
+            self._set_nav("LAND", "Local position regained: landing")
+        elif nav != "DESCEND" and self.cannot_run(nav, pos_ok=pos_ok):
+            # failsafe.cpp checkModeFallback: the mode cannot run -> RTL, then the chain.
+            self.failsafe = self.failsafe or "mode cannot run"
+            self._fall_back("RTL" if nav != "LAND" else "LAND", pos_ok,
+                            self.cannot_run(nav, pos_ok=pos_ok).lower())
+
+    def _act(self, act: str, pos_ok: bool) -> None:
+        """Carry out a failsafe action: a navigation state (down the chain while it
+        cannot run), or TERMINATE / DISARM."""
+        if act == "TERMINATE":
+            self._say(Severity.EMERGENCY, "Failsafe activated: flight terminated")
+            self._set_nav("TERMINATION")
+            self._disarm("Flight terminated")
+        elif act == "DISARM":
+            self._disarm("Disarmed by failsafe")
+        else:
+            self._fall_back(act, pos_ok, self.failsafe or "failsafe")
+
+    def _rtl(self, t: float, x) -> None:
+        """Return (``navigator/rtl_direct.cpp``): climb at the current place to
+        RTL_RETURN_ALT above home (never down), fly home at that altitude, descend
+        to RTL_DESCEND_ALT above home, wait RTL_LAND_DELAY (< 0: stay), land."""
+        p = self.params
+        hx, hy, hz = self.home
+        ph = self._rtl_phase
+        if ph == 0:
+            self._rtl_z = min(x[2], hz - p["RTL_RETURN_ALT"])
+            self._rtl_phase = ph = 1
+            self.shaper.hold(t, (x[0], x[1], self._rtl_z), x[3])
+        if ph == 1 and abs(x[2] - self._rtl_z) < 0.1:
+            self._rtl_phase = ph = 2
+            self.shaper.hold(t, (hx, hy, self._rtl_z), x[3])
+        if ph == 2 and math.hypot(x[0] - hx, x[1] - hy) < 0.1:
+            self._rtl_phase = ph = 3
+            self._rtl_z = max(self._rtl_z, hz - p["RTL_DESCEND_ALT"])
+            self.shaper.hold(t, (hx, hy, self._rtl_z), x[3])
+        if ph == 3 and abs(x[2] - self._rtl_z) < 0.1:
+            self._rtl_phase, self._rtl_t = 4, t
+        if ph == 4:
+            delay = p["RTL_LAND_DELAY"]
+            if delay >= 0 and t - self._rtl_t >= delay:
+                self._set_nav("LAND", "Return: at home, landing")
 
     # ------------------------------------------------------------- geofence
     def fence_violation(self, pos) -> str:
@@ -631,8 +767,10 @@ class Vehicle:
     def _geofence(self, x, pos_ok: bool) -> None:
         """Geofence breach -> GF_ACTION (PX4: 0 none, 1 warn, 2 hold, 3 return,
         4 terminate, 5 land). Checked on the estimate while flying with a valid
-        position; once per breach (re-armed after 1 s back inside)."""
-        if not (self.armed and not self.landed and pos_ok):
+        position; once per breach (re-armed after 1 s back inside). Inactive without
+        a global home (``navigator/geofence.cpp``: fences are global; no origin, no
+        fence)."""
+        if not (self.armed and not self.landed and pos_ok and self.origin is not None):
             return
         why = self.fence_violation(x)
         t = self.t
@@ -676,16 +814,24 @@ class Vehicle:
             self._land_t0 = None
             return
         height = self.home[2] - x[2]
+        pos_ok = self._pos_valid()
         if self.landed:
-            if height > 0.10:
+            if pos_ok and height > 0.10:
                 self.landed = False
                 self._took_off = True
                 self._say(Severity.INFO, "Takeoff detected")
             return
-        speed = math.sqrt(x[6] * x[6] + x[7] * x[7] + x[8] * x[8])
         low_thrust = self.ctrl.u[3] < 0.85 * self.model.hover_thrust or self.control_mode != "position"
         wants_down = self.ref.pos[2] > x[2] + 0.05 or self.nav in ("LAND", "DESCEND")
-        if height < 0.08 and speed < 0.2 and low_thrust and wants_down:
+        if pos_ok:
+            speed = math.sqrt(x[6] * x[6] + x[7] * x[7] + x[8] * x[8])
+            ground = height < 0.08 and speed < 0.2
+        else:
+            # No position (a drifting dead-reckoned one): PX4's land detector
+            # (land_detector/MulticopterLandDetector.cpp) then goes by thrust and
+            # rotation alone.
+            ground = abs(x[9]) + abs(x[10]) + abs(x[11]) < 0.3
+        if ground and low_thrust and wants_down:
             if self._land_t0 is None:
                 self._land_t0 = t
             elif t - self._land_t0 > 0.3:

@@ -573,14 +573,16 @@ def test_param_read_set_int32_bytewise(rig):
     (pv,) = _pv(rig.poll("api"))
     assert struct.unpack("<i", struct.pack("<f", pv.param_value))[0] == 4
     assert rig.v.params["COM_OBL_RC_ACT"] == 4
-    # REAL32 by index; clamped to the range and the kept value returned
-    idx = rig.v.params.index("MIS_TAKEOFF_ALT")
-    rig.send(enc.param_set_encode(SYSID, 1, b"MIS_TAKEOFF_ALT", 100.0, 9))
+    # REAL32 by index. PX4 stores a value beyond the range as sent and echoes it (so
+    # MAVSDK's set_param sees its own value); the module using it constrains it.
+    idx = rig.v.params.index("RTL_RETURN_ALT")
+    rig.send(enc.param_set_encode(SYSID, 1, b"RTL_RETURN_ALT", 200.0, 9))
     (pv,) = _pv(rig.poll("api"))
-    assert pv.param_value == pytest.approx(80.0) and pv.param_index == idx
+    assert pv.param_value == pytest.approx(200.0) and pv.param_index == idx
     rig.send(enc.param_request_read_encode(SYSID, 1, b"", idx))
     (pv,) = _pv(rig.poll())
-    assert pv.param_id == "MIS_TAKEOFF_ALT" and pv.param_value == pytest.approx(80.0)
+    assert pv.param_id == "RTL_RETURN_ALT" and pv.param_value == pytest.approx(200.0)
+    assert rig.v.params["RTL_RETURN_ALT"] == 150.0
 
 
 def test_param_set_broadcast_to_other_link(rig):
@@ -838,18 +840,41 @@ def _vpe(rig, usec, x=1.0, y=2.0, z=-0.5, rpy=(0.1, -0.05, 1.0), cov=None):
     return calls[-1][2] if calls else None
 
 
-def test_vision_timestamp_rule(rig):
+def test_vision_stamped_on_arrival_until_timesync_converges(rig):
+    """PX4 (mavlink_receiver.cpp, lib/timesync): a vision sample is dated by its arrival
+    until timesync with the sender has converged (500 answers under 10 ms round trip),
+    then by its own usec mapped to the vehicle's clock; EKF2_EV_DELAY earlier in both."""
+    rig.v.params.set("EKF2_EV_DELAY", 30.0)
     rig.t = 20.0
-    m = _vpe(rig, int(19.98e6))  # shared clock: used as given
-    assert m.t_sample == pytest.approx(19.98)
-    m = _vpe(rig, 1_700_000_000_000_000)  # UNIX us from MAVSDK without timesync
-    delay = rig.v.params["EKF2_EV_DELAY"] / 1000.0
-    assert m.t_sample == pytest.approx(20.0 - delay)
-    rig.v.params.set("EKF2_EV_DELAY", 50.0)
-    m = _vpe(rig, int(10e6))  # 10 s old: not plausible either
-    assert m.t_sample == pytest.approx(19.95)
-    m = _vpe(rig, int(20.5e6))  # slightly ahead: clamped to arrival
-    assert m.t_sample == pytest.approx(20.0)
+    m = _vpe(rig, int(19.98e6))               # a plausible stamp is ignored too
+    assert m.t_sample == pytest.approx(20.0 - 0.030)
+    # The client answers PX4's requests: its clock is 100 s ahead; 2 ms round trip.
+    for k in range(499):
+        rig.t += 0.1
+        ts1, tc1 = int((rig.t - 0.002) * 1e9), int((rig.t - 0.001 + 100.0) * 1e9)
+        rig.send(rig.c.enc.timesync_encode(tc1, ts1))
+    m = _vpe(rig, int((rig.t + 100.0 - 0.050) * 1e6))
+    assert m.t_sample == pytest.approx(rig.t - 0.030)      # 499 answers: not yet
+    # Slow answers (12 ms) do not count ...
+    rig.t += 0.1
+    rig.send(rig.c.enc.timesync_encode(int((rig.t + 99.99) * 1e9), int((rig.t - 0.012) * 1e9)))
+    m = _vpe(rig, int((rig.t + 100.0 - 0.050) * 1e6))
+    assert m.t_sample == pytest.approx(rig.t - 0.030)
+    # ... the 500th good one does: usec + offset, then EKF2_EV_DELAY.
+    rig.t += 0.1
+    rig.send(rig.c.enc.timesync_encode(int((rig.t - 0.001 + 100.0) * 1e9),
+                                       int((rig.t - 0.002) * 1e9)))
+    m = _vpe(rig, int((rig.t + 100.0 - 0.050) * 1e6))
+    assert m.t_sample == pytest.approx(rig.t - 0.050 - 0.030, abs=2e-4)
+    m = _vpe(rig, int((rig.t + 100.5) * 1e6))                # from the future: arrival
+    assert m.t_sample == pytest.approx(rig.t - 0.030)
+
+
+def test_timesync_request_answered(rig):
+    rig.t = 3.0
+    rig.send(rig.c.enc.timesync_encode(0, 123456789))
+    (ts,) = [m for m in rig.of(rig.poll("api"), "TIMESYNC") if m.tc1 != 0]
+    assert ts.ts1 == 123456789 and ts.tc1 == int(3.0 * 1e9)
 
 
 def test_vision_quaternion_and_variances(rig):
@@ -935,6 +960,25 @@ def test_mission_protocol(rig):
     ]
 
 
+def test_mocap_only_vehicle_has_vision_no_gps_no_global_position(rig):
+    """External vision alone: SYS_STATUS names vision as the position source (MAVSDK's
+    is_local_position_ok), no GPS; no GPS_RAW_INT; and without an origin no
+    GLOBAL_POSITION_INT, HOME_POSITION or GPS_GLOBAL_ORIGIN (ekf2, streams/*.hpp)."""
+    S = mavlink2
+    rig.v.st.gps = False
+    rig.v.st.origin = None
+    msgs = rig.poll("gcs", t=2.0) + rig.poll("api", t=4.0)
+    (ss, *_) = rig.of(msgs, "SYS_STATUS")
+    assert ss.onboard_control_sensors_health & S.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+    assert not ss.onboard_control_sensors_present & S.MAV_SYS_STATUS_SENSOR_GPS
+    assert rig.of(msgs, "LOCAL_POSITION_NED")
+    for name in ("GPS_RAW_INT", "GLOBAL_POSITION_INT", "HOME_POSITION", "GPS_GLOBAL_ORIGIN"):
+        assert not rig.of(msgs, name), name
+    rig.v.st.origin = (47.0, 8.0, 400.0)
+    msgs = rig.poll("api", t=6.0)
+    assert rig.of(msgs, "GLOBAL_POSITION_INT") and not rig.of(msgs, "GPS_RAW_INT")
+
+
 def test_sys_status_bits_and_battery(rig):
     S = mavlink2
     rig.v.st.battery_voltage = 15.2
@@ -947,7 +991,6 @@ def test_sys_status_bits_and_battery(rig):
         | S.MAV_SYS_STATUS_SENSOR_3D_ACCEL
         | S.MAV_SYS_STATUS_SENSOR_3D_MAG
         | S.MAV_SYS_STATUS_SENSOR_GPS
-        | S.MAV_SYS_STATUS_SENSOR_VISION_POSITION
     )
     for field in (
         ss.onboard_control_sensors_present,
@@ -956,6 +999,7 @@ def test_sys_status_bits_and_battery(rig):
     ):
         assert field & need == need
         assert field & S.MAV_SYS_STATUS_EXTENSION_USED
+        assert not field & S.MAV_SYS_STATUS_SENSOR_VISION_POSITION   # its GPS is the source
     assert ss.onboard_control_sensors_health & S.MAV_SYS_STATUS_PREARM_CHECK
     assert ss.voltage_battery == 15200 and ss.battery_remaining == 62
     rig.v.st.pos_valid = False
@@ -1199,3 +1243,21 @@ def test_statustext_exact_multiple_of_50_is_terminated(rig):
     rig.v.events.append((6, "y" * 100))
     st = rig.of(rig.poll("api"), "STATUSTEXT")
     assert [len(m.text) for m in st] == [50, 50, 0] and st[-1].chunk_seq == 2
+
+
+def test_ftp_requests_are_answered_with_a_nak_at_once(rig):
+    """MAVProxy (and QGC) try MAVLink FTP before the parameter protocol; an FTP server
+    with nothing to serve answers at once (PX4 mavlink_ftp.cpp: NAK FileNotFound for
+    @PARAM/param.pck), so the client falls back without waiting out its timeouts."""
+    path = b"@PARAM/param.pck?withdefaults=1"
+    req = (7).to_bytes(2, "little") + bytes((0, 4, len(path), 0, 0, 0)) + bytes(4) + path
+    rig.send(rig.c.enc.file_transfer_protocol_encode(0, SYSID, 1, list(req.ljust(251, b"\0"))))
+    (ftp,) = rig.of(rig.poll("api"), "FILE_TRANSFER_PROTOCOL")
+    p = bytes(ftp.payload)
+    assert int.from_bytes(p[0:2], "little") == 8              # seq + 1
+    assert (p[3], p[4], p[5], p[12]) == (129, 1, 4, 10)   # NAK, size 1, OpenFileRO, FileNotFound
+    assert ftp.target_system == 245 and ftp.target_component == 190
+    reset = (9).to_bytes(2, "little") + bytes((0, 2, 0, 0, 0, 0)) + bytes(4)
+    rig.send(rig.c.enc.file_transfer_protocol_encode(0, SYSID, 1, list(reset.ljust(251, b"\0"))))
+    (ftp,) = rig.of(rig.poll("api"), "FILE_TRANSFER_PROTOCOL")
+    assert bytes(ftp.payload)[3] == 128                        # ACK

@@ -192,7 +192,7 @@ def test_companion_hover_then_step(output, reference):
             else:
                 ref_args = ["--takeoff-alt", str(-HOLD[2])]
             proc = companion(s["api"], "--output", output, "--takeoff", *ref_args,
-                             "--duration", str(duration), "--json")
+                             "--duration", str(duration), "--on-exit", "hold", "--json")
             if reference == "echo":
                 t_off = gcs.wait(lambda: gcs.t_mode("OFFBOARD"), 30, "OFFBOARD")
                 time.sleep(max(0.0, t_off + step_at - 0.5 - time.monotonic()))
@@ -269,7 +269,7 @@ def test_state_stream_stopping_in_flight_stops_commands_and_holds():
         gcs = Gcs(s["gcs"])
         try:
             proc = companion(s["api"], "--takeoff", "--hold", ",".join(map(str, HOLD)),
-                             "--quiet")
+                             "--on-exit", "hold", "--quiet")
             gcs.wait(lambda: gcs.t_mode("OFFBOARD"), 30, "OFFBOARD")
             time.sleep(1.5)
             # Another client on the vehicle's API link turns ODOMETRY off there.
@@ -298,7 +298,7 @@ def test_ctrl_c_puts_the_vehicle_in_hold():
         gcs = Gcs(s["gcs"])
         try:
             proc = companion(s["api"], "--output", "rates", "--takeoff", "--hold",
-                             ",".join(map(str, HOLD)), "--json")
+                             ",".join(map(str, HOLD)), "--on-exit", "hold", "--json")
             t_off = gcs.wait(lambda: gcs.t_mode("OFFBOARD"), 30, "OFFBOARD")
             time.sleep(1.0)
             proc.send_signal(signal.SIGINT)

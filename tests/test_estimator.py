@@ -260,16 +260,16 @@ def test_e_vision_loss_times_out_drifts_and_reacquires(gains):
     t, valid, est = r["t"], r["valid"], r["obj"]
     err = np.abs(r["est"] - r["true"]).max(axis=1)
     assert valid[(t > 1.0) & (t < 8.0)].all()
-    # pos_valid goes False once the last fused measurement is EKF2_EV_TOUT old.
-    assert not valid[(t > 8.3) & (t < 10.0)].any()
+    # Dead reckoning: pos_valid stays True for EKF2_NOAID_TOUT (5 s) after the last
+    # fused measurement, longer than this 2 s loss (EKF2 keeps its local position).
+    assert valid[(t > 8.3) & (t < 10.0)].all()
     # IMU-only meanwhile: the error is not corrected, but stays small (biases learnt).
     before = err[(t > 7.0) & (t < 8.0)].max()
     during = err[(t > 9.5) & (t < 10.0)].max()
     assert during > before and during < 0.05
-    # The first measurement after the loss re-acquires (a position reset).
-    first = np.argmax(valid & (t >= 10.0))
-    assert 10.0 < t[first] < 10.05
-    assert err[first] < 0.003
+    # The first measurement after the loss (> 0.4 s: EKF2 had stopped fusing)
+    # re-acquires with a position reset.
+    assert err[(t > 10.05) & (t < 10.1)].max() < 0.003
     assert err[t > 10.1].max() < 0.005
     assert est.rejected_count == 0 and est.reset_count == 2    # the start and the loss
 
@@ -286,7 +286,7 @@ def test_e_imu_only_drift_follows_the_uncorrected_bias():
         est.predict(k * DT, *imu.sample(quad))
     assert est.pos[0] - HOVER[0] == pytest.approx(0.5 * 0.1 * 1.0 ** 2, rel=1e-3)
     assert est.vel[0] == pytest.approx(0.1, rel=1e-3)
-    assert est.pos_valid(0.3) and not est.pos_valid(0.31)
+    assert est.pos_valid(5.0) and not est.pos_valid(5.01)     # EKF2_NOAID_TOUT
 
 
 def test_e_reacquisition_also_recovers_a_wrong_velocity():
@@ -353,8 +353,8 @@ def test_f_garbage_is_rejected_and_leaves_the_estimate_unchanged(gains):
 
 # --------------------------------------------------------- gating and attitude
 def test_mocap_jump_is_gated_then_reacquired_after_the_timeout():
-    """A 0.3 m MOCAP jump is rejected while the estimate is valid; after EKF2_EV_TOUT
-    the next measurement re-acquires (the estimator cannot know which is right)."""
+    """A 0.3 m MOCAP jump is rejected while the estimate is valid; after 0.4 s (EKF2's vision
+    timeout) the next measurement re-acquires (the estimator cannot know which is right)."""
     rng = np.random.default_rng(7)
     quad = Quad(P)
     quad.set_hover(HOVER)
@@ -380,11 +380,11 @@ def test_mocap_jump_is_gated_then_reacquired_after_the_timeout():
     tc, ok, ex = log[:, 0], log[:, 1].astype(bool), log[:, 2]
     jumped = tc > 1.0
     assert ok[~jumped].all()
-    # Rejected for EKF2_EV_TOUT (0.3 s), then reset to the jumped position.
+    # Rejected for 0.4 s (EKF2's vision timeout), then reset to the jumped position.
     rej = ~ok & jumped
-    assert 13 <= rej.sum() <= 16 and est.rejected_count == rej.sum()
+    assert 18 <= rej.sum() <= 21 and est.rejected_count == rej.sum()
     assert np.abs(ex[rej]).max() < 0.005                      # estimate kept meanwhile
-    assert ex[tc > 1.4] == pytest.approx(0.3, abs=0.005)      # re-acquired
+    assert ex[tc > 1.5] == pytest.approx(0.3, abs=0.005)      # re-acquired
     # A swap of two bodies 1 m apart is gated as well.
     mocap.swap(1, 2)
     n_rej = est.rejected_count
@@ -440,14 +440,14 @@ def test_first_measurement_aligns_an_unaligned_attitude():
 
 # ----------------------------------------------------------------- configuration
 def test_timeout_is_configurable_and_read_from_params():
-    est = Estimator(timeout=1.0)
+    est = Estimator(noaid_timeout=1.0)
     est.reset(HOVER, 0.0, t=0.0)
     assert est.pos_valid(0.99) and not est.pos_valid(1.01)
-    est.timeout = 0.3
+    est.noaid_timeout = 0.3
     assert not est.pos_valid(0.5)
-    ps = ParamStore({"EKF2_EV_TOUT": 0.5, "EKF2_EVP_GATE": 3.0})
+    ps = ParamStore({"EKF2_NOAID_TOUT": 2000000, "EKF2_EVP_GATE": 3.0})   # us
     e2 = Estimator.from_params(ps)
-    assert e2.timeout == 0.5 and e2.gate == 3.0
+    assert e2.noaid_timeout == 2.0 and e2.gate == 3.0 and e2.timeout == 0.4
 
 
 @pytest.mark.parametrize("kw,field", [

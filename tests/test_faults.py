@@ -32,6 +32,7 @@ from mavform.faults import LinkImpairment, parse_fault, read_fleet_faults
 from mavform.flightlog import read_log
 from mavform.plans import DEFAULT_GEOFENCE, Plan, Waypoint
 
+NAN = math.nan
 FAULT_T = 10.0
 MIN_SEP = 0.6
 FENCE_TOL = 0.05   # m beyond the fleet's geofence (setpoints are clamped into it)
@@ -66,9 +67,8 @@ SCENARIOS = (
     Scenario("mocap_drop_short", ("mocap_drop:body=2,at=10,for=0.15",), ride_through=True,
              note="0.15 s < every timeout: flown through"),
     Scenario("mocap_drop_one", ("mocap_drop:body=2,at=10,for=1.0",),
-             expect=(("follower", "own body not seen"),
-                     ("follower", "local position lost|own body lost"),
-                     ("leader", "body 2 lost"))),
+             expect=(("follower", "own body not seen"), ("leader", "body 2 lost")),
+             note="1 s: the vehicle dead-reckons (EKF2_NOAID_TOUT 5 s), its station holds"),
     Scenario("mocap_drop_all", ("mocap_drop:body=all,at=10",),
              expect=(("leader", "own body not seen"), ("follower", "own body not seen"),
                      ("leader", "local position lost|own body lost"),
@@ -83,8 +83,12 @@ SCENARIOS = (
              expect=(("follower", "own body not seen"), ("leader", "body 2 lost"))),
     Scenario("link_loss", ("link_loss:vehicle=2,p=0.3,at=10,for=5",), ride_through=True,
              note="30 % loss for 5 s: 50 Hz streams ride through"),
-    Scenario("link_delay", ("link_delay:vehicle=2,delay=0.2,at=10,for=5",), ride_through=True,
-             note="0.2 s both ways for 5 s: vision is time-stamped, flown through"),
+    Scenario("link_delay", ("link_delay:vehicle=2,delay=0.05,at=10,for=5",), ride_through=True,
+             note="50 ms both ways for 5 s: PX4 dates vision by its arrival (its timesync "
+                  "needs < 10 ms round trips); 40 ms beyond EKF2_EV_DELAY are flown through"),
+    Scenario("link_delay_long", ("link_delay:vehicle=2,delay=0.2,at=10,for=5",),
+             expect=(("follower", "MAVLink round trip"),),
+             note="0.2 s both ways: vision 190 ms later than EKF2_EV_DELAY; the station lands"),
     Scenario("link_cut", ("link_cut:vehicle=2,at=10",),
              expect=(("follower", "vehicle telemetry lost"),)),
     Scenario("station_kill_follower", ("station_kill:station=follower,at=10",),
@@ -473,3 +477,45 @@ if __name__ == "__main__":   # the table of docs/safety.md
         f["vehicle_modes"] = [f"{t:.2f} v{s} {n}" for t, s, n in res.nav_log if t >= FAULT_T]
         f["landing_error_by_vehicle"] = {k: round(v, 3) for k, v in res.landing_error.items()}
         print(json.dumps({"scenario": sc.name, **f}))
+
+
+def test_pilot_mode_switch_during_formation_stops_the_station_without_landing(tmp_path):
+    """A pilot (QGC, or the RC) switches the follower to Hold mid-flight:
+    its station logs it and stops commanding (no LAND over the pilot, no setpoints), but
+    keeps forwarding MOCAP; the pilot lands it later and the station ends "done"."""
+    from pymavlink.dialects.v20 import common as M
+
+    gcs = M.MAVLink(None, srcSystem=255, srcComponent=190)       # QGroundControl's ids
+    seen = {}
+
+    def observe(sim):
+        w = sim.world
+        fol = next(gs for gs in sim.stations if gs.cfg.role == "follower")
+
+        def hook(t):
+            v = w.vehicles[1]
+            if "switch" not in seen and t >= FAULT_T:
+                w.deliver(1, "api", M.MAVLink_command_long_message(
+                    2, 1, 176, 0, 1, 4, 3, 0, 0, 0, 0).pack(gcs), ("127.0.0.1", 14550))
+                seen["switch"] = t
+            if "switch" in seen and "sp" not in seen and fol.phase == "pilot":
+                seen["sp"], seen["vision"] = fol.setpoints_sent, fol.vision_sent
+            if t >= FAULT_T + 8.0 and "land" not in seen:
+                seen["navs"] = v.nav
+                seen["sp_after"], seen["vision_after"] = fol.setpoints_sent, fol.vision_sent
+                w.deliver(1, "api", M.MAVLink_command_long_message(
+                    2, 1, 21, 0, 0, 0, 0, NAN, NAN, NAN, NAN).pack(gcs), ("127.0.0.1", 14550))
+                seen["land"] = t
+        return hook
+
+    opts = DemoOptions(plan=SHORT_BOX, out=str(tmp_path), plots=False, seed=1, duration=40.0,
+                       workers=1)
+    s = run_demo(opts, observe=observe)
+    ev = [e for e in s["failsafes"] if e["station"] == "follower"]
+    assert ev == [], ev                                   # no failsafe, no landing by it
+    assert seen["navs"] == "LOITER"                       # the pilot's Hold, 8 s later
+    assert seen["sp_after"] == seen["sp"]                 # no setpoint since the switch
+    assert seen["vision_after"] > seen["vision"] + 300    # MOCAP still forwarded (50 Hz)
+    assert s["stations"]["follower"] == "done"            # landed by the pilot, disarmed
+    events = (tmp_path / "follower-events.csv").read_text()
+    assert "pilot or another ground station" in events and "-> landing" not in events

@@ -89,6 +89,8 @@ class Twins:
             cfg = VehicleConfig(sysid=1, start=start, vision=vision, params=dict(params or {}),
                                 **(cfg_kw or {}))
             v = Vehicle(cfg, rng=np.random.default_rng(seed))
+            if vision == "external":
+                v.set_origin(0.0, 47.397742, 8.545594, 488.0)   # as a ground station does
             if fast:
                 speed_up(v)
             self.v.append(v)

@@ -60,8 +60,8 @@ def test_sigkill_follower_station_mid_flight(tmp_path):
                 t_kill = time.time()
                 follow.send_signal(signal.SIGKILL)
                 follow.wait(10)
-                # The follower's vehicle: offboard-loss failsafe, then down and disarmed.
-                t_fs = wait_for(lambda: gcs.first_text(2, "offboard signal lost", t_kill), 10)
+                # The follower's vehicle: offboard-loss failsafe (Hold COM_FAIL_ACT_T), Land, disarmed.
+                t_fs = wait_for(lambda: gcs.first_text(2, "no offboard signal", t_kill), 10)
                 assert t_fs is not None, gcs.texts
                 landed = wait_for(lambda: gcs.armed(2) is False and gcs.landed.get(2) == 1, 30)
                 t_down = time.time()

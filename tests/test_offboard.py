@@ -128,7 +128,9 @@ def test_mocap_forward_gives_the_vehicle_its_position():
     pose = (0.5, -1.0, 0.0)     # where vehicle 0 really stands
     yaw = 0.3
     q = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
-    with Broker() as broker, sitl(1, speed=1.0, vision="external") as s:
+    # EKF2_NOAID_TOUT 1 s (PX4's default is 5 s): how long the vehicle dead-reckons.
+    with Broker() as broker, sitl(1, speed=1.0, vision="external",
+                                  extra=("--param", "EKF2_NOAID_TOUT=1000000")) as s:
         gcs = Gcs(s["gcs"])
         bus = MqttBus(broker.url, fleet="test")
         publishing = threading.Event()
@@ -157,8 +159,10 @@ def test_mocap_forward_gives_the_vehicle_its_position():
             assert math.dist((x, y, z), pose) < 0.01
             publishing.clear()                        # MOCAP lost
             t_lost = time.monotonic()
-            time.sleep(1.5)
-            assert all(t < t_lost + 0.6 for t, _ in gcs.pos[1])   # the position went invalid
+            time.sleep(1.8)
+            ts = [t for t, _ in gcs.pos[1]]
+            assert any(t > t_lost + 0.6 for t in ts)              # dead reckoning ...
+            assert all(t < t_lost + 1.4 for t in ts)              # ... then invalid
             publishing.set()
             gcs.wait(lambda: gcs.pos[1][-1][0] > t_lost + 1.5, 10, "the position back")
             time.sleep(0.5)                           # the forwarder's 10 Hz watchdog reports it

@@ -141,19 +141,20 @@ def test_refusals_and_parameters_over_udp():
             assert not ss.onboard_control_sensors_health & SENSOR_VISION
             # --- arm without a position: refused, and the reason is said.
             assert g.command(400, 1) == TEMP_REJECTED
-            assert "Arming denied" in g.text_with("position")[1]
+            assert g.text_with("Arming denied")[1].startswith("Arming denied: Resolve system")
+            assert g.text_with("position")[1] == "No valid local position estimate"
             # --- parameters: INT32 (bytewise) and REAL32 round trips.
             m, v = g.param_get("COM_OBL_RC_ACT")
-            assert m.param_type == M.MAV_PARAM_TYPE_INT32 and v == 0
-            m, v = g.param_set("COM_OBL_RC_ACT", 4, M.MAV_PARAM_TYPE_INT32)
-            assert m.param_type == M.MAV_PARAM_TYPE_INT32 and v == 4
-            assert g.param_get("COM_OBL_RC_ACT")[1] == 4
+            assert m.param_type == M.MAV_PARAM_TYPE_INT32 and v == 4   # the MOCAP airframe's
+            m, v = g.param_set("COM_OBL_RC_ACT", 5, M.MAV_PARAM_TYPE_INT32)
+            assert m.param_type == M.MAV_PARAM_TYPE_INT32 and v == 5
+            assert g.param_get("COM_OBL_RC_ACT")[1] == 5
             m, v = g.param_set("MPC_XY_VEL_MAX", 1.25, M.MAV_PARAM_TYPE_REAL32)
             assert m.param_type == M.MAV_PARAM_TYPE_REAL32 and v == pytest.approx(1.25)
             assert g.param_get("MPC_XY_VEL_MAX")[1] == pytest.approx(1.25)
             assert g.param_get("MAV_SYS_ID")[1] == 1
-            # out of range: clamped, and the value kept is the one that comes back
-            assert g.param_set("COM_OBL_RC_ACT", 99, M.MAV_PARAM_TYPE_INT32)[1] == 7
+            # out of range: stored as sent and echoed (PX4 does not clamp; MAVSDK checks)
+            assert g.param_set("COM_OBL_RC_ACT", 99, M.MAV_PARAM_TYPE_INT32)[1] == 99
             assert g.param_set("COM_OBL_RC_ACT", 0, M.MAV_PARAM_TYPE_INT32)[1] == 0
             # --- PARAM_REQUEST_LIST: every parameter once, one consistent count.
             k = g.cursor()
@@ -183,7 +184,10 @@ def test_refusals_and_parameters_over_udp():
                 "EKF2_EV_CTRL",
                 "MFM_EXT_TOUT",
             } <= set(by_index.values())
-            # --- MOCAP arrives (VISION_POSITION_ESTIMATE at 50 Hz, usec = 0): armable.
+            # --- MOCAP arrives (VISION_POSITION_ESTIMATE at 50 Hz, usec = 0) and the
+            # origin: armable in Hold (which needs a global position).
+            g.send(M.MAVLink_set_gps_global_origin_message(1, 473977420, 85455940, 488000, 0))
+            g.wait("GPS_GLOBAL_ORIGIN", lambda m: m.latitude == 473977420, 5)
             vis = Stream(
                 g,
                 lambda: M.MAVLink_vision_position_estimate_message(0, *start, 0.0, 0.0, 0.0),
@@ -204,7 +208,8 @@ def test_refusals_and_parameters_over_udp():
                 g.wait("HEARTBEAT", lambda h: h.base_mode & 128)
                 # --- offboard without a setpoint stream: refused with the reason.
                 assert g.command(176, 1, 6, 0) == TEMP_REJECTED
-                assert "Offboard denied" in g.text_with("setpoint")[1]
+                assert (g.text_with("Offboard")[1]
+                        == "Switching to Offboard is currently not available")
                 assert g.latest("HEARTBEAT").custom_mode != OFFBOARD
                 assert g.command(400, 0) == ACCEPTED  # on the ground: disarm is fine
             finally:
@@ -243,8 +248,10 @@ def last_mode(rig, seconds=1.1):
     return rig.take(typ="HEARTBEAT")[-1].custom_mode
 
 
-def test_offboard_loss_holds_then_lands_and_disarms():
-    r = Rig(params={"MIS_TAKEOFF_ALT": 1.5})
+def test_offboard_loss_holds_com_fail_act_t_then_lands_and_disarms():
+    """PX4's failsafe framework: offboard loss after COM_OF_LOSS_T, Hold for
+    COM_FAIL_ACT_T ("entering Hold for 5 seconds"), then COM_OBL_RC_ACT (4: Land)."""
+    r = Rig(params={"MIS_TAKEOFF_ALT": 1.5, "COM_OBL_RC_ACT": 4})
     target = (0.8, -0.8, -1.5)
     hook = hover_offboard(r, target)
     assert last_mode(r) == OFFBOARD
@@ -255,32 +262,33 @@ def test_offboard_loss_holds_then_lands_and_disarms():
     assert loss_t - 0.03 <= r.t - t_stop <= loss_t + 0.1  # last setpoint <= 20 ms before
     t_loss = r.t
     assert r.v().nav == "LOITER"
-    assert any("offboard signal lost" in t and "holding" in t for t in r.texts())
+    assert any("no offboard signal, entering Hold for 5 seconds" in t for t in r.texts())
     assert last_mode(r) == LOITER
-    # It holds where it was for COM_FAIL_HOLD_T ...
-    hold_t = r.v().params["COM_FAIL_HOLD_T"]
+    # It holds where it was for COM_FAIL_ACT_T ...
+    hold_t = r.v().params["COM_FAIL_ACT_T"]
     assert not r.run(hold_t - 2.0, until=lambda r: r.v().nav != "LOITER")
     assert math.dist(r.v().quad.pos, target) < 0.1
     # ... then lands and disarms.
     assert r.run(3.0, until=lambda r: r.v().nav == "LAND")
     assert hold_t <= r.t - t_loss <= hold_t + 0.1
-    assert any("hold timed out, landing" in t for t in r.texts())
+    assert any("switching to Land" in t for t in r.texts())
     assert last_mode(r) == LAND
     assert r.run(15, until=lambda r: not r.v().armed)
     assert r.w.crashes == [] and r.v().quad.pos[2] == pytest.approx(0.0, abs=0.02)
     assert "Auto-disarmed after landing" in r.texts()
 
 
-def test_offboard_loss_com_obl_rc_act_4_lands_at_once():
+def test_offboard_loss_without_the_hold_delay_lands_at_once():
     r = Rig(params={"MIS_TAKEOFF_ALT": 1.5})
     param_set(r, "COM_OBL_RC_ACT", 4)
+    param_set(r, "COM_FAIL_ACT_T", 0.0)
     assert r.v().params["COM_OBL_RC_ACT"] == 4
     hook = hover_offboard(r, (0.5, -1.0, -1.5))
     r.hooks.remove(hook)
     t_stop = r.t
     assert r.run(2.0, until=lambda r: r.v().nav != "OFFBOARD")
     assert r.v().nav == "LAND" and r.t - t_stop <= 1.1
-    assert any("offboard signal lost, landing" in t for t in r.texts())
+    assert any("Failsafe activated: no offboard signal" in t for t in r.texts())
     assert r.run(10, until=lambda r: r.v().landed)
     assert r.w.crashes == []
 
@@ -290,7 +298,7 @@ def test_offboard_refused_without_setpoints_and_setpoints_ignored_outside_offboa
     r.run(0.3)
     r.arm_and_takeoff()
     assert r.cmd(176, 1, 6, 0) == TEMP_REJECTED
-    assert any("Offboard denied" in t for t in r.texts())
+    assert "Switching to Offboard is currently not available" in r.texts()
     # A setpoint far away while in LOITER is stored but not flown.
     r.run(1.0)
     here = tuple(r.v().quad.pos)

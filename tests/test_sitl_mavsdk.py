@@ -90,3 +90,83 @@ async def test_mavsdk_full_flight():
             assert moved < 2.0
         finally:
             sdk.destroy()
+
+
+@pytest.mark.timeout(180)
+async def test_mavsdk_goto_location_then_return_climbs_and_lands_home():
+    """``goto_location`` (DO_REPOSITION): Hold at the new point; ``return_to_launch``:
+    PX4's Return climbs to RTL_RETURN_ALT above home first, flies home and lands."""
+    with sitl(1, speed=SPEED, extra=["--param", "RTL_RETURN_ALT=3", "--param",
+                                     "RTL_DESCEND_ALT=3"]) as s:
+        sdk, system = await connect(s["api"])
+        try:
+            action, tel = ActionAsync(system), TelemetryAsync(system)
+            await first(tel.subscribe_health_all_ok(), lambda ok: ok, 20)
+            home = await first(tel.subscribe_home())
+            await action.set_takeoff_altitude(1.5)
+            await action.arm()
+            await action.takeoff()
+            p0 = await position(tel)
+            await wait_at(tel, (p0.north_m, p0.east_m, -1.5), timeout=20)
+            assert await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD)
+            # 3 m north, 2 m east of home, 2 m above it.
+            lat = home.latitude_deg + 3.0 / 111195.0
+            lon = home.longitude_deg + 2.0 / (111195.0 * math.cos(math.radians(home.latitude_deg)))
+            await action.goto_location(lat, lon, home.absolute_altitude_m + 2.0, 90.0)
+            target = (p0.north_m + 3.0, p0.east_m + 2.0, -2.0)
+            await wait_at(tel, target, tol=0.15, timeout=30)
+            assert await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD)
+            att = await first(tel.subscribe_attitude_euler())
+            assert abs(att.yaw_deg - 90.0) < 10.0
+            # Return: up to 3 m above home first, then home, then down and disarmed.
+            await action.return_to_launch()
+            top = await first(tel.subscribe_position_velocity_ned(),
+                              lambda pv: pv.position.down_m < -2.9, 20)
+            assert math.dist((top.position.north_m, top.position.east_m), target[:2]) < 0.3
+            await wait_at(tel, (p0.north_m, p0.east_m, -3.0), tol=0.2, timeout=30)
+            assert await first(tel.subscribe_armed(), lambda a: not a, 40) is False
+            p = await position(tel)
+            assert math.dist((p.north_m, p.east_m), (p0.north_m, p0.east_m)) < 0.2
+        finally:
+            sdk.destroy()
+
+
+@pytest.mark.timeout(120)
+async def test_mavsdk_on_a_mocap_only_vehicle_needs_the_origin_to_arm_in_hold():
+    """External vision only (no origin): MAVSDK's arm() in Hold is refused, as on a
+    MOCAP-only PX4; after ``set_gps_global_origin`` Hold is armable and MAVSDK's
+    health reports a home; no GPS is reported (``is_global_position_ok`` stays False)."""
+    from mavsdk.asyncio.plugins.action import ActionError
+    from mavsdk.asyncio.plugins.mocap import (
+        AngleBody, Covariance, MocapAsync, PositionBody, VisionPositionEstimate)
+
+    with sitl(1, speed=1.0, vision="external") as s:
+        sdk, system = await connect(s["api"])
+        try:
+            action, tel, mocap = ActionAsync(system), TelemetryAsync(system), MocapAsync(system)
+            stop = asyncio.Event()
+
+            async def forward():
+                while not stop.is_set():
+                    await mocap.set_vision_position_estimate(VisionPositionEstimate(
+                        0, PositionBody(0.5, -1.0, 0.0), AngleBody(0.0, 0.0, 0.0),
+                        Covariance([math.nan]), 0))
+                    await asyncio.sleep(0.02)
+
+            task = asyncio.ensure_future(forward())
+            try:
+                await first(tel.subscribe_health(), lambda h: h.is_local_position_ok, 20)
+                assert await first(tel.subscribe_flight_mode()) == FlightMode.HOLD
+                with pytest.raises(ActionError):
+                    await action.arm()
+                await action.set_gps_global_origin(47.397742, 8.545594, 488.0)
+                h = await first(tel.subscribe_health(), lambda h: h.is_armable, 10)
+                assert not h.is_global_position_ok           # vision, not a GPS
+                await action.arm()
+                assert await first(tel.subscribe_armed(), lambda a: a)
+                await action.disarm()
+            finally:
+                stop.set()
+                await task
+        finally:
+            sdk.destroy()

@@ -23,7 +23,7 @@ from sitlproc import sitl
 NAN = math.nan
 SPEED = 4.0
 PREARM = 268435456
-POSCTL = 3 << 16
+HOLD = (4 << 16) | (3 << 24)      # AUTO.LOITER: PX4 boots in Hold
 OFFBOARD = 6 << 16
 LOITER = (4 << 16) | (3 << 24)
 LAND = (4 << 16) | (6 << 24)
@@ -223,8 +223,8 @@ def test_pymavlink_flight():
             assert (hb.type, hb.autopilot) == (2, 12)
             assert hb.get_srcComponent() == 1 and hb.get_msgbuf()[0] == 0xFD  # MAVLink 2
             assert hb.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-            assert hb.custom_mode == POSCTL and (hb.custom_mode >> 16) & 0xFF == 3
-            assert mavutil.mode_string_v10(hb) == "POSCTL"
+            assert hb.custom_mode == HOLD and (hb.custom_mode >> 16) & 0xFF == 4
+            assert mavutil.mode_string_v10(hb) == "LOITER"
             assert hb.system_status == M.MAV_STATE_STANDBY
             # --- junk from another socket neither crashes it nor steals its stream.
             junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -322,7 +322,7 @@ def test_two_vehicles_distinct_ids_flown_independently():
             x1, y1, _ = g[0].position()
             g[0].wait_at((x1, y1, -1.0), tol=0.1)
             hb2 = g[1].latest("HEARTBEAT")
-            assert not hb2.base_mode & ARMED and hb2.custom_mode == POSCTL
+            assert not hb2.base_mode & ARMED and hb2.custom_mode == HOLD
             x2, y2, z2 = g[1].position()
             assert z2 == pytest.approx(0.0, abs=0.02) and math.dist((x1, y1), (x2, y2)) > 1.0
             # now vehicle 2 takes off to its own altitude while vehicle 1 flies offboard

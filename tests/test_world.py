@@ -88,7 +88,19 @@ class Rig:
         return [m for _, m in out if typ is None or m.get_type() == typ]
 
     def texts(self, i=0) -> list[str]:
-        return [m.text for _, m in self.log[i] if m.get_type() == "STATUSTEXT"]
+        """STATUSTEXT texts, MAVLink 2 chunks (the same non-zero id) joined."""
+        out, chunks = [], {}
+        for _, m in self.log[i]:
+            if m.get_type() != "STATUSTEXT":
+                continue
+            if m.id == 0:
+                out.append(m.text)
+            elif m.id in chunks:
+                out[chunks[m.id]] += m.text
+            else:
+                chunks[m.id] = len(out)
+                out.append(m.text)
+        return out
 
     def cmd(self, command, *p, i=0):
         p = list(p) + [0.0] * (7 - len(p))
@@ -99,6 +111,12 @@ class Rig:
         return acks[-1].result
 
     def arm_and_takeoff(self, i=0):
+        """MAVSDK's way (arm in Hold, AUTO.TAKEOFF): a MOCAP-only vehicle first gets an
+        origin, as a ground station gives it, since Hold needs a global position."""
+        if self.v(i).origin is None:
+            self.send(M.MAVLink_set_gps_global_origin_message(i + 1, 473977420, 85455940,
+                                                              488000, 0), i)
+            self.run(0.02)
         assert self.cmd(400, 1, i=i) == 0
         assert self.cmd(22, *[NAN] * 7, i=i) == 0
         alt = self.v(i).params["MIS_TAKEOFF_ALT"]
@@ -292,39 +310,66 @@ def vision_stream(rig, i=0, every_ms=20):
     return on
 
 
-def test_vision_timeout_holds_then_descends_and_lands():
-    r = Rig(vision="external", params={"MIS_TAKEOFF_ALT": 1.5})
-    vision = vision_stream(r)
-    r.run(0.7)  # usec = 0 means "no time stamp": fused from boot on, on arrival time
-    assert r.v().status().pos_valid
+def test_mocap_only_vehicle_needs_an_origin_to_arm_in_hold():
+    """PX4 boots in Hold, which needs a global position: on vision alone, arming is
+    refused (prearm bit clear) until SET_GPS_GLOBAL_ORIGIN; then GPS_GLOBAL_ORIGIN
+    comes back and Hold is armable."""
+    r = Rig(vision="external")
+    vision_stream(r)
+    r.run(0.7)
+    assert r.v().status().pos_valid and r.v().nav == "LOITER"
     ss = r.take(typ="SYS_STATUS")[-1]
     assert ss.onboard_control_sensors_health & SENSOR_VISION
-    assert ss.onboard_control_sensors_health & PREARM
+    assert not ss.onboard_control_sensors_health & PREARM
+    assert r.cmd(400, 1) == M.MAV_RESULT_TEMPORARILY_REJECTED
+    assert "Arming denied: Resolve system health failures first" in r.texts()
+    assert "No valid global position estimate" in r.texts()
+    r.send(M.MAVLink_set_gps_global_origin_message(1, 473977420, 85455940, 488000, 0))
+    r.run(1.2)
+    msgs = r.take()
+    (org, *_) = [m for m in msgs if m.get_type() == "GPS_GLOBAL_ORIGIN"]
+    assert (org.latitude, org.longitude, org.altitude) == (473977420, 85455940, 488000)
+    ss = [m for m in msgs if m.get_type() == "SYS_STATUS"]
+    assert ss and ss[-1].onboard_control_sensors_health & PREARM
+    assert r.cmd(400, 1) == M.MAV_RESULT_ACCEPTED
+
+
+def test_vision_loss_dead_reckons_for_noaid_tout_then_descends_after_pos_fs_delay():
+    """EKF2 stops fusing after 0.4 s without vision but keeps its local position valid
+    for EKF2_NOAID_TOUT (5 s), dead-reckoning; the commander's failsafe then acts
+    COM_POS_FS_DELAY (1 s) later: Hold cannot run -> RTL -> Land -> Descend."""
+    r = Rig(vision="external", params={"MIS_TAKEOFF_ALT": 1.5})
+    vision = vision_stream(r)
+    r.run(0.7)
+    r.send(M.MAVLink_set_gps_global_origin_message(1, 473977420, 85455940, 488000, 0))
+    r.run(0.1)
     r.arm_and_takeoff()
     r.run(1.0)
     hold = list(r.v().quad.pos)
     r.take()
     vision[0] = False  # MOCAP gone
     t_off = r.t
-    r.run(0.5)
-    v = r.v()
-    assert not v.status().pos_valid
+    # Dead reckoning: still valid, still in Hold, LOCAL_POSITION_NED flows.
+    assert not r.run(4.8, until=lambda r: not r.v().status().pos_valid)
+    assert r.v().nav == "LOITER"
     msgs = r.take()
-    ss = [m for m in msgs if m.get_type() == "SYS_STATUS"]
-    assert ss and not ss[-1].onboard_control_sensors_health & SENSOR_VISION
-    assert not ss[-1].onboard_control_sensors_health & PREARM
-    late = [
-        m
-        for m in msgs
-        if m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms / 1000 > t_off + 0.35
-    ]
+    assert [m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"
+            and m.time_boot_ms / 1000 > t_off + 4.5]
+    drift = math.dist(r.v().quad.pos, hold)
+    assert drift < 0.5, f"dead reckoning drifted {drift:.2f} m in 4.8 s"
+    assert r.run(0.5, until=lambda r: not r.v().status().pos_valid)
+    t_invalid = r.t
+    assert t_invalid - t_off == pytest.approx(5.0, abs=0.05)
+    assert "Local position estimate invalid" in r.texts()
+    r.run(0.3)
+    late = [m for m in r.take() if m.get_type() == "LOCAL_POSITION_NED"
+            and m.time_boot_ms / 1000 > t_invalid + 0.05]
     assert late == [], "LOCAL_POSITION_NED must stop once the local position is invalid"
-    assert any("position lost" in t for t in r.texts())
-    # Hold on the IMU briefly (COM_POS_FS_DELAY = 1 s) ...
-    assert r.run(1.5, until=lambda r: r.v().nav == "DESCEND")
-    assert r.t - t_off >= 1.0
-    assert math.dist(r.v().quad.pos, hold) < 0.15
-    assert any("descending" in t for t in r.texts())
+    # ... the failsafe acts COM_POS_FS_DELAY after that: Descend.
+    assert r.v().nav == "LOITER"
+    assert r.run(1.0, until=lambda r: r.v().nav == "DESCEND")
+    assert r.t - t_invalid == pytest.approx(1.0, abs=0.05)
+    assert any(t.startswith("Failsafe activated") and "Descend" in t for t in r.texts())
     hb = None
     for _ in range(3):
         r.run(0.5)
@@ -335,7 +380,6 @@ def test_vision_timeout_holds_then_descends_and_lands():
     assert r.run(10, until=lambda r: not r.v().armed), "did not land and disarm"
     assert r.w.crashes == []
     assert r.v().quad.pos[2] == pytest.approx(0.0, abs=0.02)
-    assert math.dist(r.v().quad.pos[:2], hold[:2]) < 0.5
     assert "Landing detected" in r.texts()
 
 
@@ -343,7 +387,9 @@ def test_vision_timeout_holds_then_descends_and_lands():
 
 
 def test_battery_drains_in_flight():
-    r = Rig(params={"BAT_CAPACITY": 100.0, "MIS_TAKEOFF_ALT": 1.0})
+    r = Rig(params={"MIS_TAKEOFF_ALT": 1.0})
+    for v in r.w.vehicles:
+        v.battery_capacity = 100.0      # a tiny pack: mAh
     r.run(0.3)
     first = r.take(typ="BATTERY_STATUS")[0]
     assert first.battery_remaining == 100

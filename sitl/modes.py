@@ -1,0 +1,73 @@
+"""PX4's navigation states as the simulated commander flies them: one table.
+
+Each state has its PX4 main/sub mode (the HEARTBEAT ``custom_mode``; DESCEND shows
+as AUTO.LAND and TERMINATION as MANUAL, as PX4 reports them), the name PX4 prints
+in a refusal (``commander/Commander.cpp`` ``nav_state_names``), and what it needs
+to run, read from PX4 release/1.15 ``commander/ModeUtil/mode_requirements.cpp``
+(multicopter rows). The simulator has one position estimate, so PX4's
+``local_position``, ``local_position_relaxed`` and ``local_alt`` are one flag here.
+
+The rules built on the table (``sitl.vehicle``):
+
+* arming is checked against the *current* state (``HealthAndArmingChecks::canArm``):
+  every requirement, manual control included, and no ``prevent_arming``;
+* a mode change is always accepted while disarmed (``UserModeIntention::change``:
+  "Always allow mode change while disarmed"), except out of TERMINATION; armed,
+  the new state must be able to run (manual control is not checked for that,
+  ``failsafe/framework.cpp`` ``modeCanRun``);
+* armed in a state that can no longer run, the commander falls back at once
+  (``failsafe/failsafe.cpp`` ``checkModeFallback``: to RTL, then down
+  ``getSelectedAction``'s chain Hold -> RTL -> Land -> Descend).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .api import AutoSub, MainMode
+
+
+@dataclass(frozen=True)
+class NavState:
+    """One navigation state and its requirements (True = needed)."""
+
+    name: str
+    main: int
+    sub: int
+    label: str                       # PX4's nav_state_names entry
+    position: bool = False           # a valid local position (and altitude)
+    global_position: bool = False    # a global position: needs the origin
+    home: bool = False               # a home position with a global position
+    offboard: bool = False           # the offboard signal (COM_OF_LOSS_T)
+    manual: bool = False             # a pilot's sticks (RC); for arming only
+    prevent_arming: bool = False
+
+
+_STATES = (
+    NavState("POSCTL", MainMode.POSCTL, 0, "Position", position=True, manual=True),
+    NavState("OFFBOARD", MainMode.OFFBOARD, 0, "Offboard", offboard=True),
+    NavState("LOITER", MainMode.AUTO, AutoSub.LOITER, "Hold", position=True,
+             global_position=True),
+    NavState("TAKEOFF", MainMode.AUTO, AutoSub.TAKEOFF, "Takeoff", position=True),
+    NavState("LAND", MainMode.AUTO, AutoSub.LAND, "Land", position=True, prevent_arming=True),
+    NavState("RTL", MainMode.AUTO, AutoSub.RTL, "Return", position=True, global_position=True,
+             home=True, prevent_arming=True),
+    NavState("DESCEND", MainMode.AUTO, AutoSub.LAND, "Descend", prevent_arming=True),
+    NavState("TERMINATION", MainMode.MANUAL, 0, "Termination", prevent_arming=True),
+)
+
+#: Navigation state name -> :class:`NavState`.
+NAV: dict[str, NavState] = {s.name: s for s in _STATES}
+
+#: (main, sub) a client may ask for -> state name (DESCEND and TERMINATION are the
+#: commander's own: a client asking for AUTO.LAND gets LAND).
+BY_PX4_MODE: dict[tuple[int, int], str] = {
+    (int(s.main), int(s.sub)): s.name for s in _STATES if s.name not in ("DESCEND", "TERMINATION")
+}
+
+#: PX4 boots in Hold (``commander/UserModeIntention.hpp``: NAVIGATION_STATE_AUTO_LOITER).
+BOOT_STATE = "LOITER"
+
+#: The failsafe chain when a state cannot run (``failsafe/framework.cpp``
+#: ``getSelectedAction``: each falls through to the next while it cannot run).
+FALLBACK_CHAIN = ("LOITER", "RTL", "LAND", "DESCEND")
