@@ -82,3 +82,40 @@ def test_five_vehicles_in_a_v_fly_without_collision(tmp_path):
     assert s["vehicles"] == 5 and s["collisions"] == 0
     assert s["min_separation_m"] >= 0.6
     assert s["follower_rms_m"] <= 0.10
+
+
+def test_the_pair_flies_from_boot_as_stock_px4_rules_demand(tmp_path):
+    """The paper's pair on MOCAP-only vehicles (--vision external), PX4's rules from boot:
+    both boot in Hold, where arming is refused (no global position); the stations give
+    the origin, switch to OFFBOARD, arm there, fly the box and land."""
+    seen = {"boot": None, "refused": [], "armed_in": {}, "origin_before_arm": {}}
+
+    def observe(sim):
+        w = sim.world
+
+        def hook(t):
+            if seen["boot"] is None:
+                seen["boot"] = [v.nav for v in w.vehicles]
+                seen["refused"] = [""] * len(w.vehicles)
+            for i, v in enumerate(w.vehicles):
+                if v.origin is None and v.status().pos_valid:
+                    # What a client arming in Hold would get now (PX4's canArm on Hold).
+                    seen["refused"][i] = v.arming_check()
+            for v in w.vehicles:
+                if v.armed and v.sysid not in seen["armed_in"]:
+                    seen["armed_in"][v.sysid] = v.nav
+                    seen["origin_before_arm"][v.sysid] = v.origin is not None
+        return hook
+
+    s = run_demo(DemoOptions(plan="box", out=str(tmp_path), plots=False, workers=1),
+                 observe=observe)
+    assert seen["boot"] == ["LOITER", "LOITER"]
+    assert seen["refused"] == ["No valid global position estimate"] * 2
+    assert seen["armed_in"] == {1: "OFFBOARD", 2: "OFFBOARD"}
+    assert seen["origin_before_arm"] == {1: True, 2: True}
+    assert s["all_landed"] and s["stations"] == {"leader": "done", "follower": "done"}
+    assert s["collisions"] == 0 and s["failsafes"] == []
+    for name in ("leader", "follower"):
+        ev = (tmp_path / f"{name}-events.csv").read_text()
+        assert ev.index("global origin sent") < ev.index("preflight -> arming")
+        assert "-> mission" in ev and "landing -> done" in ev
