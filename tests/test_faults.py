@@ -467,18 +467,6 @@ def test_sitl_inject_vehicle_faults_and_refuses_ground_faults():
                                                  "vehicle 2: battery suddenly at 50 %"]
 
 
-if __name__ == "__main__":   # the table of docs/safety.md
-    import tempfile
-
-    root = tempfile.mkdtemp()
-    for sc in SCENARIOS:
-        res = run_scenario(sc.name, root)
-        f = scenario_figures(res)
-        f["vehicle_modes"] = [f"{t:.2f} v{s} {n}" for t, s, n in res.nav_log if t >= FAULT_T]
-        f["landing_error_by_vehicle"] = {k: round(v, 3) for k, v in res.landing_error.items()}
-        print(json.dumps({"scenario": sc.name, **f}))
-
-
 def test_pilot_mode_switch_during_formation_stops_the_station_without_landing(tmp_path):
     """A pilot (QGC, or the RC) switches the follower to Hold mid-flight:
     its station logs it and stops commanding (no LAND over the pilot, no setpoints), but
@@ -519,3 +507,15 @@ def test_pilot_mode_switch_during_formation_stops_the_station_without_landing(tm
     assert s["stations"]["follower"] == "done"            # landed by the pilot, disarmed
     events = (tmp_path / "follower-events.csv").read_text()
     assert "pilot or another ground station" in events and "-> landing" not in events
+
+
+if __name__ == "__main__":   # the table of docs/safety.md
+    import tempfile
+
+    root = tempfile.mkdtemp()
+    for sc in SCENARIOS:
+        res = run_scenario(sc.name, root)
+        f = scenario_figures(res)
+        f["vehicle_modes"] = [f"{t:.2f} v{s} {n}" for t, s, n in res.nav_log if t >= FAULT_T]
+        f["landing_error_by_vehicle"] = {k: round(v, 3) for k, v in res.landing_error.items()}
+        print(json.dumps({"scenario": sc.name, **f}))
