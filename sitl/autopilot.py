@@ -58,7 +58,10 @@ from .api import (
     VisionMeasurement,
 )
 from .params import MAV_PARAM_TYPE, decode_value, encode_value
+from .geo import EARTH_RADIUS, ned_to_geodetic
+from .geo import geodetic_to_ne as _geodetic_to_ne
 from .timesync import Timesync
+from . import mission as _mission
 
 __all__ = [
     "FLIGHT_SW_VERSION",
@@ -94,7 +97,6 @@ PX4_CAPABILITIES = 58607 & ~_M.MAV_PROTOCOL_CAPABILITY_FTP
 #: 1.15.0, FIRMWARE_VERSION_TYPE_OFFICIAL (255).
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255
 
-EARTH_RADIUS = 6371000.0  # m, PX4 CONSTANTS_RADIUS_OF_EARTH
 _INT32_MAX = 2147483647
 _F32_BEFORE_INT32_MAX = 2147483520.0  # nextafterf((float)INT32_MAX, 0)
 _F32_AFTER_INT32_MAX = 2147483904.0  # nextafterf((float)INT32_MAX, inf)
@@ -201,6 +203,7 @@ PROFILES = {"onboard": ONBOARD_RATES, "normal": NORMAL_RATES, "minimal": MINIMAL
 
 # Commands.
 CMD_NAV_RETURN_TO_LAUNCH = 20
+CMD_MISSION_START = 300
 CMD_NAV_LAND = 21
 CMD_NAV_TAKEOFF = 22
 CMD_NAV_LOITER_UNLIM = 17
@@ -225,6 +228,7 @@ _VEHICLE_COMMANDS = frozenset(
         CMD_NAV_RETURN_TO_LAUNCH,
         CMD_NAV_LOITER_UNLIM,
         CMD_DO_REPOSITION,
+        CMD_MISSION_START,
     }
 )
 #: Messages PX4 would offer that a SITL without them answers UNSUPPORTED for:
@@ -247,21 +251,6 @@ _MAG_NED = (0.21, 0.015, 0.43)  # gauss, a plausible Zurich field for HIGHRES_IM
 def custom_mode(main: int, sub: int) -> int:
     """PX4 ``union px4_custom_mode``: main mode in bits 16-23, sub mode in 24-31."""
     return ((int(main) & 0xFF) << 16) | ((int(sub) & 0xFF) << 24)
-
-
-def ned_to_geodetic(origin: tuple, n: float, e: float, d: float) -> tuple[float, float, float]:
-    """Flat-earth local NED (m) -> (lat deg, lon deg, alt m AMSL) about ``origin``."""
-    lat0, lon0, alt0 = origin
-    lat = lat0 + math.degrees(n / EARTH_RADIUS)
-    lon = lon0 + math.degrees(e / (EARTH_RADIUS * math.cos(math.radians(lat0))))
-    return lat, lon, alt0 - d
-
-
-def _geodetic_to_ne(origin: tuple, lat: float, lon: float) -> tuple[float, float]:
-    lat0, lon0, _ = origin
-    n = math.radians(lat - lat0) * EARTH_RADIUS
-    e = math.radians(lon - lon0) * EARTH_RADIUS * math.cos(math.radians(lat0))
-    return n, e
 
 
 def _quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple:
@@ -412,8 +401,15 @@ _HANDLER_NAMES = {
     20: "_h_param_request_read",
     21: "_h_param_request_list",
     23: "_h_param_set",
+    39: "_h_mission_item",
+    40: "_h_mission_request",
+    41: "_h_mission_set_current",
     43: "_h_mission_request_list",
+    44: "_h_mission_count",
     45: "_h_mission_clear_all",
+    47: "_h_mission_ack",
+    51: "_h_mission_request",
+    73: "_h_mission_item",
     48: "_h_set_gps_global_origin",
     110: "_h_file_transfer_protocol",
     75: "_h_command_int",
@@ -541,6 +537,8 @@ class Autopilot:
         # offers them alone (``local_position()``) spares building the whole status.
         self._local = getattr(vehicle, "local_position", None)
         self._geo_cache: tuple | None = None
+        self._upload = None            # a mission upload in progress (sitl.mission.Upload)
+        self._mission_seen = None      # (current, reached, total) last reported
 
         # parameters
         self._pnames: list[str] = list(self.params.names)
@@ -785,6 +783,7 @@ class Autopilot:
                     self._statustext_all(sev, text)
             if t + 1e-9 >= self._next_due:
                 self._run_streams(t)
+                self._mission_progress()
         except Exception as exc:
             self._error(exc)
         out, self._out = self._out, []
@@ -1353,27 +1352,134 @@ class Autopilot:
     def _target_ok(self, ts: int, tc: int) -> bool:
         return ts == self.sysid and (tc == COMPID or tc == 0)
 
+    # -- missions (mavlink/mavlink_mission.cpp; the transfer state in sitl.mission)
+
+    def _mission_ack(self, L, m, result: int) -> None:
+        self._emit(L, _M.MAVLink_mission_ack_message(
+            m.get_srcSystem(), m.get_srcComponent(), result, m.mission_type))
+
+    def _mission_items(self) -> list:
+        return list(getattr(self.vehicle, "mission", ()) or ())
+
+    def _h_mission_count(self, t, L, m):
+        if not self._target_ok(m.target_system, m.target_component):
+            self.ignored += 1
+            return
+        if m.mission_type != 0 or m.count == 0:
+            # A fence or rally upload, or an empty mission: stored as nothing.
+            if m.mission_type == 0:
+                self._call(getattr(self.vehicle, "set_mission", lambda t, items: None), t, [])
+            self._mission_ack(L, m, _M.MAV_MISSION_ACCEPTED)
+            return
+        if m.count > _mission.MAX_ITEMS:
+            self._mission_ack(L, m, _M.MAV_MISSION_NO_SPACE)
+            return
+        up = self._upload = _mission.Upload(t, (m.get_srcSystem(), m.get_srcComponent()),
+                                            m.count)
+        self._request_item(L, up, 0)
+
+    def _request_item(self, L, up, seq: int) -> None:
+        cls = _M.MAVLink_mission_request_int_message if up.use_int else \
+            _M.MAVLink_mission_request_message
+        self._emit(L, cls(up.peer[0], up.peer[1], seq, 0))
+
+    def _h_mission_item(self, t, L, m):
+        """MISSION_ITEM_INT (73) or MISSION_ITEM (39): an item of an upload."""
+        if not self._target_ok(m.target_system, m.target_component) or m.mission_type != 0:
+            self.ignored += 1
+            return
+        up = getattr(self, "_upload", None)
+        peer = (m.get_srcSystem(), m.get_srcComponent())
+        if up is None or up.peer != peer or up.expired(t):
+            self._upload = None
+            self.ignored += 1
+            return
+        is_int = type(m).id == 73
+        up.use_int = is_int
+        item = _mission.item_from_message(m, is_int)
+        if not up.take(t, item):
+            self._request_item(L, up, up.next_seq)      # not the one asked for: again
+            return
+        why = _mission.check_item(item)
+        if why:
+            self._upload = None
+            self._refuse(t, "mission", f"Mission rejected: item {item.seq}: {why}",
+                         Severity.CRITICAL)
+            self._mission_ack(L, m, _M.MAV_MISSION_ERROR)
+            return
+        if not up.done:
+            self._request_item(L, up, up.next_seq)
+            return
+        self._upload = None
+        r, reason = self._call(getattr(self.vehicle, "set_mission", None) or
+                               (lambda t, items: (Result.UNSUPPORTED, "")), t, up.items)
+        self._mission_ack(L, m, _M.MAV_MISSION_ACCEPTED if r == Result.ACCEPTED
+                          else _M.MAV_MISSION_DENIED)
+        if r != Result.ACCEPTED and reason:
+            self._statustext_all(Severity.CRITICAL, reason)
+
     def _h_mission_request_list(self, t, L, m):
         if not self._target_ok(m.target_system, m.target_component):
             self.ignored += 1
             return
-        self._emit(
-            L,
-            _M.MAVLink_mission_count_message(
-                m.get_srcSystem(), m.get_srcComponent(), 0, m.mission_type
-            ),
-        )
+        n = len(self._mission_items()) if m.mission_type == 0 else 0
+        self._emit(L, _M.MAVLink_mission_count_message(
+            m.get_srcSystem(), m.get_srcComponent(), n, m.mission_type))
+
+    def _h_mission_request(self, t, L, m):
+        """MISSION_REQUEST_INT (51) / MISSION_REQUEST (40) during a download."""
+        if not self._target_ok(m.target_system, m.target_component) or m.mission_type != 0:
+            self.ignored += 1
+            return
+        items = self._mission_items()
+        if not 0 <= m.seq < len(items):
+            self._mission_ack(L, m, _M.MAV_MISSION_INVALID_SEQUENCE)
+            return
+        it = items[m.seq]
+        x, y = it.x, it.y
+        is_int = type(m).id == 51
+        if is_int and it.frame in _mission.GLOBAL_FRAMES:
+            x, y = round(x * 1e7), round(y * 1e7)
+        cls = _M.MAVLink_mission_item_int_message if is_int else _M.MAVLink_mission_item_message
+        if is_int and it.frame not in _mission.GLOBAL_FRAMES:
+            x, y = round(x * 1e4), round(y * 1e4)        # local frames: m * 1e4
+        self._emit(L, cls(m.get_srcSystem(), m.get_srcComponent(), it.seq, it.frame, it.command,
+                          int(it.seq == getattr(self.vehicle, "mission_current", 0)),
+                          it.autocontinue, it.param1, it.param2, it.param3, it.param4,
+                          x, y, it.z, 0))
+
+    def _h_mission_ack(self, t, L, m):
+        pass                     # the end of a download: nothing to do
+
+    def _h_mission_set_current(self, t, L, m):
+        if not self._target_ok(m.target_system, m.target_component):
+            self.ignored += 1
+            return
+        fn = getattr(self.vehicle, "set_mission_current", None)
+        if fn is not None:
+            self._call(fn, t, int(m.seq))
 
     def _h_mission_clear_all(self, t, L, m):
         if not self._target_ok(m.target_system, m.target_component):
             self.ignored += 1
             return
-        self._emit(
-            L,
-            _M.MAVLink_mission_ack_message(
-                m.get_srcSystem(), m.get_srcComponent(), _M.MAV_MISSION_ACCEPTED, m.mission_type
-            ),
-        )
+        if m.mission_type in (0, 255):
+            self._call(getattr(self.vehicle, "set_mission", lambda t, items: None), t, [])
+        self._mission_ack(L, m, _M.MAV_MISSION_ACCEPTED)
+
+    def _mission_progress(self) -> None:
+        """MISSION_CURRENT when the current item changes, MISSION_ITEM_REACHED when one
+        is reached (PX4 sends them on change)."""
+        prog = getattr(self.vehicle, "mission_progress", None)
+        if prog is None or prog == self._mission_seen:
+            return
+        old, self._mission_seen = self._mission_seen, prog
+        cur, reached, total = prog
+        if old is None or reached != old[1]:
+            if reached >= 0:
+                self._emit_all(_M.MAVLink_mission_item_reached_message(reached))
+        state = 1 if not total else (5 if reached >= total - 1 else (3 if cur >= 0 else 2))
+        self._emit_all(_M.MAVLink_mission_current_message(max(cur, 0), total, state, 0))
 
     def _h_set_gps_global_origin(self, t, L, m):
         """SET_GPS_GLOBAL_ORIGIN (48): ``mavlink_receiver.cpp`` passes it to EKF2 as a
@@ -1576,6 +1682,15 @@ class Autopilot:
             return self._do_set_mode(t, p[0], p[1], p[2])
         if cmd == CMD_DO_REPOSITION:
             return self._do_reposition(t, p, frame)
+        if cmd == CMD_MISSION_START:
+            # Commander.cpp: "Mission start denied! No valid mission" without one.
+            if not getattr(v, "mission", None):
+                return Result.DENIED, "Mission start denied! No valid mission"
+            first = _i(p[0], 0, 0, 65535) if _isfinite(p[0]) else 0
+            fn = getattr(v, "set_mission_current", None)
+            if fn is not None and first > 0:
+                self._call(fn, t, first)
+            return self._call(v.set_mode, t, int(MainMode.AUTO), int(AutoSub.MISSION))
         return Result.UNSUPPORTED, ""
 
     def _do_set_mode(self, t, base, main, sub) -> tuple[int, str]:

@@ -39,6 +39,7 @@ class NavState:
     global_position: bool = False    # a global position: needs the origin
     home: bool = False               # a home position with a global position
     offboard: bool = False           # the offboard signal (COM_OF_LOSS_T)
+    mission: bool = False            # a valid mission uploaded
     manual: bool = False             # a pilot's sticks (RC); for arming only
     prevent_arming: bool = False
 
@@ -48,6 +49,8 @@ _STATES = (
     NavState("OFFBOARD", MainMode.OFFBOARD, 0, "Offboard", offboard=True),
     NavState("LOITER", MainMode.AUTO, AutoSub.LOITER, "Hold", position=True,
              global_position=True),
+    NavState("MISSION", MainMode.AUTO, AutoSub.MISSION, "Mission", position=True,
+             global_position=True, mission=True),
     NavState("TAKEOFF", MainMode.AUTO, AutoSub.TAKEOFF, "Takeoff", position=True),
     NavState("LAND", MainMode.AUTO, AutoSub.LAND, "Land", position=True, prevent_arming=True),
     NavState("RTL", MainMode.AUTO, AutoSub.RTL, "Return", position=True, global_position=True,

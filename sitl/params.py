@@ -50,6 +50,7 @@ DEFINITIONS: tuple[ParamDef, ...] = (
     _d("RTL_RETURN_ALT", REAL32, 60.0, 0.0, 150.0, "Return: climb to this height above home first (m)"),
     _d("RTL_DESCEND_ALT", REAL32, 30.0, 2.0, 100.0, "Return: descend to this height above home before landing (m)"),
     _d("RTL_LAND_DELAY", REAL32, 0.0, -1.0, 300.0, "Return: wait this long before landing (s); -1 = stay"),
+    _d("NAV_ACC_RAD", REAL32, 10.0, 0.05, 200.0, "Mission: default acceptance radius (m)"),
     _d("GF_ACTION", INT32, 2, 0, 5, "Geofence action: 0 none, 1 warn, 2 hold, 3 return, 4 terminate, 5 land"),
     _d("GF_MAX_HOR_DIST", REAL32, 0.0, 0.0, 10000.0, "Geofence radius around home (m), 0 = off"),
     _d("GF_MAX_VER_DIST", REAL32, 0.0, 0.0, 10000.0, "Geofence height above home (m), 0 = off"),

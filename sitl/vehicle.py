@@ -38,6 +38,7 @@ from .api import (
 )
 from .dynamics import Quad
 from .estimator import Estimator
+from .geo import geodetic_to_ne
 from .params import EXTERNAL_VISION_PARAMS, ParamStore
 from .sensors import Imu, PositionSensor
 from mavform.shaping import ReferenceShaper, ShapingLimits
@@ -182,6 +183,13 @@ class Vehicle:
         self._fs_action_t: float | None = None   # a failsafe's action after COM_FAIL_ACT_T
         self._fs_action = ""
         self._takeoff_alt: float | None = None
+        # The mission (sitl.mission.MissionItem list) and where the navigator is in it.
+        self.mission: list = []
+        self.mission_current = 0
+        self._mission_reached = -1
+        self._mission_item_t: float | None = None     # when the current item was reached
+        self._mission_target = None                    # the point the shaper holds
+        self._mission_climb = False
         self.landed = True
         self._land_t0: float | None = None
         self._landed_since = 0.0
@@ -351,6 +359,8 @@ class Vehicle:
             return "Home position not set"
         if req.offboard and not self._offboard_alive(pos_ok):
             return "No offboard signal"
+        if req.mission and not self.mission:
+            return "No valid mission"
         if arming and req.manual:
             return "No manual control input"
         return ""
@@ -454,6 +464,103 @@ class Vehicle:
         self.shaper.hold(self.t, self._hold_target, yaw if math.isfinite(yaw) else x[3])
         return Result.ACCEPTED, ""
 
+    # -------------------------------------------------------------- mission
+    def set_mission(self, t: float, items: list) -> tuple[Result, str]:
+        """A new mission (MISSION_COUNT ... MISSION_ACK); refused while flying it."""
+        if self.nav == "MISSION" and self.armed:
+            return Result.TEMPORARILY_REJECTED, "Mission upload refused: mission running"
+        self.mission = list(items)
+        self.mission_current, self._mission_reached = 0, -1
+        self._mission_item_t = self._mission_target = None
+        return Result.ACCEPTED, ""
+
+    def set_mission_current(self, t: float, seq: int) -> tuple[Result, str]:
+        if not 0 <= seq < len(self.mission):
+            return Result.DENIED, ""
+        self.mission_current, self._mission_item_t = seq, None
+        self._mission_target = None
+        return Result.ACCEPTED, ""
+
+    @property
+    def mission_progress(self) -> tuple[int, int, int]:
+        """(current item, last item reached, item count) for MISSION_CURRENT and
+        MISSION_ITEM_REACHED."""
+        return (self.mission_current, self._mission_reached, len(self.mission))
+
+    def _mission_point(self, it):
+        """Where a mission item is, local NED (m); None for an item without a place."""
+        if it.frame in (0, 3, 5, 6):
+            if self.origin is None:
+                return None
+            n, e = geodetic_to_ne(self.origin, it.x, it.y)
+            d = self.home[2] - it.z if it.frame in (3, 6) else self.origin[2] - it.z
+            return (n, e, d)
+        return (it.x, it.y, it.z)
+
+    def _fly_mission(self, t: float, x) -> None:
+        """The navigator in AUTO.MISSION (``navigator/mission.cpp``): each position item
+        in turn, reached within its acceptance radius (param2, else NAV_ACC_RAD) and
+        held param1 s; NAV_TAKEOFF climbs, NAV_LAND and NAV_RETURN_TO_LAUNCH hand over
+        to Land / Return; after the last item the vehicle holds there."""
+        from .mission import NAV_COMMANDS, NAV_LAND, NAV_RETURN_TO_LAUNCH, NAV_TAKEOFF
+
+        while self.mission_current < len(self.mission):
+            it = self.mission[self.mission_current]
+            if it.command not in NAV_COMMANDS:             # DO_ items: nothing to do here
+                self._mission_done_item(t)
+                continue
+            if it.command == NAV_RETURN_TO_LAUNCH:
+                self._mission_done_item(t)
+                self._set_nav("RTL", "Mission: returning")
+                return
+            p = self._mission_point(it)
+            if p is None:
+                self._mission_done_item(t)
+                continue
+            if it.command == NAV_TAKEOFF or (self.landed and it.command != NAV_LAND):
+                # From the ground PX4 climbs first (navigator/mission.cpp: a takeoff to
+                # the item's altitude where the vehicle stands).
+                self._mission_climb = True
+            if self._mission_climb:
+                if abs(x[2] - p[2]) > 0.1 or self.landed:
+                    if self._mission_target is None or self.landed:
+                        self._mission_target = (x[0], x[1], p[2])
+                        self.shaper.hold(t, self._mission_target, x[3])
+                    return
+                self._mission_climb = False
+                if it.command == NAV_TAKEOFF:
+                    self._mission_done_item(t)
+                    continue
+            if it.command == NAV_LAND:
+                if math.hypot(x[0] - p[0], x[1] - p[1]) < 0.2:
+                    self._mission_done_item(t)
+                    self._set_nav("LAND", "Mission: landing")
+                    return
+                p = (p[0], p[1], x[2])
+            if self._mission_target != p:
+                self._mission_target = p
+                yaw = math.radians(it.param4) if math.isfinite(it.param4) else x[3]
+                self.shaper.hold(t, p, yaw)
+            rad = it.param2 if it.param2 > 0 else self.params["NAV_ACC_RAD"]
+            if math.dist(p, x[0:3]) > max(rad, 0.05):
+                return
+            if self._mission_item_t is None:
+                self._mission_item_t = t
+            if t - self._mission_item_t < max(it.param1, 0.0) and it.command != NAV_TAKEOFF:
+                return
+            self._mission_done_item(t)
+            if self.mission_current >= len(self.mission):
+                self._hold_target = p
+                return
+
+    def _mission_done_item(self, t: float) -> None:
+        self._mission_reached = self.mission_current
+        if self.mission_current < len(self.mission) - 1:
+            self.mission_current += 1
+        else:
+            self.mission_current = len(self.mission)
+        self._mission_item_t = None
+
     def land(self, t: float) -> tuple[Result, str]:
         """MAV_CMD_NAV_LAND: into AUTO.LAND, which needs a local position when armed."""
         r = self._switch("LAND")
@@ -465,9 +572,6 @@ class Vehicle:
     def set_mode(self, t: float, main: int, sub: int) -> tuple[Result, str]:
         nav = BY_PX4_MODE.get((int(main), int(sub)))
         if nav is None:
-            if (int(main), int(sub)) == (4, 4):
-                return Result.TEMPORARILY_REJECTED, (
-                    "Switching to Mission is currently not available")
             return Result.TEMPORARILY_REJECTED, (
                 f"Mode denied: main {main} sub {sub} is not simulated (no pilot on this vehicle)")
         if nav == "LAND":
@@ -615,6 +719,8 @@ class Vehicle:
                 self.shaper.hold(t, self._hold_target, x[3])
         elif self.nav == "RTL" and self.armed and not self.landed:
             self._rtl(t, x)
+        elif self.nav == "MISSION" and self.armed:
+            self._fly_mission(t, x)
         self._land_detector(x)
         # Auto-disarm.
         if self.armed and self.landed:

@@ -215,3 +215,48 @@ def test_mode_table_matches_px4_requirements():
                                                               "TERMINATION"]
     assert (NAV["DESCEND"].main, NAV["DESCEND"].sub) == (NAV["LAND"].main, NAV["LAND"].sub)
     assert OFFBOARD == NAV["OFFBOARD"].main << 16
+
+
+def test_mission_protocol_and_mission_start_over_pymavlink():
+    """Upload (MISSION_COUNT, the vehicle asks item by item with MISSION_REQUEST_INT,
+    a wrong seq is asked again, MISSION_ACK ACCEPTED), MISSION_START (DENIED without a
+    mission), the flight with MISSION_ITEM_REACHED per item, and the download."""
+    r = Rig()                                   # PX4 SITL's GPS: a global position
+    r.run(0.6)
+    assert r.cmd(300, 0, 0) == M.MAV_RESULT_DENIED
+    assert "Mission start denied! No valid mission" in r.texts()
+    lat0, lon0 = 47.397742, 8.545594
+    pts = [(1.5, -1.0), (1.5, 0.5)]             # local north, east of the origin
+    k = 1.0 / 111195.0
+    r.send(M.MAVLink_mission_count_message(1, 1, len(pts), 0))
+    r.run(0.02)
+    (req,) = r.take(typ="MISSION_REQUEST_INT")
+    assert req.seq == 0
+    for seq in (1, 0, 1):                       # seq 1 first: not the one asked for
+        n, e = pts[seq]
+        r.send(M.MAVLink_mission_item_int_message(
+            1, 1, seq, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 16, 0, 1, 0.5, 0.1, 0, NAN,
+            round((lat0 + n * k) * 1e7),
+            round((lon0 + e * k / math.cos(math.radians(lat0))) * 1e7), 1.2, 0))
+        r.run(0.02)
+        msgs = r.take()
+        if seq == 1 and not any(m.get_type() == "MISSION_ACK" for m in msgs):
+            assert [m.seq for m in msgs if m.get_type() == "MISSION_REQUEST_INT"] == [0]
+    (ack,) = [m for m in msgs if m.get_type() == "MISSION_ACK"]
+    assert ack.type == M.MAV_MISSION_ACCEPTED
+    assert r.cmd(400, 1) == 0
+    assert r.cmd(300, 0, 0) == 0
+    assert r.v().nav == "MISSION"
+    assert r.run(20, until=lambda r: r.v().mission_progress[1] == 1)
+    reached = [m.seq for m in r.take(typ="MISSION_ITEM_REACHED")]
+    assert reached == [0, 1]
+    assert math.dist(r.v().quad.pos, (1.5, 0.5, -1.2)) < 0.15
+    # Download: the same two items.
+    r.send(M.MAVLink_mission_request_list_message(1, 1, 0))
+    r.run(0.02)
+    (cnt,) = r.take(typ="MISSION_COUNT")
+    assert cnt.count == 2
+    r.send(M.MAVLink_mission_request_int_message(1, 1, 1, 0))
+    r.run(0.02)
+    (it,) = r.take(typ="MISSION_ITEM_INT")
+    assert it.seq == 1 and it.command == 16 and it.z == pytest.approx(1.2)

@@ -170,3 +170,60 @@ async def test_mavsdk_on_a_mocap_only_vehicle_needs_the_origin_to_arm_in_hold():
                 await task
         finally:
             sdk.destroy()
+
+
+@pytest.mark.timeout(180)
+async def test_mavsdk_mission_upload_download_fly_and_return():
+    """The mission protocol as PX4 speaks it: MAVSDK uploads three waypoints, downloads
+    them back, flies them in AUTO.MISSION (each reached within its acceptance radius,
+    MISSION_ITEM_REACHED for each, ``is_mission_finished``), then returns and lands."""
+    from mavsdk.asyncio.plugins.mission import MissionAsync, MissionItem, MissionPlan
+
+    with sitl(1, speed=SPEED, extra=["--param", "RTL_RETURN_ALT=2", "--param",
+                                     "RTL_DESCEND_ALT=2"]) as s:
+        sdk, system = await connect(s["api"])
+        try:
+            action, tel, mission = ActionAsync(system), TelemetryAsync(system), \
+                MissionAsync(system)
+            await first(tel.subscribe_health_all_ok(), lambda ok: ok, 20)
+            home = await first(tel.subscribe_home())
+            k = 1.0 / 111195.0
+            klon = k / math.cos(math.radians(home.latitude_deg))
+            legs = ((2.0, 0.0), (2.0, 2.0), (0.0, 2.0))
+            items = [MissionItem(home.latitude_deg + n * k, home.longitude_deg + e * klon, 1.5,
+                                 1.0, False, math.nan, math.nan, MissionItem.CameraAction.NONE,
+                                 0.5, math.nan, 0.15, math.nan, math.nan,
+                                 MissionItem.VehicleAction.NONE) for n, e in legs]
+            await mission.upload_mission(MissionPlan(items))
+            back = await mission.download_mission()
+            assert len(back.mission_items) == 3
+            for a, b in zip(back.mission_items, items):
+                assert abs(a.latitude_deg - b.latitude_deg) < 1e-6
+                assert abs(a.relative_altitude_m - 1.5) < 0.01
+            await action.arm()
+            await mission.start_mission()
+            assert await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.MISSION)
+            # From the ground PX4 climbs first, then flies each corner in turn.
+            top = await first(tel.subscribe_position_velocity_ned(),
+                              lambda pv: pv.position.down_m < -1.4, 20)
+            assert math.dist((top.position.north_m, top.position.east_m), (0.5, -1.0)) < 0.1
+            reached = []
+            for i, (n, e) in enumerate(legs):                   # every corner visited
+                await wait_at(tel, (n + 0.5, e - 1.0, -1.5), tol=0.2, timeout=30)
+                prog = await first(mission.subscribe_mission_progress(),
+                                   lambda pr: pr.current >= i, 10)
+                reached.append(prog.current)
+            assert reached == sorted(reached)
+            for _ in range(100):
+                if await mission.is_mission_finished():
+                    break
+                await asyncio.sleep(0.1)
+            assert await mission.is_mission_finished()
+            await action.return_to_launch()
+            await first(tel.subscribe_position_velocity_ned(),
+                        lambda pv: pv.position.down_m < -1.9, 20)
+            assert await first(tel.subscribe_armed(), lambda a: not a, 60) is False
+            p = await position(tel)
+            assert math.dist((p.north_m, p.east_m), (0.5, -1.0)) < 0.2
+        finally:
+            sdk.destroy()
