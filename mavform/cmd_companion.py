@@ -12,7 +12,8 @@ the command. Sequence:
    LOCAL_POSITION_NED instead; nothing -> error;
 3. output check: ``motors`` needs an autopilot that takes SET_ACTUATOR_CONTROL_TARGET
    (the simulator's MFM_EXT_CTRL = 1); ``rates`` reads MPC_THR_HOVER if it exists;
-4. ``--takeoff``: arm, take off to the hold height, wait until there;
+4. ``--takeoff``: position setpoints, OFFBOARD, arm, climb on PX4's controller to
+   the hold height (the order a MOCAP-only PX4 allows), wait until there;
 5. the 1 kHz loop: it streams "hold here" until the vehicle is in OFFBOARD (it
    switches itself with ``--offboard``/``--takeoff``, else it waits for the
    ground station or pilot), then flies the reference;
@@ -46,7 +47,7 @@ from .cli import CliError, floats
 _HEARTBEAT, _ATTITUDE, _LOCAL_POSITION_NED, _PARAM_VALUE = 0, 30, 32, 22
 _COMMAND_ACK, _POSITION_TARGET_LOCAL_NED, _HIGHRES_IMU = 77, 85, 105
 _STATUSTEXT, _ODOMETRY, _EXTENDED_SYS_STATE = 253, 331, 245
-_CMD_TAKEOFF, _CMD_LAND, _CMD_DO_SET_MODE, _CMD_ARM = 22, 21, 176, 400
+_CMD_LAND, _CMD_DO_SET_MODE, _CMD_ARM = 21, 176, 400
 _CMD_SET_MESSAGE_INTERVAL = 511
 _MAV_COMP_ID_ONBOARD_COMPUTER = 191
 _MAV_TYPE_ONBOARD_CONTROLLER = 18
@@ -652,30 +653,47 @@ class CompanionSession:
         if alt < 0.2:
             raise CompanionError(f"--hold z {cfg.hold[2]:g} m is less than 0.2 m above the "
                                  f"vehicle (z = {x[2]:.2f} m)")
-        if not self.set_param("MIS_TAKEOFF_ALT", round(alt, 3)):
-            raise CompanionError("could not set MIS_TAKEOFF_ALT (parameter protocol unanswered)")
-        z_target = x[2] - alt
-        res = self.command(_CMD_ARM, [1.0])
-        if res != 0:
-            self._flush_texts()
-            raise CompanionError(f"arming refused ({_RESULTS.get(res, 'no answer')})")
-        res = self.command(_CMD_TAKEOFF, [])
-        if res != 0:
-            self._flush_texts()
-            self._land_and_wait()
-            raise CompanionError(f"takeoff refused ({_RESULTS.get(res, 'no answer')})")
-        self.say(f"taking off to {alt:.2f} m")
+        # The PX4 way for a MOCAP-only vehicle (Hold needs a global position it may not
+        # have; AUTO.TAKEOFF is not used): position setpoints first, OFFBOARD (accepted
+        # while disarmed), arm, then a ramp of setpoints up to the height flown by PX4's
+        # own controller; the 1 kHz loop takes over in OFFBOARD from there.
+        from .link import position_target
+
+        n, e, d, yaw = x[0], x[1], x[2], x[3]
+        z_target = d - alt
+        box = [d]
+
+        def setpoint() -> None:
+            position_target(self.mav, self.target, int(self.clock.now() * 1e3),
+                            (n, e, box[0]), None, None, yaw)
+
+        for _ in range(6):                        # > 2 Hz for a while before OFFBOARD
+            setpoint()
+            self.pump(0.05)
+        for what, cmd, params in (("OFFBOARD", _CMD_DO_SET_MODE, [1, 6, 0]),
+                                  ("arming", _CMD_ARM, [1.0])):
+            setpoint()
+            res = self.command(cmd, params)
+            if res != 0:
+                self._flush_texts()
+                raise CompanionError(f"{what} refused ({_RESULTS.get(res, 'no answer')})")
+        self.say(f"armed in OFFBOARD; climbing to {alt:.2f} m")
+        t0 = self.clock.now()
 
         def there() -> bool:
             self.pred.predict(self.clock.now(), x)
-            return abs(x[2] - z_target) < 0.1 and abs(x[8]) < 0.15 and self.mode != "TAKEOFF"
+            return abs(x[2] - z_target) < 0.1 and abs(x[8]) < 0.15
 
-        if not self.pump(30.0, until=there):
-            raise CompanionError("takeoff did not reach its height within 30 s")
-        self.pump(0.3)
-
-    def _land_and_wait(self) -> None:
-        self.command(_CMD_LAND, [])
+        t_end = t0 + 30.0
+        while not there():
+            if self.clock.now() > t_end:
+                raise CompanionError("takeoff did not reach its height within 30 s")
+            box[0] = max(z_target, d - 0.5 * (self.clock.now() - t0))
+            setpoint()
+            self.pump(0.05)
+        for _ in range(6):
+            setpoint()
+            self.pump(0.05)
 
     # ---------------------------------------------------------- the 1 kHz loop
     def _control(self, t: float) -> None:

@@ -24,6 +24,10 @@ Timestamps: ``time_usec`` is the frame's capture time (UNIX us, what the bus
 carries). PX4 maps it only once TIMESYNC has converged; before that it uses the
 arrival time, so EKF2_EV_DELAY must cover the whole MOCAP-to-vehicle latency.
 
+First it gives the vehicle the room's geodetic origin (``--origin``, MAVSDK's
+``set_gps_global_origin``, i.e. SET_GPS_GLOBAL_ORIGIN): a PX4 on MOCAP alone has no
+global position without it, so no Hold, Return or Mission, and no arming in Hold.
+
 Stopping the forwarder takes the vehicle's position away: on Ctrl-C, if the
 vehicle is flying, the script commands a landing and keeps forwarding until the
 touchdown. Losing MOCAP (no valid pose for ``--timeout`` s) is reported; PX4's own
@@ -41,6 +45,8 @@ import time
 
 import common
 from common import DEFAULT_URL, ScriptError, say
+
+from mavform.link import DEFAULT_ORIGIN
 
 NAME = "mocap_forward"
 STATE: dict = {}
@@ -109,11 +115,13 @@ async def forward(mocap, frames, args, stats: dict) -> None:
             continue
         now = time.time()
         stats["t_valid"] = now
-        if now - t_last < min_gap * 0.9:
-            continue
-        t_last = now
-        yaw, pitch, roll = euler_of_quat(*body.quat)
+        # Decimated on the capture times (frames arrive in bursts; their arrival times
+        # would drop good frames): at most --rate poses per second of MOCAP time.
         tc = frame.t_capture
+        if tc - t_last < min_gap * 0.9 and tc >= t_last:
+            continue
+        t_last = tc
+        yaw, pitch, roll = euler_of_quat(*body.quat)
         usec = int(tc * 1e6) if 1e9 < tc < 1e10 else int(now * 1e6)   # UNIX time, else now
         await mocap.set_vision_position_estimate(VisionPositionEstimate(
             usec, PositionBody(*body.pos), AngleBody(roll, pitch, yaw), cov, 0))
@@ -158,6 +166,14 @@ async def run(args) -> None:
     stats = {"frames": 0, "sent": 0, "t_valid": time.time(), "t0": time.time(),
              "latency_sum": 0.0, "latency_n": 0}
     STATE["stats"] = stats
+    if args.origin is not None:
+        # A MOCAP-only PX4 has no global position (so no Hold, Return, Mission, and no
+        # arming in Hold) until it is given the room's origin: SET_GPS_GLOBAL_ORIGIN.
+        from mavsdk.asyncio.plugins.action import ActionAsync
+
+        await common.act(ActionAsync(system).set_gps_global_origin(*args.origin),
+                         "setting the global origin")
+        say(NAME, "global origin set: {:.6f} {:.6f} {:.1f} m".format(*args.origin))
     say(NAME, f"forwarding body {args.body} from {args.source} as VISION_POSITION_ESTIMATE")
     fwd = asyncio.create_task(forward(MocapAsync(system), frames, args, stats))
     dog = asyncio.create_task(watchdog(args, stats))
@@ -203,6 +219,20 @@ async def abort(why: str) -> None:
         finish()
 
 
+def _origin(text: str):
+    """argparse type: LAT,LON,ALT (checked), or 'none'."""
+    import argparse
+
+    from mavform.link import check_origin
+
+    if text.strip().lower() == "none":
+        return None
+    try:
+        return check_origin(common.vec3(text))
+    except (ValueError, argparse.ArgumentTypeError) as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -225,6 +255,9 @@ def parse_args(argv=None):
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--quiet", action="store_true", help="no periodic status")
     p.add_argument("--json", action="store_true", help="print counts on stdout at the end")
+    p.add_argument("--origin", type=_origin, default=DEFAULT_ORIGIN, metavar="LAT,LON,ALT",
+                   help="the room's geodetic origin sent to the vehicle first (deg, deg, m "
+                        "AMSL); 'none' sends none")
     common.add_signing_argument(p)
     args = p.parse_args(argv)
     if not 1.0 <= args.rate <= 500.0:

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import subprocess
 import sys
+import threading
 import time
 from contextlib import contextmanager
 
-from procs import free_udp_block, spawn, stop
+from procs import free_udp_block, spawn
 
 _free_block = free_udp_block      # the old name (tests/test_sitl_faults.py, benchmarks/)
 
@@ -29,10 +31,36 @@ def sitl(n: int = 1, speed: float = 1.0, vision: str = "internal", extra=(), dur
         cmd += ["--duration", str(duration)]
     proc = spawn(cmd)
     info = {"api": api, "api_local": local, "gcs": gcs, "proc": proc}
+    # Ready once it prints its banner (after loading the compiled kernel and binding
+    # its ports, just before the real-time loop): a thread keeps reading stderr.
+    lines: list[str] = []
+    ready = threading.Event()
+
+    def read_stderr():
+        for ln in proc.stderr:
+            lines.append(ln)
+            if "mavform sitl" in ln:
+                ready.set()
+        ready.set()
+
+    reader = threading.Thread(target=read_stderr, daemon=True)
+    reader.start()
     try:
-        time.sleep(0.3)
+        ready.wait(60)
+        time.sleep(0.05)
         if proc.poll() is not None:
-            raise RuntimeError(f"sitl exited: {proc.stderr.read()}")
+            reader.join(5)
+            raise RuntimeError(f"sitl exited: {''.join(lines)}")
         yield info
     finally:
-        (info["stdout"], info["stderr"]), = stop(proc)
+        if proc.poll() is None:
+            proc.terminate()
+        try:
+            proc.wait(10)          # its stdout is one JSON summary: no pipe fills up
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        out = proc.stdout.read()
+        proc.stdout.close()
+        reader.join(10)
+        info["stdout"], info["stderr"] = out, "".join(lines)

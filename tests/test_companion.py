@@ -173,6 +173,15 @@ def dist(a, b) -> float:
 
 
 @pytest.mark.timeout(90)
+def at_hold(gcs) -> float | None:
+    """When the vehicle, in OFFBOARD, first came within 5 cm of HOLD (the end of the
+    takeoff: the companion engages there)."""
+    t_off = gcs.t_mode("OFFBOARD")
+    if t_off is None:
+        return None
+    return next((t for t, p in gcs.pos.get(1, []) if t >= t_off and dist(p, HOLD) < 0.05), None)
+
+
 @pytest.mark.parametrize("output,reference", [("motors", "echo"), ("rates", "cli")])
 def test_companion_hover_then_step(output, reference):
     """Take off, engage, hover ~9 s within 2 cm, step 1 m in x that settles within 5 s
@@ -194,7 +203,7 @@ def test_companion_hover_then_step(output, reference):
             proc = companion(s["api"], "--output", output, "--takeoff", *ref_args,
                              "--duration", str(duration), "--on-exit", "hold", "--json")
             if reference == "echo":
-                t_off = gcs.wait(lambda: gcs.t_mode("OFFBOARD"), 30, "OFFBOARD")
+                t_off = gcs.wait(lambda: at_hold(gcs), 30, "OFFBOARD at the hold point")
                 time.sleep(max(0.0, t_off + step_at - 0.5 - time.monotonic()))
                 while proc.poll() is None:      # the ground station's setpoint stream
                     gcs.m.mav.set_position_target_local_ned_send(
@@ -215,8 +224,9 @@ def test_companion_hover_then_step(output, reference):
             assert step["settle_s"] is not None and step["settle_s"] < 5.0
             assert summary["link"]["state_source"] == "odometry"
             assert summary["loop"]["ticks"] > 0 and summary["link"]["sent"] > 0
-            # The same, seen from the ground station's link.
-            t_off = gcs.t_mode("OFFBOARD")
+            # The same, seen from the ground station's link (the companion engages at
+            # the hold point: the climb to it is PX4's, in OFFBOARD too).
+            t_off = at_hold(gcs)
             assert t_off is not None
             pts = gcs.pos[1]
             t_move = next(t for t, p in pts if t > t_off and abs(p[0] - HOLD[0]) > 0.03)
@@ -243,7 +253,7 @@ def test_killed_companion_vehicle_falls_back_and_holds():
         try:
             proc = companion(s["api"], "--takeoff", "--hold", ",".join(map(str, HOLD)))
             try:
-                t_off = gcs.wait(lambda: gcs.t_mode("OFFBOARD"), 30, "OFFBOARD")
+                t_off = gcs.wait(lambda: at_hold(gcs), 30, "OFFBOARD at the hold point")
                 time.sleep(1.5)
                 assert proc.poll() is None
                 proc.send_signal(signal.SIGKILL)      # no chance to say goodbye
@@ -270,7 +280,7 @@ def test_state_stream_stopping_in_flight_stops_commands_and_holds():
         try:
             proc = companion(s["api"], "--takeoff", "--hold", ",".join(map(str, HOLD)),
                              "--on-exit", "hold", "--quiet")
-            gcs.wait(lambda: gcs.t_mode("OFFBOARD"), 30, "OFFBOARD")
+            gcs.wait(lambda: at_hold(gcs), 30, "OFFBOARD at the hold point")
             time.sleep(1.5)
             # Another client on the vehicle's API link turns ODOMETRY off there.
             other = mavutil.mavlink_connection(f"udpout:127.0.0.1:{s['api_local']}",
@@ -299,7 +309,7 @@ def test_ctrl_c_puts_the_vehicle_in_hold():
         try:
             proc = companion(s["api"], "--output", "rates", "--takeoff", "--hold",
                              ",".join(map(str, HOLD)), "--on-exit", "hold", "--json")
-            t_off = gcs.wait(lambda: gcs.t_mode("OFFBOARD"), 30, "OFFBOARD")
+            t_off = gcs.wait(lambda: at_hold(gcs), 30, "OFFBOARD at the hold point")
             time.sleep(1.0)
             proc.send_signal(signal.SIGINT)
             rc, out, err = finish(proc, 20)
@@ -346,7 +356,7 @@ def test_follow_a_vehicle_on_the_bus_then_fleet_land_all():
                              "--publish", "wing", "--json")
             seen = []
             sub = bus.subscribe("state", callback=seen.append, vehicle="wing")
-            t_off = gcs.wait(lambda: gcs.t_mode("OFFBOARD"), 30, "OFFBOARD")
+            t_off = gcs.wait(lambda: at_hold(gcs), 30, "OFFBOARD at the hold point")
             gcs.wait(lambda: gcs.last(1) and dist(gcs.last(1), slot_a) < 0.03, 8, "slot a")
             where["p"] = lead_b
             t_move = time.monotonic()
