@@ -260,3 +260,25 @@ def test_mission_protocol_and_mission_start_over_pymavlink():
     r.run(0.02)
     (it,) = r.take(typ="MISSION_ITEM_INT")
     assert it.seq == 1 and it.command == 16 and it.z == pytest.approx(1.2)
+
+
+def test_offboard_setpoint_step_is_flown_at_px4s_limits_not_smoothed():
+    """PX4 flies an offboard position step at its MPC_* limits (defaults: 12 m/s,
+    3 m/s^2, 45 deg): a 3 m step is a hard step, far faster than the 0.5-1 m/s a
+    station's own shaping would fly; with MPC_XY_VEL_MAX = 1 the reference stays at
+    1 m/s (the vehicle overshoots it a little)."""
+    peaks = []
+    for vmax in (None, 1.0):
+        r = mocap_rig(**({} if vmax is None else {"MPC_XY_VEL_MAX": vmax}))
+        box = offboard_takeoff(r, z=-1.0)
+        x0, y0, _ = r.v().quad.pos
+        box[0] = (x0 + 3.0, y0, -1.0)
+        peak = [0.0]
+
+        def track(rr):
+            peak[0] = max(peak[0], math.hypot(rr.v().quad.vel[0], rr.v().quad.vel[1]))
+
+        r.hooks.append(track)
+        assert r.run(8, until=lambda r: abs(r.v().quad.pos[0] - (x0 + 3.0)) < 0.05)
+        peaks.append(peak[0])
+    assert peaks[0] > 2.5 and peaks[1] < 1.3, peaks     # (measured 2.96 and 1.20 m/s)
