@@ -179,7 +179,6 @@ class Vehicle:
         self.armed = False
         self.nav = BOOT_STATE
         self.failsafe: str | None = None
-        self._failsafe_t = 0.0
         self._fs_action_t: float | None = None   # a failsafe's action after COM_FAIL_ACT_T
         self._fs_action = ""
         self._takeoff_alt: float | None = None
@@ -694,7 +693,6 @@ class Vehicle:
                 self._say(Severity.CRITICAL, "Failsafe activated: External control lost, "
                                                    "on-board controller holds")
                 self.failsafe = "offboard lost"
-                self._failsafe_t = t
                 self.ctrl.reset()
                 self.shaper.reset(x[0:3], x[6:9], x[3])
                 self._fall_back("LOITER", not pos_failed)
@@ -770,7 +768,6 @@ class Vehicle:
         if nav == "OFFBOARD" and self.cannot_run("OFFBOARD", pos_ok=pos_ok):
             act = OFFBOARD_LOSS_ACTIONS.get(p["COM_OBL_RC_ACT"], "POSCTL")
             self.failsafe = "offboard lost"
-            self._failsafe_t = t
             delay = p["COM_FAIL_ACT_T"]
             if self.landed or delay <= 0.1 or act in ("LOITER", "TERMINATE", "DISARM"):
                 self._say(Severity.CRITICAL, "Failsafe activated: no offboard signal")
@@ -895,7 +892,6 @@ class Vehicle:
             self._say(Severity.WARNING, f"Geofence: {why}")
             return
         self.failsafe = "geofence breach"
-        self._failsafe_t = t
         self._say(Severity.CRITICAL, f"Geofence: {why}")
         if act == 2:
             self._say(Severity.CRITICAL, "Failsafe: geofence breach, holding inside")
