@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .flightlog import VehicleLog, read_log
+from .planning import follower_slot
 
 FLYING = ("mission",)
 
@@ -71,15 +72,6 @@ def _on_grid(src: Series, t: np.ndarray) -> np.ndarray:
     ok = np.abs(src.t[idx] - t) <= 0.015
     out[ok] = src.pos[idx[ok]]
     return out
-
-
-def _offset_world(offset, frame: str, yaw: np.ndarray) -> np.ndarray:
-    off = np.asarray(offset, dtype=float)
-    if frame != "heading":
-        return np.broadcast_to(off, (len(yaw), 3)).copy()
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([c * off[0] - s * off[1], s * off[0] + c * off[1],
-                     np.full_like(yaw, off[2])], axis=1)
 
 
 def error_stats(err: np.ndarray) -> dict:
@@ -242,8 +234,8 @@ def analyse(manifest: dict, logs: list[VehicleLog], settle_s: float = 0.0) -> Fo
             lead = series[meta["leader"]]
             lp = _on_grid(lead, s.t)
             lyaw = np.interp(s.t, lead.t, np.nan_to_num(lead.yaw)) if len(lead.t) else s.yaw
-            want = lp + _offset_world(meta.get("offset", (-1, 0, 0)),
-                                      meta.get("offset_frame", "world"), lyaw)
+            want = follower_slot(lp, meta.get("offset", (-1, 0, 0)),
+                                 meta.get("offset_frame", "world"), lyaw)
             err = (s.pos - want)[fl]
             entry["formation"] = error_stats(err)
             entry["lag_s"] = lag_s(s.t[fl], s.pos[fl], lp[fl])
@@ -413,8 +405,8 @@ def reference_error(res: FormationResult, name: str):
     if lead is not None and "formation" in res.per_vehicle.get(name, {}):
         lp = _on_grid(lead, s.t)
         lyaw = np.interp(s.t, lead.t, np.nan_to_num(lead.yaw)) if len(lead.t) else s.yaw
-        ref = lp + _offset_world(meta.get("offset", (-1, 0, 0)),
-                                 meta.get("offset_frame", "world"), lyaw)
+        ref = follower_slot(lp, meta.get("offset", (-1, 0, 0)),
+                            meta.get("offset_frame", "world"), lyaw)
         kind = "formation"
     else:
         ref = s.desired

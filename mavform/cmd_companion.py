@@ -306,6 +306,7 @@ class CompanionSession:
     def _bus_step(self, t: float) -> None:
         """Housekeeping rate (100 Hz): the followed state, fleet commands, our state."""
         from .bus import FleetCommand, FleetHeartbeat, VehicleState
+        from .planning import follower_slot
 
         cfg = self.cfg
         latest = None
@@ -323,10 +324,8 @@ class CompanionSession:
                 self._leader_lost = False
                 self.say(f"{cfg.follow} seen again: following")
             if not self._fleet_hold:
-                o = cfg.offset
-                p, v = latest.pos, latest.vel
-                self.refm.set_target(t, (p[0] + o[0], p[1] + o[1], p[2] + o[2]), v, None,
-                                     None, None)
+                self.refm.set_target(t, follower_slot(latest.pos, cfg.offset, "world"),
+                                     latest.vel, None, None, None)
         elif cfg.follow is not None and not self._leader_lost and \
                 t - self._t_leader > cfg.leader_timeout and self.engaged:
             self._leader_lost = True

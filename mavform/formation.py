@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 from .groundstation import StationConfig
+from .planning import follower_slot
 from .plans import Fleet, Plan, VehicleSpec, load_plan
 
 #: V formation behind one leader (examples/fleet-v5.toml): neighbours 0.82 m apart.
@@ -43,18 +44,29 @@ def leader_plan(fleet: Fleet, name: str) -> Plan:
 
 
 def start_positions(fleet: Fleet) -> dict[str, tuple[float, float, float]]:
-    """On the floor: leaders below their first waypoint, followers at their slot."""
+    """On the floor: leaders below their first waypoint, followers below their slot.
+
+    A follower's slot is :func:`~mavform.planning.follower_slot` of the vehicle it
+    follows, at that vehicle's start heading for a ``"heading"`` offset: a leader's
+    plan starts at its first waypoint's heading, and a follower flies its leader's
+    heading (so a chain shares its root's).
+    """
     out: dict[str, tuple[float, float, float]] = {}
+    yaw: dict[str, float] = {}
     for v in fleet.order():
+        if v.is_leader:
+            yaw[v.name] = leader_plan(fleet, v.name).yaw_of(0)
+        else:
+            yaw[v.name] = yaw[v.follows]  # type: ignore[index]
         if v.start is not None:
             out[v.name] = (v.start[0], v.start[1], 0.0)
         elif v.is_leader:
             p = leader_plan(fleet, v.name).waypoints[0].pos
             out[v.name] = (p[0], p[1], 0.0)
         else:
-            lx, ly, _ = out[v.follows]
-            ox, oy, _ = v.offset or (-1.0, 0.0, 0.0)
-            out[v.name] = (lx + ox, ly + oy, 0.0)
+            x, y, _ = follower_slot(out[v.follows], v.offset or (-1.0, 0.0, 0.0),  # type: ignore[index]
+                                    v.offset_frame or "world", yaw[v.follows])  # type: ignore[index]
+            out[v.name] = (x, y, 0.0)
     return out
 
 

@@ -16,6 +16,8 @@ in. NED world frame, SI units, radians.
   feeds the leader's velocity and acceleration forward. A leader unseen for longer
   than a timeout makes it hold its own place (``leader_lost``); it rejoins the slot at
   a bounded speed when the leader comes back.
+* :func:`follower_slot` is the one definition of a follower's slot: the leader's
+  position plus the offset, in the world frame or in the leader's heading frame.
 * :class:`SeparationFilter` keeps a setpoint out of a sphere around every other body.
   The output is a "carrot" that follows the desired setpoint; near another body the
   carrot's closing speed relative to that body is bent away progressively across an
@@ -46,6 +48,7 @@ from .plans import (
     DEFAULT_GEOFENCE,
     DEFAULT_MARGIN,
     DEFAULT_MIN_DISTANCE,
+    OFFSET_FRAMES,
     Box,
     Fleet,
     Plan,
@@ -67,6 +70,7 @@ __all__ = [
     "VehiclePlanner",
     "WaypointPlanner",
     "build_fleet_planners",
+    "follower_slot",
     "preflight_check",
     "preflight_fleet",
     "wrap_angle",
@@ -76,6 +80,59 @@ __all__ = [
 def wrap_angle(a: float) -> float:
     """Angle wrapped to [-pi, pi) (rad)."""
     return (a + math.pi) % TWO_PI - math.pi
+
+
+def follower_slot(leader_pos, offset: Sequence[float], frame: str = "world", leader_yaw=0.0):
+    """A follower's slot: its leader's position plus its offset (NED m).
+
+    This is the one definition of "leader + offset" in mavform: the follower's planner,
+    the preflight check of offset paths, the fleet's start positions and the analysis
+    of formation errors all call it.
+
+    Parameters
+    ----------
+    leader_pos : (3,) floats, or (K, 3) array
+        The leader's position, NED (m); an array for K samples at once.
+    offset : (3,) floats
+        The slot relative to the leader (m). ``frame="world"``: NED (x north, y east,
+        z down). ``frame="heading"``: the leader's heading frame (x forward, y right,
+        z down), i.e. rotated about the vertical by the leader's yaw; ``(-1, 0, 0)``
+        is 1 m behind the leader whichever way it faces.
+    frame : {"world", "heading"}
+    leader_yaw : float, or (K,) array
+        The leader's heading (rad, NED: 0 north, pi/2 east); used with
+        ``frame="heading"`` only.
+
+    Returns
+    -------
+    (3,) tuple of floats for a (3,) ``leader_pos`` and a scalar ``leader_yaw``, else a
+    (K, 3) array.
+
+    Examples
+    --------
+    A leader at the origin facing east (yaw 90 deg), the slot 1 m behind it:
+
+    >>> follower_slot((0.0, 0.0, -1.0), (-1.0, 0.0, 0.0), "world", math.pi / 2)
+    (-1.0, 0.0, -1.0)
+    >>> [round(v, 9) + 0.0 for v in
+    ...  follower_slot((0.0, 0.0, -1.0), (-1.0, 0.0, 0.0), "heading", math.pi / 2)]
+    [0.0, -1.0, -1.0]
+    """
+    if frame not in OFFSET_FRAMES:
+        raise ValueError(f"offset frame must be one of {OFFSET_FRAMES}, got {frame!r}")
+    ox, oy, oz = offset
+    if isinstance(leader_pos, np.ndarray) or isinstance(leader_yaw, np.ndarray):
+        lp = np.asarray(leader_pos, dtype=float)
+        if frame == "world":
+            return lp + np.asarray(offset, dtype=float)
+        yaw = np.asarray(leader_yaw, dtype=float)
+        c, s = np.cos(yaw), np.sin(yaw)
+        d = np.stack([c * ox - s * oy, s * ox + c * oy, np.full_like(c, oz)], axis=-1)
+        return lp + d
+    if frame == "heading":
+        c, s = math.cos(leader_yaw), math.sin(leader_yaw)
+        ox, oy = c * ox - s * oy, s * ox + c * oy
+    return (leader_pos[0] + ox, leader_pos[1] + oy, leader_pos[2] + oz)
 
 
 def _vec3(v, name: str) -> Vec3:
@@ -488,7 +545,7 @@ class FollowerPlanner:
                  max_speed: float = 2.0, max_accel: float = 3.0, max_yaw_rate: float = math.pi / 2,
                  max_predict: float = 0.2, start: Sequence[float] | None = None):
         self.offset = _vec3(offset, "offset")
-        if offset_frame not in ("world", "heading"):
+        if offset_frame not in OFFSET_FRAMES:
             raise ValueError(f"offset_frame must be 'world' or 'heading', got {offset_frame!r}")
         self.offset_frame = offset_frame
         self.feedforward = bool(feedforward)
@@ -644,18 +701,15 @@ class FollowerPlanner:
         tp = t + self.latency
         p, v, a = self.leader_estimate(tp)
         psi, w = self.leader_yaw(tp)
-        ox, oy, oz = self.offset
+        pos = follower_slot(p, self.offset, self.offset_frame, psi)
         vx, vy, vz = v if self.feedforward else ZERO3
         ax, ay, az = a if (self.feedforward and self.accel_feedforward) else ZERO3
-        if self.offset_frame == "heading":
-            c, s = math.cos(psi), math.sin(psi)
-            dx, dy = c * ox - s * oy, s * ox + c * oy
-            if self.feedforward:
-                vx, vy = vx - w * dy, vy + w * dx
-                if self.accel_feedforward:
-                    ax, ay = ax - w * w * dx, ay - w * w * dy
-        else:
-            dx, dy = ox, oy
+        if self.offset_frame == "heading" and self.feedforward:
+            # The slot turns with the leader: d/dt of the rotated offset (dx, dy).
+            dx, dy, _ = follower_slot(ZERO3, self.offset, "heading", psi)
+            vx, vy = vx - w * dy, vy + w * dx
+            if self.accel_feedforward:
+                ax, ay = ax - w * w * dx, ay - w * w * dy
         vel = _clip_norm((vx, vy, vz), self.max_speed)
         acc = _clip_norm((ax, ay, az), self.max_accel)
         if self.fixed_yaw is not None:
@@ -664,7 +718,7 @@ class FollowerPlanner:
             yaw, yaw_rate = psi, (w if self.feedforward else 0.0)
         else:
             yaw, yaw_rate = self._own_yaw(), 0.0
-        return Setpoint((p[0] + dx, p[1] + dy, p[2] + oz), vel, acc, yaw, yaw_rate)
+        return Setpoint(pos, vel, acc, yaw, yaw_rate)
 
     def _own_yaw(self) -> float:
         if self._own is not None and self._own[2] is not None:
@@ -1121,15 +1175,6 @@ class Geofence:
 # --------------------------------------------------------------------------- preflight
 
 
-def _offset_path(leader: PathSamples, offset: Vec3, frame: str) -> np.ndarray:
-    o = np.asarray(offset, dtype=float)
-    if frame == "heading":
-        c, s = np.cos(leader.yaw), np.sin(leader.yaw)
-        d = np.stack([c * o[0] - s * o[1], s * o[0] + c * o[1], np.full_like(c, o[2])], axis=1)
-        return leader.pos + d
-    return leader.pos + o
-
-
 def _path_problems(label: str, t: np.ndarray, P: np.ndarray, box: Box, what: str,
                    margin: float) -> list[str]:
     lo = np.asarray(box.lo) + margin
@@ -1215,7 +1260,7 @@ def preflight_check(plan: Plan, offsets=((-1.0, 0.0, 0.0),), capture_volume: Box
                                 f"{', '.join(v)}")
     path = WaypointPlanner(plan, start=start).sample(dt)
     paths = [("leader", path.pos)]
-    paths += [(f"{name} (offset {o}, {fr})", _offset_path(path, o, fr))
+    paths += [(f"{name} (offset {o}, {fr})", follower_slot(path.pos, o, fr, path.yaw))
               for name, o, fr in _norm_offsets(offsets, offset_frame)]
     problems += _paths_check(path.t, paths, vol, fence, min_distance, margin)
     return problems
@@ -1265,7 +1310,7 @@ def preflight_fleet(fleet: Fleet, plan: Plan | None = None, dt: float = 0.02) ->
             up = samples.get(v.follows)  # type: ignore[arg-type]
             if up is None:
                 continue
-            pos = _offset_path(up, v.offset, v.offset_frame)  # type: ignore[arg-type]
+            pos = follower_slot(up.pos, v.offset, v.offset_frame, up.yaw)  # type: ignore[arg-type]
             samples[v.name] = up._replace(pos=pos)
     if not samples:
         return problems

@@ -49,7 +49,7 @@ async def run(args) -> None:
     )
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
-    from mavform.planning import FollowerPlanner
+    from mavform.planning import FollowerPlanner, follower_slot
 
     plan = None if args.leader_plan == "none" else box_flight.load_plan(args.leader_plan, args.half)
     clock = common.PlanClock(args.sim_speed)
@@ -127,8 +127,7 @@ async def run(args) -> None:
                     PositionNedYaw(*sp.pos, common.deg(sp.yaw)),
                     VelocityNedYaw(*sp.vel, common.deg(sp.yaw)), AccelerationNed(*sp.acc))
             if lp is not None and STATE.get("leading"):
-                slot = (lp[0] + args.offset[0], lp[1] + args.offset[1], lp[2] + args.offset[2])
-                errors.append(math.dist(mp, slot))
+                errors.append(math.dist(mp, follower_slot(lp, args.offset)))
             t_next += 1.0 / args.rate
             await asyncio.sleep(max(0.0, t_next - loop.time()))
 
@@ -137,7 +136,7 @@ async def run(args) -> None:
         t_end = clock.now() + 15.0
         while clock.now() < t_end:
             lp, mp = latest["leader"], latest["own"]
-            if lp is not None and math.dist(mp, [a + b for a, b in zip(lp, args.offset)]) < 0.1:
+            if lp is not None and math.dist(mp, follower_slot(lp, args.offset)) < 0.1:
                 break
             await asyncio.sleep(0.1)
         STATE["leading"] = True

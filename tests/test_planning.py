@@ -24,6 +24,7 @@ from mavform.planning import (
     Setpoint,
     WaypointPlanner,
     build_fleet_planners,
+    follower_slot,
     preflight_check,
     preflight_fleet,
     wrap_angle,
@@ -286,6 +287,28 @@ def test_heading_offset_rotates_with_the_leader_and_feeds_the_rotation_forward()
     fp2 = FollowerPlanner((-1.0, 0.0, 0.0), "heading")
     fp2.update_leader(0.0, (0.0, 0.0, -1.0), math.pi / 2)     # facing east
     assert fp2.step(0.0).pos == pytest.approx((0.0, -1.0, -1.0))
+
+
+def test_follower_slot_in_the_world_and_in_the_leaders_heading_frame():
+    """A leader at (2, 3, -1) facing east (yaw 90 deg), the slot 1 m behind it."""
+    lp, east = (2.0, 3.0, -1.0), math.pi / 2
+    # World frame: 1 m south of the leader (-x), whatever its heading.
+    assert follower_slot(lp, (-1.0, 0.0, 0.0)) == (1.0, 3.0, -1.0)
+    assert follower_slot(lp, (-1.0, 0.0, 0.0), "world", east) == (1.0, 3.0, -1.0)
+    # Heading frame: 1 m behind an east-facing leader is 1 m west (-y).
+    assert follower_slot(lp, (-1.0, 0.0, 0.0), "heading", east) == pytest.approx((2.0, 2.0, -1.0))
+    # 1 m to its right (+y in its frame) is 1 m south; z is never rotated.
+    assert follower_slot(lp, (0.0, 1.0, 0.5), "heading", east) == pytest.approx((1.0, 3.0, -0.5))
+    assert follower_slot(lp, (-1.0, 0.0, 0.0), "heading", 0.0) == (1.0, 3.0, -1.0)
+    # Arrays: K samples at once, the same numbers.
+    P = np.array([lp, (0.0, 0.0, -2.0)])
+    yaw = np.array([east, math.pi])
+    np.testing.assert_allclose(follower_slot(P, (-1.0, 0.0, 0.0), "heading", yaw),
+                               [[2.0, 2.0, -1.0], [1.0, 0.0, -2.0]], atol=1e-12)
+    np.testing.assert_allclose(follower_slot(P, (-1.0, 0.0, 0.0), "world", yaw),
+                               [[1.0, 3.0, -1.0], [-1.0, 0.0, -2.0]])
+    with pytest.raises(ValueError, match="offset frame"):
+        follower_slot(lp, (-1.0, 0.0, 0.0), "body")
 
 
 # --------------------------------------------------------------------------- separation
