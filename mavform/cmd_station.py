@@ -309,10 +309,11 @@ def run(args) -> int:
 
 def _show_failsafes(err, gs, shown: int, t0: float) -> int:
     """Print the station's new failsafe events (and the vehicle's) on the terminal."""
+    from .link import vehicle_failsafe
+
     ev = gs.events
     for t, kind, text in ev[shown:]:
-        if kind == "failsafe" or (kind == "vehicle" and ("ailsafe" in text or "Geofence" in text
-                                                         or "Battery" in text)):
+        if kind == "failsafe" or (kind == "vehicle" and vehicle_failsafe(text)):
             who = gs.cfg.name if kind == "failsafe" else f"{gs.cfg.name}'s vehicle"
             err.print(f"\n[bold red]FAILSAFE[/] t={t - t0:.2f} s {who}: {text}", highlight=False)
         elif kind == "fleet":

@@ -24,6 +24,7 @@ from .analysis import analyse_folder
 from .cosim import CoSim
 from .flightlog import VehicleLogWriter, write_manifest
 from .formation import start_positions, station_configs, v_fleet
+from .link import vehicle_failsafe
 from .model import QuadParams
 from .plans import Plan, load_plan
 
@@ -240,12 +241,13 @@ def run_demo(opts: DemoOptions, progress: Callable[[float, float], None] | None 
 
 def failsafe_events(sim) -> list[dict]:
     """Every failsafe of the flight, in time order: the stations' (cause and action)
-    and the vehicles' own (their STATUSTEXT), with who and when."""
+    and the vehicles' own (their STATUSTEXT, :func:`~mavform.link.vehicle_failsafe`:
+    actions and warnings), with who and when; a vehicle's crash too."""
     out = []
     for gs in sim.stations:
         for t, kind, text in gs.events:
-            if kind == "failsafe" or (kind == "vehicle" and ("ailsafe" in text or "Crash" in text
-                                                             or "Geofence" in text)):
+            if kind == "failsafe" or (kind == "vehicle" and (vehicle_failsafe(text)
+                                                             or text.startswith("Crash"))):
                 out.append({"t": round(t, 3), "station": gs.cfg.name,
                             "by": "station" if kind == "failsafe" else "vehicle", "text": text})
     out.sort(key=lambda e: e["t"])

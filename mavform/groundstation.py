@@ -517,7 +517,7 @@ class GroundStation:
             if len(self.statustext) > 200:
                 del self.statustext[:100]
             self.event("vehicle", text)
-            if self.phase in FLYING and text.startswith(("Failsafe", "Battery critical")):
+            if self.phase in FLYING and ml.vehicle_failsafe(text) == "acted":
                 self._vehicle_fs_text = text     # acted on in the next step: land
 
     def on_bus_state(self, state) -> None:
@@ -775,7 +775,8 @@ class GroundStation:
         # The vehicle left OFFBOARD: its own failsafe acted (it said so) -> land; else a
         # pilot or another ground station switched its mode: theirs now, no LAND over them.
         elif ph in FLYING and self.mode != "OFFBOARD" and not self.killed:
-            said = [x for tt, x in self.statustext[-5:] if t - tt < 3.0 and "ailsafe" in x]
+            said = [x for tt, x in self.statustext[-5:]
+                    if t - tt < 3.0 and ml.vehicle_failsafe(x) == "acted"]
             if not said:
                 self.event("pilot", f"vehicle switched to {self.mode} by a pilot or another "
                                     "ground station: this station stops commanding (MOCAP is "

@@ -51,6 +51,39 @@ def px4_mode_name(custom_mode: int) -> str:
     return _MODE_NAMES.get((main, sub), f"MODE({main},{sub})")
 
 
+#: How a vehicle's STATUSTEXT begins when one of its failsafes acts (it leaves the
+#: station's control: holds, returns, lands or terminates) ...
+_FAILSAFE_ACTED = ("failsafe", "battery critical")
+#: ... and when it only warns (PX4's GF_ACTION = 1 "warn", a low battery).
+_FAILSAFE_WARNED = ("geofence", "battery low")
+
+
+def vehicle_failsafe(text: str) -> str | None:
+    """What a vehicle's STATUSTEXT says about its failsafes, the one place that reads it.
+
+    Parameters
+    ----------
+    text : str
+        The STATUSTEXT's text (chunks joined, NULs stripped).
+
+    Returns
+    -------
+    ``"acted"`` when a failsafe of the vehicle acted: PX4's ``"Failsafe activated: ..."``,
+    the simulator's ``"Failsafe: geofence breach, landing"`` and ``"Failsafe: vision
+    lost, landing"``, ``"Battery critical (6 %)"``; a ground station in flight then
+    stops and lands. ``"warning"`` for a failsafe condition the vehicle only reports
+    (``"Geofence: z 1.62 > 1.50"`` before or without an action, ``"Battery low
+    (14 %)"``). None for any other text (a crash, ``"Crash: ..."``, is not a failsafe).
+    Case and leading white space are ignored.
+    """
+    t = text.lstrip().lower()
+    if t.startswith(_FAILSAFE_ACTED):
+        return "acted"
+    if t.startswith(_FAILSAFE_WARNED):
+        return "warning"
+    return None
+
+
 def normalise_url(url: str) -> str:
     """PX4/MAVSDK-style URL -> pymavlink connection string.
 

@@ -30,6 +30,7 @@ import pytest
 from mavform.demo import DemoOptions, run_demo
 from mavform.faults import LinkImpairment, parse_fault, read_fleet_faults
 from mavform.flightlog import read_log
+from mavform.link import vehicle_failsafe
 from mavform.plans import DEFAULT_GEOFENCE, Plan, Waypoint
 
 NAN = math.nan
@@ -424,6 +425,8 @@ def test_geofence_breach_takes_gf_action(action, nav, text):
     v.quad.ext_force = [0.0, 0.0, 0.0]
     assert any("GF_MAX_HOR_DIST" in t for t in r.texts()), r.texts()
     assert any(f"geofence breach, {text}" in t for t in r.texts()), r.texts()
+    # What a ground station reads in it: the vehicle's failsafe acted.
+    assert any(vehicle_failsafe(t) == "acted" for t in r.texts()), r.texts()
     if action == 4:
         assert not v.armed
         return
@@ -443,6 +446,8 @@ def test_geofence_box_and_warn_only():
     v.quad.ext_force = [1.2, 0.0, 0.0]
     assert r.run(6.0, until=lambda r: any("Geofence: x" in t for t in r.texts()))
     assert v.nav == "LOITER" and v.failsafe is None      # warn only
+    said = {vehicle_failsafe(t) for t in r.texts() if "Geofence" in t}
+    assert said == {"warning"}, r.texts()
     with pytest.raises(ValueError, match="geofence"):
         from sitl.vehicle import VehicleConfig
 
