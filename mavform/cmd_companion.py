@@ -426,9 +426,9 @@ class CompanionSession:
         elif mid == _HEARTBEAT:
             if hdr.srcComponent != 1:
                 return
-            from .link import px4_mode_name
+            from .px4modes import mode_name
 
-            self.mode = px4_mode_name(m.custom_mode)
+            self.mode = mode_name(m.custom_mode)
             self.armed = bool(m.base_mode & 128)
             self.t_heartbeat = t
             self.heartbeats += 1
@@ -527,9 +527,9 @@ class CompanionSession:
         return False
 
     def _set_mode(self, name: str, control: bool = False) -> int | None:
-        from .link import PX4_MODES
+        from .px4modes import MODES
 
-        main, sub = PX4_MODES[name]
+        main, sub = MODES[name]
         base = 1 | (128 if self.armed else 0)
         return self.command(_CMD_DO_SET_MODE, [base, main, sub], control=control)
 
@@ -778,9 +778,10 @@ class CompanionSession:
                 if self._engage_tries >= 3:
                     self._stop("OFFBOARD not acknowledged after 3 requests", 1)
                     return
-                from .link import PX4_MODES, command_long
+                from .link import command_long
+                from .px4modes import MODES
 
-                main, sub = PX4_MODES["OFFBOARD"]
+                main, sub = MODES["OFFBOARD"]
                 self.acks.pop(_CMD_DO_SET_MODE, None)
                 command_long(self.mav, self.target, _CMD_DO_SET_MODE,
                              [1 | (128 if self.armed else 0), main, sub],

@@ -54,6 +54,7 @@ from dataclasses import dataclass, field
 
 from . import link as ml
 from .frames import MocapFrame, RigidBody
+from .px4modes import mode_name as px4_mode_name
 from .shaping import ReferenceShaper, ShapingLimits
 
 PHASES = ("connect", "preflight", "arming", "takeoff", "mission", "hold", "landing", "pilot",
@@ -482,7 +483,7 @@ class GroundStation:
                 return
             self.hb_t = t
             self.armed = bool(msg.base_mode & 128)
-            self.mode = ml.px4_mode_name(msg.custom_mode)
+            self.mode = px4_mode_name(msg.custom_mode)
         elif kind == "SYS_STATUS":
             self.armable = bool(msg.onboard_control_sensors_health & (1 << 28))
         elif kind == "LOCAL_POSITION_NED":

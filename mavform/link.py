@@ -22,6 +22,8 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
+from .px4modes import MODES  # noqa: E402
+
 GCS_SYSID = 245        # as MAVSDK; QGroundControl uses 255
 GCS_COMPID = 190       # MAV_COMP_ID_MISSIONPLANNER
 
@@ -31,25 +33,6 @@ IGNORE_VEL = 8 | 16 | 32
 IGNORE_ACC = 64 | 128 | 256
 IGNORE_YAW = 1024
 IGNORE_YAW_RATE = 2048
-
-PX4_MODES = {  # name -> (main, sub)
-    "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "OFFBOARD": (6, 0),
-    "STABILIZED": (7, 0), "ACRO": (5, 0), "TAKEOFF": (4, 2), "HOLD": (4, 3), "LOITER": (4, 3),
-    "MISSION": (4, 4), "RTL": (4, 5), "LAND": (4, 6),
-}
-_MODE_NAMES = {(1, 0): "MANUAL", (2, 0): "ALTCTL", (3, 0): "POSCTL", (6, 0): "OFFBOARD",
-               (7, 0): "STABILIZED", (5, 0): "ACRO", (4, 2): "TAKEOFF", (4, 3): "HOLD",
-               (4, 4): "MISSION", (4, 5): "RTL", (4, 6): "LAND", (4, 1): "READY", (3, 1): "ORBIT"}
-
-
-def px4_mode_name(custom_mode: int) -> str:
-    """Decode a PX4 HEARTBEAT custom_mode to a name such as OFFBOARD or HOLD."""
-    main = (custom_mode >> 16) & 0xFF
-    sub = (custom_mode >> 24) & 0xFF
-    if main != 4:
-        sub = 0 if main != 3 else sub
-    return _MODE_NAMES.get((main, sub), f"MODE({main},{sub})")
-
 
 #: How a vehicle's STATUSTEXT begins when one of its failsafes acts (it leaves the
 #: station's control: holds, returns, lands or terminates) ...
@@ -327,8 +310,9 @@ def arm(mav, target: int, arm: bool = True, force: bool = False) -> None:
 
 
 def set_mode(mav, target: int, name: str, armed: bool = False) -> None:
-    """DO_SET_MODE with PX4 main/sub modes (as MAVSDK sends it)."""
-    main, sub = PX4_MODES[name.upper()]
+    """DO_SET_MODE with PX4 main/sub modes (as MAVSDK sends it); ``name`` a key of
+    :data:`mavform.px4modes.MODES`."""
+    main, sub = MODES[name.upper()]
     base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (128 if armed else 0)
     command_long(mav, target, mavlink2.MAV_CMD_DO_SET_MODE, [base, main, sub])
 

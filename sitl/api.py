@@ -16,6 +16,7 @@ if TYPE_CHECKING:
     from .params import ParamStore
 
 from mavform.link import DEFAULT_ORIGIN as PX4_SITL_ORIGIN
+from mavform.px4modes import AutoSub, MainMode  # noqa: F401  (PX4's mode numbers, one table)
 
 NAN = float("nan")
 
@@ -29,29 +30,6 @@ class Result(IntEnum):
     UNSUPPORTED = 3
     FAILED = 4
     IN_PROGRESS = 5
-
-
-class MainMode(IntEnum):
-    """PX4 main modes (px4_custom_mode)."""
-
-    MANUAL = 1
-    ALTCTL = 2
-    POSCTL = 3
-    AUTO = 4
-    ACRO = 5
-    OFFBOARD = 6
-    STABILIZED = 7
-
-
-class AutoSub(IntEnum):
-    """PX4 AUTO sub-modes."""
-
-    READY = 1
-    TAKEOFF = 2
-    LOITER = 3
-    MISSION = 4
-    RTL = 5
-    LAND = 6
 
 
 class LandedState(IntEnum):

@@ -43,6 +43,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mavform.link import undo_stream_timestamp
+from mavform.px4modes import custom_mode, split_custom_mode
 
 from .api import (
     NAN,
@@ -246,11 +247,6 @@ _FTP_ERR_INVALID_SESSION, _FTP_ERR_UNKNOWN_COMMAND, _FTP_ERR_FILE_NOT_FOUND = 4,
 _NAN3 = (NAN, NAN, NAN)
 _NAN21 = (NAN,) * 21
 _MAG_NED = (0.21, 0.015, 0.43)  # gauss, a plausible Zurich field for HIGHRES_IMU
-
-
-def custom_mode(main: int, sub: int) -> int:
-    """PX4 ``union px4_custom_mode``: main mode in bits 16-23, sub mode in 24-31."""
-    return ((int(main) & 0xFF) << 16) | ((int(sub) & 0xFF) << 24)
 
 
 def _quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple:
@@ -1751,8 +1747,7 @@ class Autopilot:
         if m.target_system != self.sysid:
             self.ignored += 1
             return
-        cm = m.custom_mode
-        main, sub = (cm >> 16) & 0xFF, (cm >> 24) & 0xFF
+        main, sub = split_custom_mode(m.custom_mode)
         result, reason = self._do_set_mode(t, float(m.base_mode), float(main), float(sub))
         result = _i(float(result), int(Result.FAILED), 0, 255)
         self._cmd_epoch += 1

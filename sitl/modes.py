@@ -1,7 +1,8 @@
 """PX4's navigation states as the simulated commander flies them: one table.
 
-Each state has its PX4 main/sub mode (the HEARTBEAT ``custom_mode``; DESCEND shows
-as AUTO.LAND and TERMINATION as MANUAL, as PX4 reports them), the name PX4 prints
+Each state has its PX4 main/sub mode (the HEARTBEAT ``custom_mode``, from the one
+table of PX4's mode numbers, :mod:`mavform.px4modes`; DESCEND shows as AUTO.LAND and
+TERMINATION as MANUAL, as PX4 reports them), the name PX4 prints
 in a refusal (``commander/Commander.cpp`` ``nav_state_names``), and what it needs
 to run, read from PX4 release/1.15 ``commander/ModeUtil/mode_requirements.cpp``
 (multicopter rows). The simulator has one position estimate, so PX4's
@@ -24,7 +25,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .api import AutoSub, MainMode
+from mavform.px4modes import MODES, AutoSub, MainMode  # noqa: F401  (AutoSub, MainMode: re-exported)
 
 
 @dataclass(frozen=True)
@@ -44,19 +45,23 @@ class NavState:
     prevent_arming: bool = False
 
 
+def _state(name: str, mode: str, label: str, **needs: bool) -> NavState:
+    """State ``name`` shown on MAVLink as PX4 mode ``mode`` (a key of ``MODES``)."""
+    main, sub = MODES[mode]
+    return NavState(name, main, sub, label, **needs)
+
+
 _STATES = (
-    NavState("POSCTL", MainMode.POSCTL, 0, "Position", position=True, manual=True),
-    NavState("OFFBOARD", MainMode.OFFBOARD, 0, "Offboard", offboard=True),
-    NavState("LOITER", MainMode.AUTO, AutoSub.LOITER, "Hold", position=True,
-             global_position=True),
-    NavState("MISSION", MainMode.AUTO, AutoSub.MISSION, "Mission", position=True,
-             global_position=True, mission=True),
-    NavState("TAKEOFF", MainMode.AUTO, AutoSub.TAKEOFF, "Takeoff", position=True),
-    NavState("LAND", MainMode.AUTO, AutoSub.LAND, "Land", position=True, prevent_arming=True),
-    NavState("RTL", MainMode.AUTO, AutoSub.RTL, "Return", position=True, global_position=True,
-             home=True, prevent_arming=True),
-    NavState("DESCEND", MainMode.AUTO, AutoSub.LAND, "Descend", prevent_arming=True),
-    NavState("TERMINATION", MainMode.MANUAL, 0, "Termination", prevent_arming=True),
+    _state("POSCTL", "POSCTL", "Position", position=True, manual=True),
+    _state("OFFBOARD", "OFFBOARD", "Offboard", offboard=True),
+    _state("LOITER", "HOLD", "Hold", position=True, global_position=True),
+    _state("MISSION", "MISSION", "Mission", position=True, global_position=True, mission=True),
+    _state("TAKEOFF", "TAKEOFF", "Takeoff", position=True),
+    _state("LAND", "LAND", "Land", position=True, prevent_arming=True),
+    _state("RTL", "RTL", "Return", position=True, global_position=True, home=True,
+           prevent_arming=True),
+    _state("DESCEND", "LAND", "Descend", prevent_arming=True),
+    _state("TERMINATION", "MANUAL", "Termination", prevent_arming=True),
 )
 
 #: Navigation state name -> :class:`NavState`.
