@@ -28,8 +28,6 @@ in. NED world frame, SI units, radians.
 * :class:`Geofence` clamps setpoints into a box; :func:`preflight_check` and
   :func:`preflight_fleet` check a plan and its followers' offset paths against the
   geofence, the MOCAP capture volume and the separation before flight.
-* :func:`build_fleet_planners` makes, from a fleet file, one :class:`VehiclePlanner`
-  per vehicle (planner + separation + geofence), chains included.
 """
 
 from __future__ import annotations
@@ -38,7 +36,7 @@ import bisect
 import dataclasses
 import itertools
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -52,7 +50,6 @@ from .plans import (
     Box,
     Fleet,
     Plan,
-    VehicleSpec,
 )
 
 Vec3 = tuple[float, float, float]
@@ -61,15 +58,12 @@ TWO_PI = 2.0 * math.pi
 
 __all__ = [
     "Box",
-    "FleetPlanner",
     "FollowerPlanner",
     "Geofence",
     "PathSamples",
     "SeparationFilter",
     "Setpoint",
-    "VehiclePlanner",
     "WaypointPlanner",
-    "build_fleet_planners",
     "follower_slot",
     "preflight_check",
     "preflight_fleet",
@@ -1335,140 +1329,3 @@ def preflight_fleet(fleet: Fleet, plan: Plan | None = None, dt: float = 0.02) ->
                 problems.append(f"vehicles '{starts[i][0]}' and '{starts[j][0]}' start "
                                 f"{dist:.3f} m apart (< {fleet.min_distance:.3f} m)")
     return problems
-
-
-# --------------------------------------------------------------------------- fleets
-
-
-class VehiclePlanner:
-    """Everything one ground station plans for its vehicle.
-
-    ``on_frame(frame)`` feeds it the MOCAP frame (own body, the followed body, every
-    other body for separation); ``step(t)`` returns the planner's setpoint passed
-    through the separation filter (against every other body of the fleet) and the
-    geofence.
-
-    Attributes
-    ----------
-    spec : VehicleSpec
-    planner : WaypointPlanner or FollowerPlanner or None
-        A leader's WaypointPlanner is built at the first step (from ``spec.start``,
-        else the own body's position if known, else the plan's first waypoint).
-    """
-
-    def __init__(self, spec: VehicleSpec, *, plan: Plan | None = None,
-                 follower: FollowerPlanner | None = None, leader_body: int | None = None,
-                 other_bodies: Iterable[int] = (), separation: SeparationFilter | None = None,
-                 geofence: Geofence | None = None, t0: float | None = None):
-        if spec.is_leader and plan is None:
-            raise ValueError(f"vehicle '{spec.name}': a leader needs a plan")
-        self.spec = spec
-        self.plan = plan
-        self.planner: WaypointPlanner | FollowerPlanner | None = follower
-        self.leader_body = leader_body
-        self.other_bodies = tuple(b for b in other_bodies if b != spec.body)
-        self.separation = separation
-        self.geofence = geofence
-        self._t0 = t0
-        self.own: tuple[float, Vec3, float] | None = None
-        self.others: dict[int, tuple[float, Vec3]] = {}
-        self.stale_after = 1.0
-
-    def update_body(self, t: float, body: int, pos: Sequence[float], yaw: float | None = None) -> None:
-        """Feed one body's pose: capture time ``t`` (s), ``pos`` NED (m), ``yaw`` (rad)."""
-        p = _finite_pos(pos)
-        if p is None:
-            return
-        if body == self.spec.body:
-            self.own = (t, p, yaw if yaw is not None else 0.0)
-            if isinstance(self.planner, FollowerPlanner):
-                self.planner.update_own(t, p, yaw)
-        if body == self.leader_body and isinstance(self.planner, FollowerPlanner):
-            self.planner.update_leader(t, p, yaw)
-        if body in self.other_bodies:
-            self.others[body] = (t, p)
-
-    def on_frame(self, frame) -> None:
-        """Feed a :class:`mavform.frames.MocapFrame` (invalid bodies are skipped)."""
-        for bid in {self.spec.body, self.leader_body, *self.other_bodies}:
-            if bid is None:
-                continue
-            b = frame.body(bid)
-            if b is not None:
-                self.update_body(frame.t_capture, bid, b.pos, b.yaw)
-
-    def step(self, t: float) -> Setpoint:
-        """Planner -> separation -> geofence at time ``t`` (s)."""
-        if self.planner is None:
-            start = self.spec.start or (self.own[1] if self.own is not None else None)
-            yaw = self.own[2] if (self.own is not None and self.spec.start is None) else None
-            self.planner = WaypointPlanner(self.plan, start=start, start_yaw=yaw,  # type: ignore[arg-type]
-                                           t0=self._t0)
-        sp = self.planner.step(t)
-        if self.separation is not None:
-            own = self.own[1] if self.own is not None else None
-            # A body unseen for a moment is still avoided where it was last seen, for
-            # ``stale_after`` seconds.
-            qs = {b: p for b, (tb, p) in self.others.items() if t - tb <= self.stale_after}
-            vel = None
-            if (isinstance(self.planner, FollowerPlanner) and self.leader_body in qs
-                    and not self.planner.leader_lost(t)):
-                # The followed body's velocity from the follower's own filter: the same
-                # estimate the setpoint was fed forward with, so formation flight shows
-                # no spurious closing speed.
-                vel = {self.leader_body: self.planner.leader_estimate(t)[1]}
-            sp = self.separation.apply(t, sp, own, qs, vel)
-        if self.geofence is not None:
-            sp = self.geofence.apply(sp)
-        return sp
-
-
-def build_fleet_planners(fleet: Fleet, plan: Plan | None = None, *, t0: float | None = None,
-                         separation: bool = True, geofence: bool = True,
-                         **follower_options) -> dict[str, VehiclePlanner]:
-    """One :class:`VehiclePlanner` per vehicle of ``fleet``, by name.
-
-    Leaders fly their plan (``plan`` overrides the fleet's); followers get a
-    :class:`FollowerPlanner` on the body of the vehicle they follow (a leader or
-    another follower: chains work), with their offset and offset frame, and
-    ``follower_options`` (e.g. ``latency``, ``timeout``). With ``separation`` each
-    vehicle avoids every other body of the fleet (the fleet's ``min_distance`` and
-    ``margin``); with ``geofence`` setpoints are clamped into the fleet's geofence.
-    """
-    bodies = [v.body for v in fleet.vehicles]
-    out: dict[str, VehiclePlanner] = {}
-    for v in fleet.order():
-        sep = SeparationFilter(fleet.min_distance, fleet.margin) if separation else None
-        fence = Geofence(fleet.fence) if geofence else None
-        if v.is_leader:
-            p = plan or fleet.plans.get(v.name)
-            if p is None:
-                raise ValueError(f"{fleet.source}: vehicle '{v.name}': leader has no plan "
-                                 "(set vehicle.plan or fleet.plan, or pass one)")
-            out[v.name] = VehiclePlanner(v, plan=p, other_bodies=bodies, separation=sep,
-                                         geofence=fence, t0=t0)
-        else:
-            lead = fleet.vehicle(v.follows)  # type: ignore[arg-type]
-            fp = FollowerPlanner(v.offset, v.offset_frame, start=v.start,  # type: ignore[arg-type]
-                                 **follower_options)
-            out[v.name] = VehiclePlanner(v, follower=fp, leader_body=lead.body,
-                                         other_bodies=bodies, separation=sep, geofence=fence)
-    return out
-
-
-class FleetPlanner:
-    """All vehicles' planners in one process (the co-simulation, or one laptop).
-
-    Parameters are those of :func:`build_fleet_planners`.
-    """
-
-    def __init__(self, fleet: Fleet, plan: Plan | None = None, **kw):
-        self.fleet = fleet
-        self.vehicles = build_fleet_planners(fleet, plan, **kw)
-
-    def on_frame(self, frame) -> None:
-        for vp in self.vehicles.values():
-            vp.on_frame(frame)
-
-    def step(self, t: float) -> dict[str, Setpoint]:
-        return {name: vp.step(t) for name, vp in self.vehicles.items()}

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -82,6 +83,19 @@ def test_five_vehicles_in_a_v_fly_without_collision(tmp_path):
     assert s["vehicles"] == 5 and s["collisions"] == 0
     assert s["min_separation_m"] >= 0.6
     assert s["follower_rms_m"] <= 0.10
+
+
+def test_a_chain_of_three_flies_through_its_ground_stations(tmp_path):
+    """examples/fleet-chain3.toml: C follows B follows A, heading-frame offsets; each
+    follower's error is against the vehicle it follows (measured 0.017 m RMS for B,
+    0.027 m for C, seeds 2 and 5; neighbours 0.75 m apart at the closest)."""
+    fleet = Path(__file__).resolve().parents[1] / "examples" / "fleet-chain3.toml"
+    s = run_demo(DemoOptions(fleet=str(fleet), duration=35.0, out=str(tmp_path), plots=False,
+                             seed=2))
+    assert s["vehicles"] == 3 and s["collisions"] == 0 and s["failsafes"] == []
+    assert s["station_errors"] == {} and s["min_separation_m"] >= 0.7
+    per = json.loads((tmp_path / "results.json").read_text())["per_vehicle"]
+    assert per["B"]["formation"]["rms_m"] <= 0.05 and per["C"]["formation"]["rms_m"] <= 0.06
 
 
 def test_the_pair_flies_from_boot_as_stock_px4_rules_demand(tmp_path):

@@ -17,13 +17,11 @@ from hypothesis import strategies as st
 
 from mavform.frames import MocapFrame, RigidBody
 from mavform.planning import (
-    FleetPlanner,
     FollowerPlanner,
     Geofence,
     SeparationFilter,
     Setpoint,
     WaypointPlanner,
-    build_fleet_planners,
     follower_slot,
     preflight_check,
     preflight_fleet,
@@ -540,33 +538,53 @@ def test_preflight_fleet_catches_a_chain_that_leaves_the_volume(tmp_path):
 # --------------------------------------------------------------------------- fleets
 
 
-def fly_fleet(fleet, seconds=None, seed=3):
-    """Every vehicle a DI; MOCAP frames of all bodies at 50 Hz, 10 ms late."""
+def _yaw_quat(yaw):
+    return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+
+
+def fly_fleet(fleet, plan=None, seconds=None, seed=3):
+    """A fleet's planners as its ground stations run them, without the stations: the
+    leader's WaypointPlanner, each follower's FollowerPlanner fed the MOCAP of the
+    vehicle it follows (a leader or a follower: chains) and its own. Every vehicle a DI
+    that holds its setpoint's heading; MOCAP frames of all bodies at 50 Hz, 10 ms late.
+    Returns the vehicles, the least distance between two, each follower's largest
+    distance from its slot (after 2 s) and the setpoint flags seen."""
     rng = np.random.default_rng(seed)
-    fp = FleetPlanner(fleet, t0=0.0)
+    lead = fleet.leaders[0]
+    plan = plan or fleet.plans[lead.name]
+    planners = {v.name: (WaypointPlanner(plan, start=v.start, t0=0.0) if v.is_leader else
+                         FollowerPlanner(v.offset, v.offset_frame, start=v.start))
+                for v in fleet.vehicles}
     veh = {v.name: DoubleIntegrator(v.start) for v in fleet.vehicles}
+    yaw = {v.name: plan.yaw_of(0) for v in fleet.vehicles}
     body = {v.name: v.body for v in fleet.vehicles}
-    duration = seconds or WaypointPlanner(fleet.plans[fleet.leaders[0].name]).duration + 2.0
+    duration = seconds or WaypointPlanner(plan).duration + 2.0
     dt = 0.002
     every = int(0.02 / dt)
-    pending, sps, dmin, err = [], {}, 9.0, {v.name: [] for v in fleet.vehicles}
+    pending, sps, dmin, err = [], {}, 9.0, {v.name: [] for v in fleet.vehicles if not v.is_leader}
     flags = set()
     seq = 0
     for k in range(int(duration / dt)):
         t = k * dt
         if k % every == 0:
             bodies = {body[n]: RigidBody(body[n], tuple(x + rng.normal(0, MOCAP_SIGMA)
-                                                        for x in d.p))
+                                                        for x in d.p), _yaw_quat(yaw[n]))
                       for n, d in veh.items()}
             pending.append(MocapFrame(seq, t, bodies, t + MOCAP_LATENCY))
             seq += 1
         while pending and pending[0].t_received <= t + 1e-12:
-            fp.on_frame(pending.pop(0))
+            f = pending.pop(0)
+            for v in fleet.vehicles:
+                if not v.is_leader:
+                    up, own = f.body(body[v.follows]), f.body(v.body)
+                    planners[v.name].update_leader(f.t_capture, up.pos, up.yaw)
+                    planners[v.name].update_own(f.t_capture, own.pos, own.yaw)
         if k % every == 0:
-            sps = fp.step(t)
+            sps = {n: pl.step(t) for n, pl in planners.items()}
+            yaw.update({n: sp.yaw for n, sp in sps.items()})
             if t > 0.1:             # followers hold until the first frame arrives
-                for n, s in sps.items():
-                    flags.update(s.flags)
+                for sp in sps.values():
+                    flags.update(sp.flags)
         for n, d in veh.items():
             d.step(sps[n], dt)
         ps = list(veh.values())
@@ -576,33 +594,41 @@ def fly_fleet(fleet, seconds=None, seed=3):
         if t > 2.0:
             for v in fleet.vehicles:
                 if not v.is_leader:
-                    up = veh[v.follows].p
-                    o = v.offset
-                    err[v.name].append(math.dist(veh[v.name].p, [up[i] + o[i] for i in range(3)]))
-    return fp, veh, dmin, {n: max(e) for n, e in err.items() if e}, flags
+                    slot = follower_slot(veh[v.follows].p, v.offset, v.offset_frame, yaw[v.follows])
+                    err[v.name].append(math.dist(veh[v.name].p, slot))
+    return veh, dmin, {n: max(e) for n, e in err.items()}, flags
 
 
 def test_chain_of_three_flies_the_box_in_formation():
     fleet = load_fleet(EXAMPLES / "fleet-chain3.toml")
-    vp = build_fleet_planners(fleet)
-    assert vp["C"].leader_body == fleet.vehicle("B").body
-    assert vp["B"].leader_body == fleet.vehicle("A").body
-    assert isinstance(vp["A"].plan, Plan) and vp["A"].planner is None
-    _, veh, dmin, err, flags = fly_fleet(fleet)
+    veh, dmin, err, flags = fly_fleet(fleet)
     assert dmin > 0.75
-    # Neighbours 0.81 m apart sit inside the separation filter's shell (0.75..1.0 m):
-    # it bends the brief closing speeds at the corners, a few cm at most.
     assert err["B"] < 0.05 and err["C"] < 0.05
-    assert "leader_lost" not in flags and "fenced" not in flags
+    assert "leader_lost" not in flags
     assert veh["A"].p == pytest.approx([0.0, 0.0, -1.0], abs=0.01)
     assert veh["C"].p == pytest.approx([-1.1, 0.0, -1.0], abs=0.02)
 
 
+def test_a_heading_chain_turns_with_its_leader():
+    """A turns on the spot to face east: B keeps (-0.55, 0.6) in A's heading frame, C
+    (-0.55, -0.6) in B's (B flies A's heading), so C ends 1.1 m west of A."""
+    fleet = load_fleet(EXAMPLES / "fleet-chain3.toml")
+    turn = Plan((Waypoint((0.0, 0.0, -1.0)), Waypoint((0.0, 0.0, -1.0), yaw=math.pi / 2)),
+                hold=3.0)
+    veh, dmin, err, flags = fly_fleet(fleet, turn)
+    # The slots swing at up to 0.64 m/s (45 deg/s at 0.81 m) and the followers estimate
+    # the heading from MOCAP: measured 0.17 m (B) and 0.19 m (C) behind at worst.
+    assert dmin > 0.7 and "leader_lost" not in flags
+    assert err["B"] < 0.25 and err["C"] < 0.25
+    assert veh["B"].p == pytest.approx([-0.6, -0.55, -1.0], abs=0.02)
+    assert veh["C"].p == pytest.approx([0.0, -1.1, -1.0], abs=0.02)
+
+
 def test_v5_flies_the_box_in_formation():
     fleet = load_fleet(EXAMPLES / "fleet-v5.toml")
-    _, veh, dmin, err, flags = fly_fleet(fleet)
+    veh, dmin, err, flags = fly_fleet(fleet)
     assert dmin > 0.75
     assert max(err.values()) < 0.03
-    assert "fenced" not in flags and "leader_lost" not in flags
+    assert "leader_lost" not in flags
     assert all(veh[v.name].p == pytest.approx([v.offset[0], v.offset[1], -1.0], abs=0.02)
                for v in fleet.vehicles if not v.is_leader)
