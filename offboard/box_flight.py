@@ -19,7 +19,6 @@ Ctrl-C or any error lands the vehicle. Exit status: 0 done, 1 error, 130 interru
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import dataclasses
 import json
@@ -27,7 +26,7 @@ import math
 import sys
 
 import common
-from common import DEFAULT_URL, ScriptError, say
+from common import ScriptError, say
 
 NAME = "box_flight"
 STATE: dict = {}
@@ -87,40 +86,26 @@ async def fly_plan(off, tel, plan, rate: float, clock: common.PlanClock, name: s
 
 
 async def run(args) -> None:
-    from mavsdk.asyncio.plugins.action import ActionAsync
-    from mavsdk.asyncio.plugins.offboard import OffboardAsync
-    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
-
     plan = load_plan(args.plan, args.half)
     clock = common.PlanClock(args.sim_speed)
-    sdk, system = await common.connect(args.connect, args.timeout, NAME, args.signing_key)
-    STATE.update(sdk=sdk, system=system)
-    action, tel, off = ActionAsync(system), TelemetryAsync(system), OffboardAsync(system)
-    await common.wait_ready(tel, args.timeout * 3, NAME)
+    _sdk, _system, action, tel, off = await common.open_vehicle(args, NAME, STATE)
     ground, _ = await common.position_velocity(tel)
     first_z = plan.waypoints[0].pos[2]
     await common.arm_and_takeoff(off, action, tel, max(0.3, ground[2] - first_z), 30.0, NAME)
     await fly_plan(off, tel, plan, args.rate, clock, NAME)
     # Land straight from OFFBOARD: no Hold in between (a MOCAP-only PX4 without an
     # origin refuses Hold; Land needs only the local position).
-    await common.land_and_wait(action, tel, name=NAME)
-    sdk.destroy()
-    STATE.clear()
+    await common.land_and_release(action, tel, NAME, STATE)
     if args.json:
         print(json.dumps({"plan": plan.name, "waypoints": len(plan.waypoints), "done": True}))
 
 
 async def abort(why: str) -> None:
-    system = STATE.get("system")
-    if system is not None:
-        await common.abort_land(system, NAME, why)
-        STATE["sdk"].destroy()
+    await common.abort_vehicle(STATE, NAME, why)
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--connect", default=DEFAULT_URL, metavar="URL", help="MAVSDK connection URL")
+    p = common.script_parser(__doc__)
     p.add_argument("--plan", default="box", metavar="NAME|FILE",
                    help="built-in plan (box, hover) or a plan file (TOML)")
     p.add_argument("--half", action="store_true", help="only the first four waypoints")

@@ -17,10 +17,14 @@ safety path in one place:
   (it has no global position; MAVSDK's ``health_all_ok`` would wait forever).
 * :func:`arm_and_takeoff` arms the way such a PX4 allows: a setpoint, OFFBOARD,
   arm, then a climb in OFFBOARD (never AUTO.TAKEOFF, never arming in Hold).
+* :func:`script_parser`, :func:`open_vehicle`, :func:`land_and_release` and
+  :func:`abort_vehicle` are the one-vehicle scripts' shared frame: the parser with
+  ``--connect``, connect + plugins + readiness, the landing at the end, the abort.
 """
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import math
 import signal
@@ -228,6 +232,50 @@ async def abort_land(system, name: str, why: str) -> None:
     await land_and_wait(action, tel, name=name)
 
 
+def script_parser(doc: str, connect_help: str | None = "MAVSDK connection URL"):
+    """A script's parser: the first paragraph of its docstring ``doc`` as the description,
+    defaults in the help and, unless ``connect_help`` is None, ``--connect URL``."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    if connect_help is not None:
+        p.add_argument("--connect", default=DEFAULT_URL, metavar="URL", help=connect_help)
+    return p
+
+
+async def open_vehicle(args, name: str, state: dict) -> tuple:
+    """Connect to ``args.connect`` (``args.timeout``, ``args.signing_key``), remember the
+    link in ``state`` (``sdk``, ``system``: what :func:`abort_vehicle` lands), and wait
+    up to 3 x ``args.timeout`` for a local position. Returns ``(sdk, system, action,
+    telemetry, offboard)``; keep the Offboard plugin referenced while flying on it (it
+    re-sends the last setpoint at 20 Hz; a collected plugin stops: offboard loss)."""
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.offboard import OffboardAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+    sdk, system = await connect(args.connect, args.timeout, name, args.signing_key)
+    state.update(sdk=sdk, system=system)
+    action, tel, off = ActionAsync(system), TelemetryAsync(system), OffboardAsync(system)
+    await wait_ready(tel, args.timeout * 3, name)
+    return sdk, system, action, tel, off
+
+
+async def land_and_release(action, tel, name: str, state: dict) -> None:
+    """The end of a flight from :func:`open_vehicle`: land, wait for the disarm, let go
+    of the link and forget it (nothing left for :func:`abort_vehicle`)."""
+    await land_and_wait(action, tel, name=name)
+    state["sdk"].destroy()
+    state.clear()
+
+
+async def abort_vehicle(state: dict, name: str, why: str) -> None:
+    """The abort of a script that connected with :func:`open_vehicle`: land the vehicle
+    in ``state`` (if any, and if in the air) and let go of the link."""
+    system = state.get("system")
+    if system is not None:
+        await abort_land(system, name, why)
+        state["sdk"].destroy()
+
+
 def deg(rad: float) -> float:
     return math.degrees(rad)
 
@@ -288,8 +336,6 @@ class PlanClock:
 
 def vec3(text: str) -> tuple[float, float, float]:
     """argparse type: X,Y,Z."""
-    import argparse
-
     try:
         v = tuple(float(c) for c in text.split(","))
     except ValueError:

@@ -29,13 +29,12 @@ Exit status: 0 done, 1 error, 3 the vehicle left OFFBOARD on its own, 130 interr
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import sys
 
 import common
-from common import DEFAULT_URL, ScriptError, say
+from common import ScriptError, say
 
 NAME = "companion_lqr"
 STATE: dict = {}
@@ -47,10 +46,6 @@ def mavlink_url(url: str) -> str:
 
 
 async def run(args) -> None:
-    from mavsdk.asyncio.plugins.action import ActionAsync
-    from mavsdk.asyncio.plugins.offboard import OffboardAsync
-    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
-
     from mavform.cmd_companion import CompanionConfig, CompanionSession
 
     cfg = CompanionConfig(
@@ -64,11 +59,7 @@ async def run(args) -> None:
         raise ScriptError(str(exc)) from None
 
     # Phase 1: MAVSDK takes off.
-    sdk, system = await common.connect(args.connect, args.timeout, NAME, args.signing_key)
-    STATE.update(sdk=sdk, system=system)
-    action, tel = ActionAsync(system), TelemetryAsync(system)
-    await common.wait_ready(tel, args.timeout * 3, NAME)
-    off = OffboardAsync(system)
+    sdk, _system, action, tel, off = await common.open_vehicle(args, NAME, STATE)
     ground = await common.arm_and_takeoff(off, action, tel, args.altitude, 30.0, NAME)
     # Hold while the link changes hands (MAVSDK's setpoints stop with it). A MOCAP-only
     # PX4 has Hold only with an origin: mocap_forward.py sends one.
@@ -108,19 +99,13 @@ async def abort(why: str) -> None:
         if STATE.get("summary") is not None and "--json" in sys.argv:
             print(json.dumps(STATE["summary"]))
         return
-    system = STATE.get("system")
-    if system is not None:
-        await common.abort_land(system, NAME, why)
-        STATE["sdk"].destroy()
+    await common.abort_vehicle(STATE, NAME, why)
 
 
 def parse_args(argv=None):
     from mavform.cmd_companion import _ints, _vec
 
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--connect", default=DEFAULT_URL, metavar="URL",
-                   help="MAVLink URL, used by MAVSDK and then by the companion")
+    p = common.script_parser(__doc__, "MAVLink URL, used by MAVSDK and then by the companion")
     p.add_argument("--output", choices=("motors", "rates"), default="rates",
                    help="rates: SET_ATTITUDE_TARGET (stock PX4); motors: the simulator's "
                         "SET_ACTUATOR_CONTROL_TARGET mode")

@@ -25,7 +25,6 @@ any error lands both. Exit status: 0 done, 1 error, 130 interrupted.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import math
@@ -186,8 +185,7 @@ async def abort(why: str) -> None:
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = common.script_parser(__doc__, connect_help=None)
     p.add_argument("--leader", default="udpin://0.0.0.0:14540", metavar="URL")
     p.add_argument("--follower", default="udpin://0.0.0.0:14541", metavar="URL")
     p.add_argument("--offset", type=common.vec3, default=(-1.0, 0.0, 0.0), metavar="X,Y,Z",

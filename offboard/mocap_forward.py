@@ -36,7 +36,6 @@ position-loss failsafe acts on it. Exit status: 0 done, 1 error, 130 interrupted
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import math
@@ -44,7 +43,7 @@ import sys
 import time
 
 import common
-from common import DEFAULT_URL, ScriptError, say
+from common import ScriptError, say
 
 from mavform.link import DEFAULT_ORIGIN
 
@@ -234,9 +233,7 @@ def _origin(text: str):
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--connect", default=DEFAULT_URL, metavar="URL", help="MAVSDK connection URL")
+    p = common.script_parser(__doc__)
     p.add_argument("--source", default="bus", metavar="bus|motioncapture:SYSTEM:HOST")
     p.add_argument("--bus", default="mqtt://127.0.0.1:1883", metavar="URL",
                    help="--source bus: the MQTT broker of the mavform bus")

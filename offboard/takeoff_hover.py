@@ -13,29 +13,21 @@ up and leaves it to PX4's failsafes). Exit status: 0 done, 1 error, 130 interrup
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import math
 import sys
 
 import common
-from common import DEFAULT_URL, ScriptError, say
+from common import ScriptError, say
 
 NAME = "takeoff_hover"
 STATE: dict = {}
 
 
 async def run(args) -> None:
-    from mavsdk.asyncio.plugins.action import ActionAsync
-    from mavsdk.asyncio.plugins.offboard import OffboardAsync
-    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
-
-    sdk, system = await common.connect(args.connect, args.timeout, NAME, args.signing_key)
-    STATE.update(sdk=sdk, system=system)
     # Keep the Offboard plugin alive while hovering: it re-sends the last setpoint at
     # 20 Hz (a plugin object that is collected stops streaming: offboard loss).
-    action, tel, off = ActionAsync(system), TelemetryAsync(system), OffboardAsync(system)
-    await common.wait_ready(tel, args.timeout * 3, NAME)
+    _sdk, _system, action, tel, off = await common.open_vehicle(args, NAME, STATE)
     ground = await common.arm_and_takeoff(off, action, tel, args.altitude, 30.0, NAME)
     target = (ground[0], ground[1], ground[2] - args.altitude)
     say(NAME, f"hovering {args.hover:g} s at ({target[0]:.2f}, {target[1]:.2f}, {target[2]:.2f})")
@@ -57,23 +49,15 @@ async def run(args) -> None:
         if now >= t_end:
             break
     say(NAME, f"worst hover error {worst * 100:.1f} cm")
-    await common.land_and_wait(action, tel, name=NAME)
-    sdk.destroy()
-    STATE.clear()
+    await common.land_and_release(action, tel, NAME, STATE)
 
 
 async def abort(why: str) -> None:
-    system = STATE.get("system")
-    if system is not None:
-        await common.abort_land(system, NAME, why)
-        STATE["sdk"].destroy()
+    await common.abort_vehicle(STATE, NAME, why)
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--connect", default=DEFAULT_URL, metavar="URL",
-                   help="MAVSDK connection URL (udpin://, udpout://, serial://)")
+    p = common.script_parser(__doc__, "MAVSDK connection URL (udpin://, udpout://, serial://)")
     p.add_argument("--altitude", type=float, default=1.0, metavar="M",
                    help="takeoff height above the ground (m)")
     p.add_argument("--hover", type=float, default=10.0, metavar="S", help="hover time (s)")
