@@ -892,20 +892,11 @@ class SeparationFilter:
         if self._sides:
             for key in list(self._sides):
                 if key not in keys:
-                    since = self._far_since.setdefault(key, t)
-                    if t - since >= self.release_time:
-                        del self._sides[key]
-                        del self._far_since[key]
+                    self._release_side(key, t)
         R = self.min_distance + self.margin          # self.radius
         d = sp.pos
         vd = sp.vel
-        dt = 0.0 if self._t is None else t - self._t
-        if self._c is None or not (0.0 <= dt <= 0.5):
-            start = _finite_pos(own_pos) if own_pos is not None else None
-            self._c = list(start if start is not None and qs else d)
-            dt = 0.0
-        self._t = t
-        c = self._push(self._c, keys, qs, R)
+        c, dt = self._carrot(t, d, own_pos, keys, qs, R)
         # Catch-up velocity towards the desired point.
         g = [d[0] - c[0], d[1] - c[1], d[2] - c[2]]
         gain = self.gain
@@ -920,72 +911,109 @@ class SeparationFilter:
             range(len(qs))
         far = R + max(self.influence, self.horizon * self.max_speed * 2.0)
         for j in order:
-            q = qs[j]
-            key = keys[j]
-            r = [c[0] - q[0], c[1] - q[1], c[2] - q[2]]
-            rho = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
-            if rho >= far:
-                if key in self._sides:
-                    since = self._far_since.setdefault(key, t)
-                    if t - since >= self.release_time:
-                        del self._sides[key]
-                        del self._far_since[key]
-                continue
-            self._far_since.pop(key, None)
-            e_in = [-r[0] / rho, -r[1] / rho, -r[2] / rho]    # unit, towards the other
-            vq = vqs[j]
-            vrel = [u[0] - vq[0], u[1] - vq[1], u[2] - vq[2]]
-            # closing speed (m/s); sum()'s order, from 0.0
-            appr = 0.0 + vrel[0] * e_in[0] + vrel[1] * e_in[1] + vrel[2] * e_in[2]
-            if appr <= 1e-9:
-                continue
-            shell = max(self.influence, self.horizon * appr)
-            if rho >= R + shell:
-                continue
-            k = min(max((rho - R) / shell, 0.0), 1.0)
-            # Fraction of the approach to remove: 0 at the shell's edge, 1 on the
-            # sphere; faded in over closing speeds of [db, 2 db] so MOCAP noise on a
-            # body at the edge of the shell does not disturb the setpoint.
-            f = (1.0 - k) * min(max((appr - self.deadband) / self.deadband, 0.0), 1.0)
-            if f <= 0.0:
-                continue
-            vt = [vrel[i] - appr * e_in[i] for i in range(3)]
-            # The side vector: horizontal, to the right of the line of sight.
-            h = math.hypot(e_in[0], e_in[1])
-            if h > 1e-6:
-                right = [-e_in[1] / h, e_in[0] / h, 0.0]
+            bend = self._go_round(t, keys[j], qs[j], vqs[j], c, d, u, R, far)
+            if bend is not None:
+                u, f = bend
+                bent = True
+                keep = min(keep, 1.0 - f)
+        return self._advance(sp, c, u, g, dt, keys, qs, R, bent, keep)
+
+    def _release_side(self, key, t: float) -> None:
+        """Forget the encounter side of ``key`` once it has been away ``release_time``."""
+        since = self._far_since.setdefault(key, t)
+        if t - since >= self.release_time:
+            del self._sides[key]
+            del self._far_since[key]
+
+    def _carrot(self, t: float, d, own_pos, keys: list, qs: list[Vec3], R: float):
+        """``(carrot, dt)``: the carrot pushed out of every body, and the time since the
+        last call (0 when the carrot (re)starts: at ``own_pos`` near bodies, else at the
+        desired point ``d``; after a gap of more than 0.5 s or a step back in time)."""
+        dt = 0.0 if self._t is None else t - self._t
+        if self._c is None or not (0.0 <= dt <= 0.5):
+            start = _finite_pos(own_pos) if own_pos is not None else None
+            self._c = list(start if start is not None and qs else d)
+            dt = 0.0
+        self._t = t
+        return self._push(self._c, keys, qs, R), dt
+
+    def _go_round(self, t: float, key, q, vq, c: list[float], d, u: list[float], R: float,
+                  far: float):
+        """``(u, f)``: the carrot's velocity ``u`` bent around the body ``key`` at ``q``
+        (velocity ``vq``), with ``f`` the fraction of the approach removed; None when
+        the body is too far or not approached."""
+        r = [c[0] - q[0], c[1] - q[1], c[2] - q[2]]
+        rho = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+        if rho >= far:
+            if key in self._sides:
+                self._release_side(key, t)
+            return None
+        self._far_since.pop(key, None)
+        e_in = [-r[0] / rho, -r[1] / rho, -r[2] / rho]    # unit, towards the other
+        vrel = [u[0] - vq[0], u[1] - vq[1], u[2] - vq[2]]
+        # closing speed (m/s); sum()'s order, from 0.0
+        appr = 0.0 + vrel[0] * e_in[0] + vrel[1] * e_in[1] + vrel[2] * e_in[2]
+        if appr <= 1e-9:
+            return None
+        shell = max(self.influence, self.horizon * appr)
+        if rho >= R + shell:
+            return None
+        k = min(max((rho - R) / shell, 0.0), 1.0)
+        # Fraction of the approach to remove: 0 at the shell's edge, 1 on the
+        # sphere; faded in over closing speeds of [db, 2 db] so MOCAP noise on a
+        # body at the edge of the shell does not disturb the setpoint.
+        f = (1.0 - k) * min(max((appr - self.deadband) / self.deadband, 0.0), 1.0)
+        if f <= 0.0:
+            return None
+        vt = [vrel[i] - appr * e_in[i] for i in range(3)]
+        nt = self._slide_direction(key, e_in, vt, appr)
+        # Going round (the removed approach speed turned into sliding) only when
+        # the desired point lies beyond the body; a desired point between the
+        # carrot and the body is only approached (the carrot settles on the
+        # sphere's point nearest to it, without sliding past it).
+        proj = sum((d[i] - c[i]) * e_in[i] for i in range(3))
+        b = f * min(max(2.0 * proj / rho - 1.0, 0.0), 1.0)
+        tdir = [vt[i] + b * appr * nt[i] for i in range(3)]
+        tn = math.sqrt(sum(x * x for x in tdir))
+        vt_mag = math.sqrt(sum(x * x for x in vt))
+        speed2 = sum(x * x for x in vrel)
+        a_new = (1.0 - f) * appr
+        t_mag = vt_mag + b * (math.sqrt(max(speed2 - a_new * a_new, 0.0)) - vt_mag)
+        if tn < 1e-12:
+            tdir, tn = nt, math.sqrt(sum(x * x for x in nt)) or 1.0
+        vnew = [a_new * e_in[i] + t_mag * tdir[i] / tn for i in range(3)]
+        return [vq[i] + vnew[i] for i in range(3)], f
+
+    def _slide_direction(self, key, e_in: list[float], vt: list[float],
+                         appr: float) -> list[float]:
+        """The direction to slide round body ``key``: its latched side (latched here on
+        the first encounter), made perpendicular to the line of sight ``e_in``."""
+        # The side vector: horizontal, to the right of the line of sight.
+        h = math.hypot(e_in[0], e_in[1])
+        if h > 1e-6:
+            right = [-e_in[1] / h, e_in[0] / h, 0.0]
+        else:
+            right = [0.0, 1.0, 0.0]
+        if key not in self._sides:
+            # Latch the side as a world-frame horizontal direction, so the slide
+            # keeps going round the same way even from the far side of the body.
+            lat = sum(vt[i] * right[i] for i in range(3))
+            if abs(lat) > self.side_band * appr:
+                sgn = 1.0 if lat > 0 else -1.0
             else:
-                right = [0.0, 1.0, 0.0]
-            if key not in self._sides:
-                # Latch the side as a world-frame horizontal direction, so the slide
-                # keeps going round the same way even from the far side of the body.
-                lat = sum(vt[i] * right[i] for i in range(3))
-                if abs(lat) > self.side_band * appr:
-                    sgn = 1.0 if lat > 0 else -1.0
-                else:
-                    sgn = 1.0 if self.side == "right" else -1.0
-                self._sides[key] = [sgn * right[0], sgn * right[1], 0.0]
-            nt = list(self._sides[key])
-            ne = sum(nt[i] * e_in[i] for i in range(3))
-            nt = [nt[i] - ne * e_in[i] for i in range(3)]
-            # Going round (the removed approach speed turned into sliding) only when
-            # the desired point lies beyond the body; a desired point between the
-            # carrot and the body is only approached (the carrot settles on the
-            # sphere's point nearest to it, without sliding past it).
-            proj = sum((d[i] - c[i]) * e_in[i] for i in range(3))
-            b = f * min(max(2.0 * proj / rho - 1.0, 0.0), 1.0)
-            tdir = [vt[i] + b * appr * nt[i] for i in range(3)]
-            tn = math.sqrt(sum(x * x for x in tdir))
-            vt_mag = math.sqrt(sum(x * x for x in vt))
-            speed2 = sum(x * x for x in vrel)
-            a_new = (1.0 - f) * appr
-            t_mag = vt_mag + b * (math.sqrt(max(speed2 - a_new * a_new, 0.0)) - vt_mag)
-            if tn < 1e-12:
-                tdir, tn = nt, math.sqrt(sum(x * x for x in nt)) or 1.0
-            vnew = [a_new * e_in[i] + t_mag * tdir[i] / tn for i in range(3)]
-            u = [vq[i] + vnew[i] for i in range(3)]
-            bent = True
-            keep = min(keep, 1.0 - f)
+                sgn = 1.0 if self.side == "right" else -1.0
+            self._sides[key] = [sgn * right[0], sgn * right[1], 0.0]
+        nt = list(self._sides[key])
+        ne = sum(nt[i] * e_in[i] for i in range(3))
+        return [nt[i] - ne * e_in[i] for i in range(3)]
+
+    def _advance(self, sp: Setpoint, c: list[float], u: list[float], g: list[float],
+                 dt: float, keys: list, qs: list[Vec3], R: float, bent: bool,
+                 keep: float) -> Setpoint:
+        """Move the carrot by ``u`` (capped) for ``dt`` and return the setpoint: ``sp``
+        itself once the carrot is back on a free desired point, else the carrot."""
+        d = sp.pos
+        vd = sp.vel
         # (sums of squares: ``sum`` adds them to 0.0, which changes nothing)
         vmax = max(self.max_speed, math.sqrt(vd[0] * vd[0] + vd[1] * vd[1] + vd[2] * vd[2]))
         un = math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
