@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -102,106 +103,154 @@ def write_flight_figures(flights: Sequence[tuple[str, FormationResult]], out, dp
     plt = _plt()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    written: list[Path] = []
-    multi = len(flights) > 1
+    sink = _Sink(plt, out, dpi, multi=len(flights) > 1)
     t0 = [mission_start(res) for _, res in flights]
-
-    def save(fig, name):
-        p = out / name
-        fig.savefig(p, dpi=dpi)
-        plt.close(fig)
-        written.append(p)
-
-    def legend(ax, n):
-        if 0 < n <= MAX_LEGEND:
-            ax.legend(loc="best", fontsize=7)
-
     names = _vehicle_order(flights)
     if vehicles is not None:
         names = [n for n in names if n in set(vehicles)]
     for name in names:
-        runs = []
-        for k, (label, res) in enumerate(flights):
-            if name not in res.series:
-                continue
-            t, err, pos, ref, kind = reference_error(res, name)
-            fl = res.series[name].flying
-            if not np.isfinite(err[fl]).all(axis=1).any():
-                continue
-            runs.append((k, label, t[fl] - t0[k], err[fl], pos[fl], ref[fl], kind))
-        if not runs:
+        v = _vehicle_runs(flights, name, t0)
+        if v is None:
             continue
-        kinds = {r[6] for r in runs}
-        against = "leader + offset" if kinds == {"formation"} else \
-            "desired point" if kinds == {"tracking"} else "reference"
-        head = (f"{flights[0][0]} " if not multi and flights[0][0] else "") + name
+        _error_vs_time(sink, v)
+        _squared_error_histogram(sink, v)
+        _position_vs_desired(sink, v)
+    _tracks(sink, flights)
+    if any(len(res.series) > 1 for _, res in flights):
+        _separation(sink, flights, t0, min_separation)
+    return sink.written
 
-        def lab(r, name=name):
-            return (r[1] or f"flight {r[0] + 1}") if multi else name
 
-        # Fig. 3 / 5: error vs time per axis.
-        fig, axs = plt.subplots(3, 1, figsize=FIGSIZE["error-vs-time"], sharex=True,
-                                layout="constrained")
-        for i, ax in enumerate(axs):
-            for r in runs:
-                ax.plot(r[2], r[3][:, i] * 100, lw=0.8, color=f"C{r[0] % 10}", label=lab(r))
-            ax.axhline(0, color="k", lw=0.5)
-            ax.set_ylabel(f"{AXIS_NAMES[i]}\nerror (cm)")
-            ax.grid(alpha=0.3)
-        if multi:
-            legend(axs[0], len(runs))
-        axs[0].set_title(f"{head}: position error vs {against}")
-        axs[-1].set_xlabel("time since mission start (s)")
-        save(fig, f"{name}-error-vs-time.png")
+@dataclass
+class _Sink:
+    """Where the figures go: matplotlib, the folder, the resolution, the files written."""
 
-        # Fig. 2 / 4: histogram of the squared error.
-        fig, ax = plt.subplots(figsize=FIGSIZE["squared-error-histogram"], layout="constrained")
-        sqs = []
-        for r in runs:
-            sq = np.sum(r[3] ** 2, axis=1) * 1e4
-            sqs.append(sq[np.isfinite(sq)])
-        allsq = np.concatenate(sqs)
-        top = float(np.percentile(allsq, 99)) if len(allsq) else 0.0
-        beyond = int((allsq > top).sum()) if top > 0 else 0
-        bins = np.linspace(0.0, top, 51) if top > 0 else 50
-        if beyond:
-            ax.text(0.98, 0.95, f"axis clipped at p99: {beyond} samples up to "
-                    f"{allsq.max():.3g} cm$^2$ not shown", transform=ax.transAxes,
-                    ha="right", va="top", fontsize=7)
-        for r, sq in zip(runs, sqs):
-            if multi:
-                ax.hist(sq, bins=bins, histtype="step", lw=1.4, color=f"C{r[0] % 10}",
-                        label=lab(r))
-            else:
-                ax.hist(sq, bins=bins, color="tab:blue", alpha=0.8)
-        if multi:
-            legend(ax, len(runs))
-        ax.set_xlabel("squared error (cm$^2$)")
-        ax.set_ylabel("frequency (samples)")
-        ax.set_title(f"{head}: squared error vs {against}")
+    plt: object
+    out: Path
+    dpi: int
+    multi: bool                 # several flights overlaid: a colour and a legend entry each
+    written: list[Path] = field(default_factory=list)
+
+    def save(self, fig, name: str) -> None:
+        p = self.out / name
+        fig.savefig(p, dpi=self.dpi)
+        self.plt.close(fig)
+        self.written.append(p)
+
+    @staticmethod
+    def legend(ax, n: int) -> None:
+        if 0 < n <= MAX_LEGEND:
+            ax.legend(loc="best", fontsize=7)
+
+
+@dataclass
+class _VehicleRuns:
+    """One vehicle's mission samples in every flight that has them, for its figures.
+
+    ``runs`` holds ``(k, label, t, err, pos, ref, kind)`` per flight ``k``: time since
+    the mission start, error, position and reference (n x 3), and the reference's kind."""
+
+    name: str
+    runs: list
+    head: str                   # the title's subject
+    against: str                # what the error is against, in words
+    multi: bool
+
+    def label(self, r) -> str:
+        return (r[1] or f"flight {r[0] + 1}") if self.multi else self.name
+
+
+def _vehicle_runs(flights, name: str, t0: list[float]) -> _VehicleRuns | None:
+    """``name``'s runs (None if no flight has a finite error for it)."""
+    runs = []
+    for k, (label, res) in enumerate(flights):
+        if name not in res.series:
+            continue
+        t, err, pos, ref, kind = reference_error(res, name)
+        fl = res.series[name].flying
+        if not np.isfinite(err[fl]).all(axis=1).any():
+            continue
+        runs.append((k, label, t[fl] - t0[k], err[fl], pos[fl], ref[fl], kind))
+    if not runs:
+        return None
+    multi = len(flights) > 1
+    kinds = {r[6] for r in runs}
+    against = "leader + offset" if kinds == {"formation"} else \
+        "desired point" if kinds == {"tracking"} else "reference"
+    head = (f"{flights[0][0]} " if not multi and flights[0][0] else "") + name
+    return _VehicleRuns(name, runs, head, against, multi)
+
+
+def _error_vs_time(sink: _Sink, v: _VehicleRuns) -> None:
+    """Fig. 3 / 5: error vs time per axis."""
+    fig, axs = sink.plt.subplots(3, 1, figsize=FIGSIZE["error-vs-time"], sharex=True,
+                                 layout="constrained")
+    for i, ax in enumerate(axs):
+        for r in v.runs:
+            ax.plot(r[2], r[3][:, i] * 100, lw=0.8, color=f"C{r[0] % 10}", label=v.label(r))
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_ylabel(f"{AXIS_NAMES[i]}\nerror (cm)")
         ax.grid(alpha=0.3)
-        save(fig, f"{name}-squared-error-histogram.png")
+    if v.multi:
+        sink.legend(axs[0], len(v.runs))
+    axs[0].set_title(f"{v.head}: position error vs {v.against}")
+    axs[-1].set_xlabel("time since mission start (s)")
+    sink.save(fig, f"{v.name}-error-vs-time.png")
 
-        # Fig. 6: position vs desired per axis.
-        fig, axs = plt.subplots(3, 1, figsize=FIGSIZE["position-vs-desired"], sharex=True,
-                                layout="constrained")
-        for i, ax in enumerate(axs):
-            for r in runs:
-                c = f"C{r[0] % 10}"
-                pre = f"{lab(r)}: " if multi else ""
-                ax.plot(r[2], r[5][:, i], "--", color="k" if not multi else c, lw=1.0,
-                        alpha=0.8, label=f"{pre}{against}")
-                ax.plot(r[2], r[4][:, i], lw=1.0, color=c, label=f"{pre}{name}")
-            ax.set_ylabel(f"{AXIS_NAMES[i]} (m)")
-            ax.grid(alpha=0.3)
-        legend(axs[0], 2 * len(runs))
-        axs[0].set_title(f"{head}: position vs {against}")
-        axs[-1].set_xlabel("time since mission start (s)")
-        save(fig, f"{name}-position-vs-desired.png")
 
-    # Tracks: top view and 3-D.
+def _squared_error_histogram(sink: _Sink, v: _VehicleRuns) -> None:
+    """Fig. 2 / 4: histogram of the squared error, the axis clipped at its p99."""
+    fig, ax = sink.plt.subplots(figsize=FIGSIZE["squared-error-histogram"], layout="constrained")
+    sqs = []
+    for r in v.runs:
+        sq = np.sum(r[3] ** 2, axis=1) * 1e4
+        sqs.append(sq[np.isfinite(sq)])
+    allsq = np.concatenate(sqs)
+    top = float(np.percentile(allsq, 99)) if len(allsq) else 0.0
+    beyond = int((allsq > top).sum()) if top > 0 else 0
+    bins = np.linspace(0.0, top, 51) if top > 0 else 50
+    if beyond:
+        ax.text(0.98, 0.95, f"axis clipped at p99: {beyond} samples up to "
+                f"{allsq.max():.3g} cm$^2$ not shown", transform=ax.transAxes,
+                ha="right", va="top", fontsize=7)
+    for r, sq in zip(v.runs, sqs):
+        if v.multi:
+            ax.hist(sq, bins=bins, histtype="step", lw=1.4, color=f"C{r[0] % 10}",
+                    label=v.label(r))
+        else:
+            ax.hist(sq, bins=bins, color="tab:blue", alpha=0.8)
+    if v.multi:
+        sink.legend(ax, len(v.runs))
+    ax.set_xlabel("squared error (cm$^2$)")
+    ax.set_ylabel("frequency (samples)")
+    ax.set_title(f"{v.head}: squared error vs {v.against}")
+    ax.grid(alpha=0.3)
+    sink.save(fig, f"{v.name}-squared-error-histogram.png")
+
+
+def _position_vs_desired(sink: _Sink, v: _VehicleRuns) -> None:
+    """Fig. 6: position vs desired per axis."""
+    fig, axs = sink.plt.subplots(3, 1, figsize=FIGSIZE["position-vs-desired"], sharex=True,
+                                 layout="constrained")
+    for i, ax in enumerate(axs):
+        for r in v.runs:
+            c = f"C{r[0] % 10}"
+            pre = f"{v.label(r)}: " if v.multi else ""
+            ax.plot(r[2], r[5][:, i], "--", color="k" if not v.multi else c, lw=1.0,
+                    alpha=0.8, label=f"{pre}{v.against}")
+            ax.plot(r[2], r[4][:, i], lw=1.0, color=c, label=f"{pre}{v.name}")
+        ax.set_ylabel(f"{AXIS_NAMES[i]} (m)")
+        ax.grid(alpha=0.3)
+    sink.legend(axs[0], 2 * len(v.runs))
+    axs[0].set_title(f"{v.head}: position vs {v.against}")
+    axs[-1].set_xlabel("time since mission start (s)")
+    sink.save(fig, f"{v.name}-position-vs-desired.png")
+
+
+def _tracks(sink: _Sink, flights) -> None:
+    """Tracks of every vehicle in every flight: top view and 3-D (equal scale)."""
     all_names = _vehicle_order(flights)
-    fig = plt.figure(figsize=FIGSIZE["tracks"], layout="constrained")
+    fig = sink.plt.figure(figsize=FIGSIZE["tracks"], layout="constrained")
     ax1 = fig.add_subplot(1, 2, 1)
     ax2 = fig.add_subplot(1, 2, 2, projection="3d")
     n_lines = 0
@@ -216,7 +265,7 @@ def write_flight_figures(flights: Sequence[tuple[str, FormationResult]], out, dp
                 continue
             c = f"C{all_names.index(name) % 10}"
             ls = LINESTYLES[k % len(LINESTYLES)]
-            lab = f"{label or f'flight {k + 1}'}: {name}" if multi else name
+            lab = f"{label or f'flight {k + 1}'}: {name}" if sink.multi else name
             ax1.plot(p[:, 1], p[:, 0], ls, color=c, lw=1.0, label=lab)
             ax1.plot(p[0, 1], p[0, 0], "o", color=c, ms=3)
             ax2.plot(p[:, 1], p[:, 0], -p[:, 2], ls, color=c, lw=1.0)
@@ -233,53 +282,54 @@ def write_flight_figures(flights: Sequence[tuple[str, FormationResult]], out, dp
     ax1.set_ylabel("x north (m)")
     ax1.set_aspect("equal", adjustable="datalim")
     ax1.grid(alpha=0.3)
-    legend(ax1, n_lines)
+    sink.legend(ax1, n_lines)
     ax1.set_title("top view (o = start)")
     ax2.set_xlabel("y east (m)")
     ax2.set_ylabel("x north (m)")
     ax2.set_zlabel("height (m)")
     ax2.set_title("3-D tracks")
-    save(fig, "tracks.png")
+    sink.save(fig, "tracks.png")
 
-    # Separation of every pair over time.
-    if any(len(res.series) > 1 for _, res in flights):
-        fig, ax = plt.subplots(figsize=FIGSIZE["separation"], layout="constrained")
-        n_lines = 0
-        limit = min_separation
-        for k, (label, res) in enumerate(flights):
-            names_k = list(res.series)
-            ls = LINESTYLES[k % len(LINESTYLES)]
-            pre = f"{label or f'flight {k + 1}'}: " if multi else ""
-            if limit is None and isinstance(res.manifest.get("min_separation_m"), (int, float)):
-                limit = float(res.manifest["min_separation_m"])
-            pairs = [(a, b) for i, a in enumerate(names_k) for b in names_k[i + 1:]]
-            if len(pairs) <= MAX_PAIR_LINES:
-                for j, (a, b) in enumerate(pairs):
-                    sa: Series = res.series[a]
-                    d = np.linalg.norm(sa.pos - _on_grid(res.series[b], sa.t), axis=1)
-                    ax.plot(sa.t - t0[k], d, ls, lw=0.8, color=f"C{j % 10}", label=f"{pre}{a}-{b}")
-                    n_lines += 1
-            else:
-                for a in names_k:
-                    sa = res.series[a]
-                    near = np.full(len(sa.t), np.inf)
-                    for b in names_k:
-                        if b != a:
-                            d = np.linalg.norm(sa.pos - _on_grid(res.series[b], sa.t), axis=1)
-                            near = np.fmin(near, d)
-                    near[~np.isfinite(near)] = np.nan
-                    ax.plot(sa.t - t0[k], near, ls, lw=0.6, color=f"C{all_names.index(a) % 10}",
-                            label=f"{pre}{a} to nearest")
-                    n_lines += 1
-        limit = 0.6 if limit is None else limit
-        ax.axhline(limit, color="r", ls="--", lw=1.0, label=f"minimum {limit:g} m")
-        ax.set_xlabel("time since mission start (s)")
-        ax.set_ylabel("separation (m)")
-        ax.grid(alpha=0.3)
-        legend(ax, n_lines + 1)
-        ax.set_title("separation between vehicles")
-        save(fig, "separation.png")
-    return written
+
+def _separation(sink: _Sink, flights, t0: list[float], min_separation: float | None) -> None:
+    """Separation of every pair over time (for many pairs: each to its nearest)."""
+    all_names = _vehicle_order(flights)
+    fig, ax = sink.plt.subplots(figsize=FIGSIZE["separation"], layout="constrained")
+    n_lines = 0
+    limit = min_separation
+    for k, (label, res) in enumerate(flights):
+        names_k = list(res.series)
+        ls = LINESTYLES[k % len(LINESTYLES)]
+        pre = f"{label or f'flight {k + 1}'}: " if sink.multi else ""
+        if limit is None and isinstance(res.manifest.get("min_separation_m"), (int, float)):
+            limit = float(res.manifest["min_separation_m"])
+        pairs = [(a, b) for i, a in enumerate(names_k) for b in names_k[i + 1:]]
+        if len(pairs) <= MAX_PAIR_LINES:
+            for j, (a, b) in enumerate(pairs):
+                sa: Series = res.series[a]
+                d = np.linalg.norm(sa.pos - _on_grid(res.series[b], sa.t), axis=1)
+                ax.plot(sa.t - t0[k], d, ls, lw=0.8, color=f"C{j % 10}", label=f"{pre}{a}-{b}")
+                n_lines += 1
+        else:
+            for a in names_k:
+                sa = res.series[a]
+                near = np.full(len(sa.t), np.inf)
+                for b in names_k:
+                    if b != a:
+                        d = np.linalg.norm(sa.pos - _on_grid(res.series[b], sa.t), axis=1)
+                        near = np.fmin(near, d)
+                near[~np.isfinite(near)] = np.nan
+                ax.plot(sa.t - t0[k], near, ls, lw=0.6, color=f"C{all_names.index(a) % 10}",
+                        label=f"{pre}{a} to nearest")
+                n_lines += 1
+    limit = 0.6 if limit is None else limit
+    ax.axhline(limit, color="r", ls="--", lw=1.0, label=f"minimum {limit:g} m")
+    ax.set_xlabel("time since mission start (s)")
+    ax.set_ylabel("separation (m)")
+    ax.grid(alpha=0.3)
+    sink.legend(ax, n_lines + 1)
+    ax.set_title("separation between vehicles")
+    sink.save(fig, "separation.png")
 
 
 def fmt_m(v: float) -> str:
