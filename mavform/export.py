@@ -199,70 +199,29 @@ def export_mcap(manifest: dict, logs: list[VehicleLog], path, res: FormationResu
         comp = CompressionType.ZSTD
     except ImportError:
         comp = CompressionType.NONE
-    items: list[tuple[int, int, str, dict]] = []   # (ns, order, topic, message)
-    order = 0
+    items = _flight_messages(logs, res)
+    path = Path(path)
+    if path.parent and not path.parent.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        counts = _write_messages(Writer(f, compression=comp), items, manifest, logs, folder)
+    tmp.replace(path)
+    return counts
+
+
+def _flight_messages(logs: list[VehicleLog], res: FormationResult) -> list[tuple]:
+    """Every message of the flight as ``(ns, order, topic, message)``, in time order:
+    the vehicles' samples and events (``order`` keeps their order within a time) and
+    one ``/tf`` at the first sample."""
+    msgs: list[tuple[int, str, dict]] = []
     t_first = math.inf
     for vl in logs:
-        d, n, name = vl.data, len(vl), vl.name
-        t = d["t"]
-        if n and t[0] < 0:
-            raise ValueError(f"{vl.meta.get('csv', name + '.csv')}: line 2: negative time "
-                             f"t = {t[0]!r}: MCAP needs t >= 0")
-        if n:
-            t_first = min(t_first, float(t[0]))
-        phase = vl.text.get("phase", [""] * n)
-        mode = vl.text.get("mode", [""] * n)
-        yaw = d.get("own_yaw", np.full(n, np.nan))
-        sp_yaw = d.get("sp_yaw", np.full(n, np.nan))
-        cols = {"own": "own_{}", "true": "true_{}", "des": "des_{}", "sp": "sp_{}",
-                "other": "other_{}", "sp_v": "sp_v{}", "sp_a": "sp_a{}", "tel": "tel_{}",
-                "tel_v": "tel_v{}"}
-        pos = {p: np.stack([d.get(c.format(a), np.full(n, np.nan)) for a in "xyz"], axis=1)
-               for p, c in cols.items()}
-        ok = {p: np.isfinite(v).all(axis=1) for p, v in pos.items()}
-        _, err, _, _, kind = reference_error(res, name)
-        err_ok = np.isfinite(err).all(axis=1)
-        flying = res.series[name].flying
-        ref_name = "leader + offset" if kind == "formation" else "own desired point"
-        for i in range(n):
-            ns = round(t[i] * 1e9)
-            st = _stamp(t[i])
-            for p, topic, q in (("own", "mocap", yaw[i]), ("true", "true", yaw[i]),
-                                ("des", "desired", sp_yaw[i]), ("sp", "setpoint", sp_yaw[i])):
-                if ok[p][i]:
-                    items.append((ns, order, f"/{name}/{topic}", {
-                        "timestamp": st, "frame_id": FRAME,
-                        "pose": {"position": _vec(pos[p][i]), "orientation": _yaw_quat(q)}}))
-                    order += 1
-            if err_ok[i]:
-                e = err[i]
-                items.append((ns, order, f"/{name}/error", {
-                    "timestamp": st, "t": float(t[i]), "kind": kind, "reference": ref_name,
-                    "in_mission": bool(flying[i]), "x": float(e[0]), "y": float(e[1]),
-                    "z": float(e[2]), "norm": float(np.linalg.norm(e))}))
-                order += 1
-            items.append((ns, order, f"/{name}/status", {
-                "timestamp": st, "t": float(t[i]), "phase": phase[i], "mode": mode[i],
-                "armed": _b(d["armed"][i]) if "armed" in d else None,
-                "own_ok": _b(d["own_ok"][i]) if "own_ok" in d else None,
-                "other_ok": _b(d["other_ok"][i]) if "other_ok" in d else None,
-                "mocap_t": _f(d["mocap_t"][i]) if "mocap_t" in d else None,
-                "mocap_lat_s": _f(d["mocap_lat"][i]) if "mocap_lat" in d else None,
-                "other": _vec(pos["other"][i], True), "sp_velocity": _vec(pos["sp_v"][i], True),
-                "sp_acceleration": _vec(pos["sp_a"][i], True), "sp_yaw": _f(sp_yaw[i]),
-                "tel_position": _vec(pos["tel"][i], True),
-                "tel_velocity": _vec(pos["tel_v"][i], True)}))
-            order += 1
-        events_file = vl.meta.get("events", f"{name}-events.csv")
-        for k, (te, kind_e, text) in enumerate(vl.events):
-            if te < 0:
-                raise ValueError(f"{events_file}: line {k + 2}: negative time {te!r}: "
-                                 "MCAP needs t >= 0")
-            items.append((round(te * 1e9), order, f"/{name}/events", {
-                "timestamp": _stamp(te), "level": _LEVEL.get(kind_e, 2),
-                "message": f"{kind_e}: {text}", "name": name, "file": events_file,
-                "line": k + 2}))
-            order += 1
+        msgs += _sample_messages(vl, res)
+        if len(vl):
+            t_first = min(t_first, float(vl.data["t"][0]))
+        msgs += _event_messages(vl)
+    items = [(ns, order, topic, msg) for order, (ns, topic, msg) in enumerate(msgs)]
     if not math.isfinite(t_first):
         t_first = min((ns for ns, *_ in items), default=0) / 1e9
     items.append((round(t_first * 1e9), -1, "/tf", {
@@ -270,37 +229,104 @@ def export_mcap(manifest: dict, logs: list[VehicleLog], path, res: FormationResu
         "translation": {"x": 0.0, "y": 0.0, "z": 0.0},
         "rotation": {"x": 1.0, "y": 0.0, "z": 0.0, "w": 0.0}}))
     items.sort(key=lambda it: (it[0], it[1]))
+    return items
 
-    path = Path(path)
-    if path.parent and not path.parent.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
+
+def _sample_messages(vl: VehicleLog, res: FormationResult) -> list[tuple[int, str, dict]]:
+    """``(ns, topic, message)`` of one vehicle's samples, in log order: per sample its
+    poses (MOCAP, true, desired, setpoint; where finite), error (where finite), status."""
+    d, n, name = vl.data, len(vl), vl.name
+    t = d["t"]
+    if n and t[0] < 0:
+        raise ValueError(f"{vl.meta.get('csv', name + '.csv')}: line 2: negative time "
+                         f"t = {t[0]!r}: MCAP needs t >= 0")
+    phase = vl.text.get("phase", [""] * n)
+    mode = vl.text.get("mode", [""] * n)
+    yaw = d.get("own_yaw", np.full(n, np.nan))
+    sp_yaw = d.get("sp_yaw", np.full(n, np.nan))
+    cols = {"own": "own_{}", "true": "true_{}", "des": "des_{}", "sp": "sp_{}",
+            "other": "other_{}", "sp_v": "sp_v{}", "sp_a": "sp_a{}", "tel": "tel_{}",
+            "tel_v": "tel_v{}"}
+    pos = {p: np.stack([d.get(c.format(a), np.full(n, np.nan)) for a in "xyz"], axis=1)
+           for p, c in cols.items()}
+    ok = {p: np.isfinite(v).all(axis=1) for p, v in pos.items()}
+    _, err, _, _, kind = reference_error(res, name)
+    err_ok = np.isfinite(err).all(axis=1)
+    flying = res.series[name].flying
+    ref_name = "leader + offset" if kind == "formation" else "own desired point"
+    out: list[tuple[int, str, dict]] = []
+    for i in range(n):
+        ns = round(t[i] * 1e9)
+        st = _stamp(t[i])
+        for p, topic, q in (("own", "mocap", yaw[i]), ("true", "true", yaw[i]),
+                            ("des", "desired", sp_yaw[i]), ("sp", "setpoint", sp_yaw[i])):
+            if ok[p][i]:
+                out.append((ns, f"/{name}/{topic}", {
+                    "timestamp": st, "frame_id": FRAME,
+                    "pose": {"position": _vec(pos[p][i]), "orientation": _yaw_quat(q)}}))
+        if err_ok[i]:
+            e = err[i]
+            out.append((ns, f"/{name}/error", {
+                "timestamp": st, "t": float(t[i]), "kind": kind, "reference": ref_name,
+                "in_mission": bool(flying[i]), "x": float(e[0]), "y": float(e[1]),
+                "z": float(e[2]), "norm": float(np.linalg.norm(e))}))
+        out.append((ns, f"/{name}/status", {
+            "timestamp": st, "t": float(t[i]), "phase": phase[i], "mode": mode[i],
+            "armed": _b(d["armed"][i]) if "armed" in d else None,
+            "own_ok": _b(d["own_ok"][i]) if "own_ok" in d else None,
+            "other_ok": _b(d["other_ok"][i]) if "other_ok" in d else None,
+            "mocap_t": _f(d["mocap_t"][i]) if "mocap_t" in d else None,
+            "mocap_lat_s": _f(d["mocap_lat"][i]) if "mocap_lat" in d else None,
+            "other": _vec(pos["other"][i], True), "sp_velocity": _vec(pos["sp_v"][i], True),
+            "sp_acceleration": _vec(pos["sp_a"][i], True), "sp_yaw": _f(sp_yaw[i]),
+            "tel_position": _vec(pos["tel"][i], True),
+            "tel_velocity": _vec(pos["tel_v"][i], True)}))
+    return out
+
+
+def _event_messages(vl: VehicleLog) -> list[tuple[int, str, dict]]:
+    """``(ns, topic, message)`` of one vehicle's events (foxglove.Log)."""
+    name = vl.name
+    events_file = vl.meta.get("events", f"{name}-events.csv")
+    out: list[tuple[int, str, dict]] = []
+    for k, (te, kind_e, text) in enumerate(vl.events):
+        if te < 0:
+            raise ValueError(f"{events_file}: line {k + 2}: negative time {te!r}: "
+                             "MCAP needs t >= 0")
+        out.append((round(te * 1e9), f"/{name}/events", {
+            "timestamp": _stamp(te), "level": _LEVEL.get(kind_e, 2),
+            "message": f"{kind_e}: {text}", "name": name, "file": events_file,
+            "line": k + 2}))
+    return out
+
+
+def _write_messages(w, items: list[tuple], manifest: dict, logs: list[VehicleLog],
+                    folder: str | None) -> dict:
+    """Write ``items`` with the MCAP writer ``w``: schemas, a channel per topic present,
+    the manifest as metadata, the messages; returns the message count per topic."""
+    w.start(profile="", library="mavform")
+    schema_ids = {name: w.register_schema(name=name, encoding="jsonschema",
+                                          data=json.dumps(sch).encode())
+                  for name, sch in SCHEMAS.items()}
+    present = {it[2] for it in items}
+    channels = {"/tf": w.register_channel("/tf", "json", schema_ids["foxglove.FrameTransform"])}
+    for vl in logs:
+        for suffix, schema in TOPICS:
+            topic = f"/{vl.name}/{suffix}"
+            if topic in present:
+                channels[topic] = w.register_channel(topic, "json", schema_ids[schema],
+                                                     metadata={"vehicle": vl.name})
+    meta = {"format": str(manifest.get("format", "")),
+            "source": str(manifest.get("source", "")), "manifest": json.dumps(manifest)}
+    if folder:
+        meta["log"] = str(folder)
+    w.add_metadata("mavform", meta)
     counts: dict = {}
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        w = Writer(f, compression=comp)
-        w.start(profile="", library="mavform")
-        schema_ids = {name: w.register_schema(name=name, encoding="jsonschema",
-                                              data=json.dumps(sch).encode())
-                      for name, sch in SCHEMAS.items()}
-        present = {it[2] for it in items}
-        channels = {"/tf": w.register_channel("/tf", "json", schema_ids["foxglove.FrameTransform"])}
-        for vl in logs:
-            for suffix, schema in TOPICS:
-                topic = f"/{vl.name}/{suffix}"
-                if topic in present:
-                    channels[topic] = w.register_channel(topic, "json", schema_ids[schema],
-                                                         metadata={"vehicle": vl.name})
-        meta = {"format": str(manifest.get("format", "")),
-                "source": str(manifest.get("source", "")), "manifest": json.dumps(manifest)}
-        if folder:
-            meta["log"] = str(folder)
-        w.add_metadata("mavform", meta)
-        for ns, _, topic, msg in items:
-            w.add_message(channels[topic], log_time=ns, publish_time=ns,
-                          data=json.dumps(msg, separators=(",", ":"), allow_nan=False).encode())
-            counts[topic] = counts.get(topic, 0) + 1
-        w.finish()
-    tmp.replace(path)
+    for ns, _, topic, msg in items:
+        w.add_message(channels[topic], log_time=ns, publish_time=ns,
+                      data=json.dumps(msg, separators=(",", ":"), allow_nan=False).encode())
+        counts[topic] = counts.get(topic, 0) + 1
+    w.finish()
     return counts
 
 
