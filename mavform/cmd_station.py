@@ -20,7 +20,6 @@ import json
 import math
 import os
 import signal
-import sys
 import time
 from pathlib import Path
 
@@ -157,22 +156,30 @@ def station_config(args):
 def run(args) -> int:
     from rich.console import Console
 
-    from . import link as ml
-    from .bus import (
-        BusError,
-        CommandTracker,
-        FleetCommand,
-        FleetHeartbeat,
-        Kind,
-        VehicleState,
-        make_bus,
-    )
-    from .flightlog import VehicleLogWriter, write_manifest
-    from .frames import MocapFrame
-    from .groundstation import GroundStation
-
     err = Console(stderr=True)
     cfg = station_config(args)
+    conn, key = _open_link(args)
+    bus = _open_bus(args, cfg)
+    station = _StationLoop(args, cfg, conn, key, bus, err)
+    err.print(f"[bold]mavform {cfg.role}[/] {cfg.name}: vehicle sysid {cfg.sysid} on {args.connect}, "
+              f"body {cfg.own_body}, others {list(cfg.other_bodies)}, bus {args.bus}")
+    rc = station.run()
+    if not args.quiet:
+        err.print()
+    gs = station.gs
+    if args.json:
+        print(json.dumps(station.summary()))
+    else:
+        err.print(f"{cfg.name}: {gs.phase}; {gs.vision_sent} vision messages, "
+                  f"{gs.setpoints_sent} setpoints; log in {station.folder}/")
+    return rc
+
+
+def _open_link(args):
+    """``(connection, signing key or None)``: the vehicle's MAVLink link, signed with
+    ``--signing-key`` if given."""
+    from . import link as ml
+
     key = None
     if args.signing_key:
         try:
@@ -185,126 +192,180 @@ def run(args) -> int:
         raise CliError(str(exc)) from None
     if key is not None:
         ml.setup_signing(conn, key)
+    return conn, key
+
+
+def _open_bus(args, cfg):
+    from .bus import BusError, make_bus
+
     try:
-        bus = make_bus(args.bus, fleet=args.fleet_name, client_id=f"mavform-{cfg.name}-{os.getpid()}")
+        return make_bus(args.bus, fleet=args.fleet_name, client_id=f"mavform-{cfg.name}-{os.getpid()}")
     except (BusError, ValueError) as exc:
         raise CliError(f"bus {args.bus}: {exc}") from None
-    sub = bus.subscribe((Kind.FRAME, Kind.STATE, Kind.COMMAND, Kind.HEARTBEAT))
-    folder = Path(args.log)
-    log = VehicleLogWriter(folder, cfg.name)
-    write_manifest(folder, {"source": "real", "vehicles": [{
-        "name": cfg.name, "role": cfg.role, "sysid": cfg.sysid, "body": cfg.own_body,
-        "leader": cfg.leader_name, "offset": list(cfg.offset), "offset_frame": cfg.offset_frame,
-        "csv": f"{cfg.name}.csv", "events": f"{cfg.name}-events.csv"}]})
-    gs = GroundStation(cfg, conn.mav, log=log)
-    orders = CommandTracker()
-    shown = 0                    # events already printed
-    cycles = late = 0
-    max_late = 0.0
-    stop = {"flag": False}
-    signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
-    t0 = time.time()
-    period = 0.02
-    k = 0
-    last_state = 0.0
-    frames_seen = 0
-    land_sent = False
-    waited: list = []
-    err.print(f"[bold]mavform {cfg.role}[/] {cfg.name}: vehicle sysid {cfg.sysid} on {args.connect}, "
-              f"body {cfg.own_body}, others {list(cfg.other_bodies)}, bus {args.bus}")
-    rc = 0
-    try:
-        while True:
-            now = time.time()
-            # MAVLink in.
+
+
+class _StationLoop:
+    """The station's 50 Hz loop on absolute deadlines: MAVLink and bus in, a
+    :class:`GroundStation` step per cycle, state out on the bus, start-up checks, the
+    operator's stop; it counts cycles and missed deadlines for the summary."""
+
+    PERIOD = 0.02
+
+    def __init__(self, args, cfg, conn, key, bus, err):
+        from .bus import CommandTracker, Kind
+        from .flightlog import VehicleLogWriter, write_manifest
+        from .groundstation import GroundStation
+
+        self.args, self.cfg, self.conn, self.key, self.bus, self.err = args, cfg, conn, key, bus, err
+        self.sub = bus.subscribe((Kind.FRAME, Kind.STATE, Kind.COMMAND, Kind.HEARTBEAT))
+        self.folder = Path(args.log)
+        self.log = VehicleLogWriter(self.folder, cfg.name)
+        write_manifest(self.folder, {"source": "real", "vehicles": [{
+            "name": cfg.name, "role": cfg.role, "sysid": cfg.sysid, "body": cfg.own_body,
+            "leader": cfg.leader_name, "offset": list(cfg.offset), "offset_frame": cfg.offset_frame,
+            "csv": f"{cfg.name}.csv", "events": f"{cfg.name}-events.csv"}]})
+        self.gs = GroundStation(cfg, conn.mav, log=self.log)
+        self.orders = CommandTracker()
+        self.shown = 0                    # events already printed
+        self.cycles = self.late = 0
+        self.max_late = 0.0
+        self.stop_requested = False
+        signal.signal(signal.SIGTERM, lambda *_: setattr(self, "stop_requested", True))
+        self.t0 = time.time()
+        self.k = 0
+        self.last_state = 0.0
+        self.frames_seen = 0
+        self.land_sent = False
+        self.waited: list = []
+
+    def run(self) -> int:
+        """Fly until the station is done (0) or aborted (1), or Ctrl-C (130: LAND sent
+        if flying); closes the log, the bus and the link."""
+        from . import link as ml
+
+        gs = self.gs
+        rc = 0
+        try:
             while True:
-                msg = conn.recv_msg()
-                if msg is None:
-                    break
-                if msg.get_type() != "BAD_DATA":
-                    gs.on_mavlink(now, msg)
-            # Bus in (frames are forwarded as vision at once).
-            inbox = waited + sub.poll()
-            waited = []
-            for m in inbox:
-                if isinstance(m, MocapFrame):
-                    frames_seen += 1
-                    gs.on_frame(time.time(), m)
-                elif isinstance(m, VehicleState):
-                    if m.name != cfg.name:
-                        gs.on_bus_state(m)
-                elif isinstance(m, (FleetCommand, FleetHeartbeat)):
-                    cmd = orders.feed(m)       # each command once (also a standing order)
-                    if cmd is not None:
-                        gs.on_bus_command(now, str(cmd.command), cmd.seq)
-                    if isinstance(m, FleetHeartbeat):
-                        gs.on_bus_heartbeat(now)
-            deadline = t0 + (k + 1) * period
-            if now >= deadline:
-                lateness = now - deadline
-                cycles += 1
-                if lateness > period:
-                    late += 1          # this cycle started after the next one was due
-                max_late = max(max_late, lateness)
-                k = int((now - t0) / period)
-                gs.step(now)
-                shown = _show_failsafes(err, gs, shown, t0)
-                s = gs.state_summary()
-                if now - last_state >= 0.1 and all(math.isfinite(v) for v in s["pos"]):
-                    last_state = now
-                    bus.publish_state(VehicleState(
-                        name=cfg.name, sysid=cfg.sysid, t=now, pos=tuple(s["pos"]),
-                        yaw=s["yaw"] if math.isfinite(s["yaw"]) else 0.0, armed=s["armed"],
-                        mode=s["mode"], phase=s["phase"], failsafe=s["failsafe"]))
-                if not args.quiet and k % 10 == 0:
-                    err.print(_status(gs), end="\r", highlight=False)
-                # Bad input caught before anything arms.
-                age = now - t0
-                if gs.phase == "connect" and age > args.connect_timeout:
-                    hint = ""
-                    if key is not None and ml.signing_counts(conn)["refused"]:
-                        hint = (f" ({ml.signing_counts(conn)['refused']} unsigned or wrongly "
-                                "signed messages refused: does the vehicle use this key?)")
-                    raise CliError(f"no HEARTBEAT from system {cfg.sysid} on {args.connect} "
-                                   f"within {args.connect_timeout:g} s{hint}")
-                if gs.phase == "preflight" and age > args.connect_timeout:
-                    if not gs.own.fresh(now, 1.0):
-                        raise CliError(f"rigid body {cfg.own_body} not seen in MOCAP on {args.bus} "
-                                       f"({frames_seen} frames received)")
-                    if not gs.armable:
-                        raise CliError(f"vehicle {cfg.sysid} is not armable (no position fused? "
-                                       f"last message: {gs.statustext[-1][1] if gs.statustext else '-'})")
-                if (stop["flag"] or (args.duration and age > args.duration)) and not land_sent:
-                    land_sent = True
-                    gs._land("operator stop" if stop["flag"] else "duration reached")
-                if gs.phase in ("done", "aborted"):
-                    rc = 0 if gs.phase == "done" else 1
-                    break
-            waited = sub.wait(max(0.0, min(deadline - time.time(), 0.005)))
-    except KeyboardInterrupt:
-        if gs.phase not in ("connect", "preflight", "done", "aborted"):
-            ml.land(conn.mav, cfg.sysid)
-            gs.event("operator", "Ctrl-C: LAND sent")
-        rc = 130
-    finally:
-        log.close()
-        bus.close()
-        conn.close()
-    if not args.quiet:
-        err.print()
-    summary = {"name": cfg.name, "phase": gs.phase, "vision_sent": gs.vision_sent,
-               "setpoints_sent": gs.setpoints_sent, "frames": frames_seen,
-               "events": [f"{t - t0:.2f} {k}: {x}" for t, k, x in gs.events[-20:]],
-               "failsafes": [f"{t - t0:.2f} {c}: {a}" for t, c, a in gs.failsafes],
-               "cycles": cycles, "missed_deadlines": late, "max_late_ms": round(max_late * 1e3, 2),
-               "signing": ml.signing_counts(conn) if key is not None else None,
-               "log": str(folder)}
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        err.print(f"{cfg.name}: {gs.phase}; {gs.vision_sent} vision messages, "
-                  f"{gs.setpoints_sent} setpoints; log in {folder}/")
-    return rc
+                now = time.time()
+                self._mavlink_in(now)
+                self._bus_in(now)
+                deadline = self.t0 + (self.k + 1) * self.PERIOD
+                if now >= deadline:
+                    done = self._cycle(now, deadline)
+                    if done is not None:
+                        rc = done
+                        break
+                self.waited = self.sub.wait(max(0.0, min(deadline - time.time(), 0.005)))
+        except KeyboardInterrupt:
+            if gs.phase not in ("connect", "preflight", "done", "aborted"):
+                ml.land(self.conn.mav, self.cfg.sysid)
+                gs.event("operator", "Ctrl-C: LAND sent")
+            rc = 130
+        finally:
+            self.log.close()
+            self.bus.close()
+            self.conn.close()
+        return rc
+
+    def _mavlink_in(self, now: float) -> None:
+        while True:
+            msg = self.conn.recv_msg()
+            if msg is None:
+                break
+            if msg.get_type() != "BAD_DATA":
+                self.gs.on_mavlink(now, msg)
+
+    def _bus_in(self, now: float) -> None:
+        """Bus in (frames are forwarded as vision at once)."""
+        from .bus import FleetCommand, FleetHeartbeat, VehicleState
+        from .frames import MocapFrame
+
+        gs = self.gs
+        inbox = self.waited + self.sub.poll()
+        self.waited = []
+        for m in inbox:
+            if isinstance(m, MocapFrame):
+                self.frames_seen += 1
+                gs.on_frame(time.time(), m)
+            elif isinstance(m, VehicleState):
+                if m.name != self.cfg.name:
+                    gs.on_bus_state(m)
+            elif isinstance(m, (FleetCommand, FleetHeartbeat)):
+                cmd = self.orders.feed(m)       # each command once (also a standing order)
+                if cmd is not None:
+                    gs.on_bus_command(now, str(cmd.command), cmd.seq)
+                if isinstance(m, FleetHeartbeat):
+                    gs.on_bus_heartbeat(now)
+
+    def _cycle(self, now: float, deadline: float) -> int | None:
+        """One 50 Hz cycle; the exit code once the station is done or aborted."""
+        args, gs = self.args, self.gs
+        lateness = now - deadline
+        self.cycles += 1
+        if lateness > self.PERIOD:
+            self.late += 1          # this cycle started after the next one was due
+        self.max_late = max(self.max_late, lateness)
+        self.k = int((now - self.t0) / self.PERIOD)
+        gs.step(now)
+        self.shown = _show_failsafes(self.err, gs, self.shown, self.t0)
+        self._publish_state(now)
+        if not args.quiet and self.k % 10 == 0:
+            self.err.print(_status(gs), end="\r", highlight=False)
+        age = now - self.t0
+        self._check_start(now, age)
+        if (self.stop_requested or (args.duration and age > args.duration)) and not self.land_sent:
+            self.land_sent = True
+            gs._land("operator stop" if self.stop_requested else "duration reached")
+        if gs.phase in ("done", "aborted"):
+            return 0 if gs.phase == "done" else 1
+        return None
+
+    def _publish_state(self, now: float) -> None:
+        """The vehicle's state on the bus, at 10 Hz once its position is known."""
+        from .bus import VehicleState
+
+        s = self.gs.state_summary()
+        if now - self.last_state >= 0.1 and all(math.isfinite(v) for v in s["pos"]):
+            self.last_state = now
+            cfg = self.cfg
+            self.bus.publish_state(VehicleState(
+                name=cfg.name, sysid=cfg.sysid, t=now, pos=tuple(s["pos"]),
+                yaw=s["yaw"] if math.isfinite(s["yaw"]) else 0.0, armed=s["armed"],
+                mode=s["mode"], phase=s["phase"], failsafe=s["failsafe"]))
+
+    def _check_start(self, now: float, age: float) -> None:
+        """Bad input caught before anything arms: no vehicle, no MOCAP body, not armable."""
+        from . import link as ml
+
+        args, cfg, gs = self.args, self.cfg, self.gs
+        if gs.phase == "connect" and age > args.connect_timeout:
+            hint = ""
+            if self.key is not None and ml.signing_counts(self.conn)["refused"]:
+                hint = (f" ({ml.signing_counts(self.conn)['refused']} unsigned or wrongly "
+                        "signed messages refused: does the vehicle use this key?)")
+            raise CliError(f"no HEARTBEAT from system {cfg.sysid} on {args.connect} "
+                           f"within {args.connect_timeout:g} s{hint}")
+        if gs.phase == "preflight" and age > args.connect_timeout:
+            if not gs.own.fresh(now, 1.0):
+                raise CliError(f"rigid body {cfg.own_body} not seen in MOCAP on {args.bus} "
+                               f"({self.frames_seen} frames received)")
+            if not gs.armable:
+                raise CliError(f"vehicle {cfg.sysid} is not armable (no position fused? "
+                               f"last message: {gs.statustext[-1][1] if gs.statustext else '-'})")
+
+    def summary(self) -> dict:
+        from . import link as ml
+
+        gs, t0 = self.gs, self.t0
+        return {"name": self.cfg.name, "phase": gs.phase, "vision_sent": gs.vision_sent,
+                "setpoints_sent": gs.setpoints_sent, "frames": self.frames_seen,
+                "events": [f"{t - t0:.2f} {k}: {x}" for t, k, x in gs.events[-20:]],
+                "failsafes": [f"{t - t0:.2f} {c}: {a}" for t, c, a in gs.failsafes],
+                "cycles": self.cycles, "missed_deadlines": self.late,
+                "max_late_ms": round(self.max_late * 1e3, 2),
+                "signing": ml.signing_counts(self.conn) if self.key is not None else None,
+                "log": str(self.folder)}
 
 
 def _show_failsafes(err, gs, shown: int, t0: float) -> int:
