@@ -30,6 +30,21 @@ __all__ = ["Clock", "Periodic", "RealClock", "Schedule", "SimClock"]
 _MAX_SLEEP_S = 3600.0
 
 
+def _positive(x, what: str) -> float:
+    """``x`` as a float; ValueError unless it is a finite number > 0."""
+    x = float(x)
+    if not (math.isfinite(x) and x > 0.0):
+        raise ValueError(f"{what} must be a finite number > 0, got {x!r}")
+    return x
+
+
+def _finite_start(start, owner: str) -> float:
+    """``start`` as a float; ValueError unless it is finite."""
+    if not math.isfinite(start):
+        raise ValueError(f"{owner} start must be finite, got {start!r}")
+    return float(start)
+
+
 class Clock(ABC):
     """A source of time that loops can wait on.
 
@@ -67,14 +82,10 @@ class RealClock(Clock):
     __slots__ = ("_epoch_ns", "_scale", "_speed", "_start")
 
     def __init__(self, speed: float = 1.0, start: float = 0.0) -> None:
-        speed = float(speed)
-        if not (math.isfinite(speed) and speed > 0.0):
-            raise ValueError(f"RealClock speed must be a finite number > 0, got {speed!r}")
-        if not math.isfinite(start):
-            raise ValueError(f"RealClock start must be finite, got {start!r}")
+        speed = _positive(speed, "RealClock speed")
+        self._start = _finite_start(start, "RealClock")
         self._speed = speed
         self._scale = speed * 1e-9  # clock seconds per wall nanosecond
-        self._start = float(start)
         self._epoch_ns = time.perf_counter_ns()
 
     @property
@@ -136,9 +147,7 @@ class SimClock(Clock):
     __slots__ = ("_t",)
 
     def __init__(self, start: float = 0.0) -> None:
-        if not math.isfinite(start):
-            raise ValueError(f"SimClock start must be finite, got {start!r}")
-        self._t = float(start)
+        self._t = _finite_start(start, "SimClock")
 
     def now(self) -> float:
         """Current simulated time (s)."""
@@ -212,14 +221,11 @@ class Periodic:
     __slots__ = ("_k", "period", "rate_hz", "start")
 
     def __init__(self, rate_hz: float, start: float = 0.0) -> None:
-        rate_hz = float(rate_hz)
-        if not (math.isfinite(rate_hz) and rate_hz > 0.0):
-            raise ValueError(f"Periodic rate_hz must be a finite number > 0, got {rate_hz!r}")
-        if not math.isfinite(start):
-            raise ValueError(f"Periodic start must be finite, got {start!r}")
+        rate_hz = _positive(rate_hz, "Periodic rate_hz")
+        start = _finite_start(start, "Periodic")
         self.rate_hz = rate_hz
         self.period = 1.0 / rate_hz
-        self.start = float(start)
+        self.start = start
         self._k = 0  # index of the next tick not yet reported due
 
     @property
@@ -258,9 +264,7 @@ class Periodic:
     def reset(self, start: float | None = None) -> None:
         """Start again at tick 0 (at ``start`` if given)."""
         if start is not None:
-            if not math.isfinite(start):
-                raise ValueError(f"Periodic start must be finite, got {start!r}")
-            self.start = float(start)
+            self.start = _finite_start(start, "Periodic")
         self._k = 0
 
     def __repr__(self) -> str:
