@@ -985,6 +985,15 @@ def _wake(fut: asyncio.Future) -> None:
         fut.set_result(None)
 
 
+def _wake_all(waiters) -> None:
+    """Wake each ``(loop, future)`` of ``waiters`` in its own event loop."""
+    for loop, fut in waiters:
+        try:
+            loop.call_soon_threadsafe(_wake, fut)
+        except RuntimeError:  # that loop is closed
+            pass
+
+
 class Subscription:
     """One consumer's view of a bus: a callback, or an inbox to poll.
 
@@ -1040,14 +1049,8 @@ class Subscription:
                     log.warning("bus inbox full (%d messages): dropping the oldest; poll more often",
                                 self._maxlen)
             self._q.append(msg)
-            self._cond.notify_all()
-            waiters = self._waiters
-            self._waiters = []
-        for loop, fut in waiters:
-            try:
-                loop.call_soon_threadsafe(_wake, fut)
-            except RuntimeError:  # that loop is closed
-                pass
+            waiters = self._notify()
+        _wake_all(waiters)
 
     # -- consumer side ----------------------------------------------------------------------
     def poll(self, t: float | None = None) -> list[Message]:
@@ -1117,14 +1120,16 @@ class Subscription:
         self.bus._remove_subscription(self)
         with self._cond:
             self._closed = True
-            self._cond.notify_all()
-            waiters = self._waiters
-            self._waiters = []
-        for loop, fut in waiters:
-            try:
-                loop.call_soon_threadsafe(_wake, fut)
-            except RuntimeError:
-                pass
+            waiters = self._notify()
+        _wake_all(waiters)
+
+    def _notify(self) -> list:
+        """Wake the threads waiting on the inbox and hand over the asyncio waiters to
+        wake (with :func:`_wake_all`, outside the lock). Call holding ``_cond``."""
+        self._cond.notify_all()
+        waiters = self._waiters
+        self._waiters = []
+        return waiters
 
     @property
     def closed(self) -> bool:
