@@ -196,8 +196,25 @@ class Waypoint:
             raise ValueError(f"waypoint.yaw: must be finite, got {self.yaw!r}")
 
 
+class _Limits:
+    """``fence`` and ``volume`` of a plan or fleet with ``geofence`` and ``capture_volume``
+    fields (None: the defaults)."""
+
+    __slots__ = ()
+
+    @property
+    def fence(self) -> Box:
+        """The geofence in force: its own, else :data:`DEFAULT_GEOFENCE`."""
+        return self.geofence or DEFAULT_GEOFENCE
+
+    @property
+    def volume(self) -> Box:
+        """The capture volume in force: its own, else :data:`CAPTURE_VOLUME`."""
+        return self.capture_volume or CAPTURE_VOLUME
+
+
 @dataclass(frozen=True)
-class Plan:
+class Plan(_Limits):
     """A waypoint plan for one leader.
 
     Attributes
@@ -265,16 +282,6 @@ class Plan:
         """Heading (rad) at waypoint ``i``."""
         y = self.waypoints[i].yaw
         return self.yaw if y is None else y
-
-    @property
-    def fence(self) -> Box:
-        """The geofence in force: the plan's, else :data:`DEFAULT_GEOFENCE`."""
-        return self.geofence or DEFAULT_GEOFENCE
-
-    @property
-    def volume(self) -> Box:
-        """The capture volume in force: the plan's, else :data:`CAPTURE_VOLUME`."""
-        return self.capture_volume or CAPTURE_VOLUME
 
 
 def _hover_plan() -> Plan:
@@ -440,7 +447,7 @@ class VehicleSpec:
 
 
 @dataclass(frozen=True)
-class Fleet:
+class Fleet(_Limits):
     """A validated fleet: vehicles, who follows whom, limits.
 
     Attributes
@@ -503,14 +510,6 @@ class Fleet:
                     done.append(v)
                     names.add(v.name)
         return tuple(done)
-
-    @property
-    def fence(self) -> Box:
-        return self.geofence or DEFAULT_GEOFENCE
-
-    @property
-    def volume(self) -> Box:
-        return self.capture_volume or CAPTURE_VOLUME
 
 
 def validate_fleet(vehicles: Sequence[VehicleSpec], source: str = "<fleet>") -> None:
