@@ -66,20 +66,14 @@ def _num(lo=-math.inf, hi=math.inf, lo_open=False):
 def _int_or_all(v: str, key: str):
     if v.lower() == "all":
         return "all"
+    return _int(v, key, "an id (1, 2, ...) or 'all'")
+
+
+def _int(v: str, key: str, expected: str = "an integer id") -> int:
     try:
         i = int(v)
     except ValueError:
-        raise ValueError(f"{key}={v!r} must be an id (1, 2, ...) or 'all'") from None
-    if i < 1:
-        raise ValueError(f"{key}={v!r} must be >= 1")
-    return i
-
-
-def _int(v: str, key: str) -> int:
-    try:
-        i = int(v)
-    except ValueError:
-        raise ValueError(f"{key}={v!r} must be an integer id") from None
+        raise ValueError(f"{key}={v!r} must be {expected}") from None
     if i < 1:
         raise ValueError(f"{key}={v!r} must be >= 1")
     return i
