@@ -264,29 +264,36 @@ class StatePredictor:
     def on_attitude(self, t_rx: float, t_sample: float, roll: float, pitch: float, yaw: float,
                     p: float, q: float, r: float) -> bool:
         """An ATTITUDE sample (rad, rad/s)."""
-        if not math.isfinite(roll + pitch + yaw + p + q + r):
-            self.rejected += 1
+        t = self._store("attitude", t_rx, t_sample, self.euler, (yaw, pitch, roll),
+                        self.rates, (p, q, r))
+        if t is None:
             return False
-        self.t_att = self.clock.update(t_rx, t_sample)
-        e, w = self.euler, self.rates
-        e[0], e[1], e[2] = yaw, pitch, roll
-        w[0], w[1], w[2] = p, q, r
-        self.samples["attitude"] += 1
+        self.t_att = t
         return True
 
     def on_local_position(self, t_rx: float, t_sample: float, pos: Sequence[float],
                           vel: Sequence[float]) -> bool:
         """A LOCAL_POSITION_NED sample (m, m/s)."""
-        px, py, pz, vx, vy, vz = pos[0], pos[1], pos[2], vel[0], vel[1], vel[2]
-        if not math.isfinite(px + py + pz + vx + vy + vz):
-            self.rejected += 1
+        t = self._store("local_position", t_rx, t_sample, self.pos, pos, self.vel, vel)
+        if t is None:
             return False
-        self.t_pos = self.clock.update(t_rx, t_sample)
-        p, v = self.pos, self.vel
-        p[0], p[1], p[2] = px, py, pz
-        v[0], v[1], v[2] = vx, vy, vz
-        self.samples["local_position"] += 1
+        self.t_pos = t
         return True
+
+    def _store(self, kind: str, t_rx: float, t_sample: float, a_dst: list, a: Sequence[float],
+               b_dst: list, b: Sequence[float]) -> float | None:
+        """Copy the two 3-vectors ``a`` and ``b`` of a ``kind`` sample into ``a_dst`` and
+        ``b_dst`` and return its time on the vehicle clock; None (counted as rejected,
+        nothing stored) when one of them is not finite."""
+        a0, a1, a2, b0, b1, b2 = a[0], a[1], a[2], b[0], b[1], b[2]
+        if not math.isfinite(a0 + a1 + a2 + b0 + b1 + b2):
+            self.rejected += 1
+            return None
+        t = self.clock.update(t_rx, t_sample)
+        a_dst[0], a_dst[1], a_dst[2] = a0, a1, a2
+        b_dst[0], b_dst[1], b_dst[2] = b0, b1, b2
+        self.samples[kind] += 1
+        return t
 
     def on_imu(self, t_rx: float, t_sample: float, accel: Sequence[float]) -> bool:
         """A HIGHRES_IMU sample: specific force (m/s^2, body FRD)."""
