@@ -1,7 +1,7 @@
 """The ``mavform`` command line: one sub-command per job.
 
-Each sub-command lives in its own module that provides ``register(subparsers)``;
-the module sets ``func`` on its parser. Errors the user can fix (bad flags, bad
+Each sub-command lives in its own module that provides ``register(subparsers)``,
+which makes its parser with :func:`add_command` (giving the ``func`` that runs it). Errors the user can fix (bad flags, bad
 files, unreachable peers) are raised as :class:`CliError` or ``ValueError`` and
 printed as one line, with a non-zero exit and no traceback.
 """
@@ -40,6 +40,17 @@ def floats(text: str) -> list[float]:
         return [float(v) for v in text.split(",") if v.strip() != ""]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def add_command(sub, name: str, *, func, help: str, description: str, aliases=(),
+                **defaults) -> argparse.ArgumentParser:
+    """The parser of sub-command ``name``: ``help`` is its line in ``mavform --help``,
+    ``description`` heads its own help (which shows every default), ``func(args)`` runs
+    it; ``defaults`` are further values set on ``args``."""
+    p = sub.add_parser(name, aliases=list(aliases), help=help, description=description,
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.set_defaults(func=func, **defaults)
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -10,19 +10,19 @@ parts of one flight (one folder per ground station, e.g. from two machines);
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from .cli import CliError
+from .cli import CliError, add_command
 
 
 def register(sub) -> None:
-    p = sub.add_parser(
-        "analyze", aliases=["analyse"],
+    p = add_command(
+        sub, "analyze", func=run_analyze,
+        aliases=["analyse"],
         help="numbers and the paper's figures from flight logs (sim or real); MCAP export",
         description=(
             "Read flight logs (folders written by 'mavform demo' or by the ground stations "
@@ -31,8 +31,7 @@ def register(sub) -> None:
             "minimum separation, the MOCAP rate, latency and dropouts; write the paper's "
             "figures (squared-error histogram, error vs time, position vs desired) and the "
             "tracks and separation of every vehicle as PNG into --out. A follower's error is "
-            "against its leader + offset, a leader's against its own desired point."),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+            "against its leader + offset, a leader's against its own desired point."))
     p.add_argument("logs", nargs="*", metavar="LOG",
                    help="flight-log folder(s); several = several flights, overlaid")
     p.add_argument("--compare", nargs=2, metavar=("A", "B"),
@@ -50,16 +49,15 @@ def register(sub) -> None:
     p.add_argument("--allow-truncated", action="store_true",
                    help="drop an incomplete last CSV row (a station killed mid-write)")
     p.add_argument("--json", action="store_true", help="print only one JSON object on stdout")
-    p.set_defaults(func=run_analyze)
 
-    e = sub.add_parser(
-        "export", help="export a flight log to MCAP (open it in Foxglove)",
+    e = add_command(
+        sub, "export", func=run_export,
+        help="export a flight log to MCAP (open it in Foxglove)",
         description=(
             "Write one flight as an MCAP file of JSON messages: per vehicle its MOCAP and "
             "true pose, desired point, setpoint, error, status (phase, mode, latency) and "
             "events, Foxglove-ready (foxglove.PoseInFrame, foxglove.Log, /tf). Needs the "
-            "optional mcap package (pip install mcap)."),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+            "optional mcap package (pip install mcap)."))
     e.add_argument("logs", nargs="+", metavar="LOG",
                    help="flight-log folder (several only with --join)")
     e.add_argument("-o", "--out", metavar="FILE", help="the .mcap file (default LOG/flight.mcap)")
@@ -68,7 +66,6 @@ def register(sub) -> None:
     e.add_argument("--allow-truncated", action="store_true",
                    help="drop an incomplete last CSV row (a station killed mid-write)")
     e.add_argument("--json", action="store_true", help="print only one JSON object on stdout")
-    e.set_defaults(func=run_export)
 
 
 # -- loading ---------------------------------------------------------------------------------

@@ -41,7 +41,7 @@ import time
 from array import array
 from dataclasses import dataclass, field
 
-from .cli import CliError, floats
+from .cli import CliError, add_command, floats
 
 #: MAVLink ids used here.
 _HEARTBEAT, _ATTITUDE, _LOCAL_POSITION_NED, _PARAM_VALUE = 0, 30, 32, 22
@@ -1066,8 +1066,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub) -> None:
-    p = sub.add_parser(
-        "companion",
+    p = add_command(
+        sub, "companion", func=run,
         help="run the paper's LQR at 1 kHz on a companion computer against a MAVLink autopilot",
         description=(
             "The paper's LQR (plain or with integral action) at 1 kHz beside a MAVLink "
@@ -1076,10 +1076,8 @@ def register(sub) -> None:
             "motor commands (--output motors, the simulator's external-control mode) or body "
             "rates + thrust (--output rates, stock PX4 >= 1.14 in OFFBOARD). On exit, Ctrl-C or "
             "a fault the vehicle is told to LAND (--on-exit) before the commands stop."),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     add_arguments(p)
-    p.set_defaults(func=run)
 
 
 def config_from_args(args) -> CompanionConfig:

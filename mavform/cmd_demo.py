@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import math
 import sys
 
+from .cli import add_command
+
 
 def register(sub) -> None:
-    p = sub.add_parser(
-        "demo",
+    p = add_command(
+        sub, "demo", func=run,
         help="fly the paper's leader/follower experiment in the fast co-simulation",
         description=(
             "Run the paper's experiment end to end, faster than real time: two simulated "
@@ -20,7 +21,6 @@ def register(sub) -> None:
             "behind. Prints the results next to the paper's and writes the flight log and the "
             "figures into --out."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--plan", default="box", help="leader plan: hover, box, or a plan file (TOML)")
     p.add_argument("--fleet", metavar="FILE", help="fleet file (TOML): N vehicles and who follows whom")
@@ -47,7 +47,6 @@ def register(sub) -> None:
                    help="processes for the co-simulation (default: one per idle CPU, at most "
                         "one per vehicle); the flight is identical whatever N")
     p.add_argument("--json", action="store_true", help="print only one JSON object on stdout")
-    p.set_defaults(func=run)
 
 
 def _fmt(v, unit="m"):

@@ -2,23 +2,21 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 
-from .cli import CliError, floats
+from .cli import CliError, add_command, floats
 
 
 def register(sub) -> None:
-    p = sub.add_parser(
-        "gains",
+    p = add_command(
+        sub, "gains", func=run,
         help="design the LQR gains (the paper's Q and R by default) and print or save them",
         description=(
             "Design the LQR about hover for the paper's quadrotor and print the gain "
             "matrix K (u = u_e - K x_c) with state and input names, in SI units. "
             "The defaults reproduce the paper's Eq. 10."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--integral", action="store_true",
                    help="15-state design with integral action on the x, y, z position errors")
@@ -30,7 +28,6 @@ def register(sub) -> None:
     p.add_argument("--name", default="default", help="label stored in the gain file")
     p.add_argument("--json", action="store_true", help="print only a JSON object {K, Q, R, integral}")
     p.add_argument("--out", metavar="FILE", help="write a gain file the controller loads (JSON)")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

@@ -23,7 +23,7 @@ import logging
 import math
 import time
 
-from .cli import CliError
+from .cli import CliError, add_command
 
 
 def _ints(text: str) -> list[int]:
@@ -49,8 +49,8 @@ def _body_map(text: str) -> dict[str, int]:
 
 
 def register(sub) -> None:
-    p = sub.add_parser(
-        "mocap",
+    p = add_command(
+        sub, "mocap", func=run,
         help="publish MOCAP frames (a real system or a recorded log) on the bus",
         description=(
             "Read a MOCAP source and publish its frames, converted to NED, on the bus. "
@@ -58,7 +58,6 @@ def register(sub) -> None:
             "pip install 'mavform[mocap]'), replay:FILE (a log written with --record), or sim "
             "(mavform sitl publishes its simulated MOCAP itself)."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--source", required=True, metavar="SPEC",
                    help="motioncapture:SYSTEM:HOST | replay:FILE | sim")
@@ -80,7 +79,6 @@ def register(sub) -> None:
     p.add_argument("--connect-timeout", type=float, default=5.0, metavar="S",
                    help="give up if the broker cannot be reached within S seconds")
     p.add_argument("--json", action="store_true", help="print only a JSON summary on stdout at the end")
-    p.set_defaults(func=run)
 
 
 def open_source(spec: str, args: argparse.Namespace):

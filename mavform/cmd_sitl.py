@@ -10,7 +10,7 @@ import signal
 import sys
 import time
 
-from .cli import CliError
+from .cli import CliError, add_command
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -60,8 +60,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub) -> None:
-    p = sub.add_parser(
-        "sitl",
+    p = add_command(
+        sub, "sitl", func=run,
         help="run N simulated PX4-like quadrotors that MAVSDK, pymavlink and QGC can fly",
         description=(
             "Simulate N quadrotors that speak MAVLink 2 like PX4 SITL: system id i+1, "
@@ -69,10 +69,8 @@ def register(sub) -> None:
             "GCS link to 127.0.0.1:14550 (QGroundControl). Each flies the paper's LQR at 1 kHz "
             "on its own estimate (IMU + position source)."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     add_arguments(p)
-    p.set_defaults(func=run)
 
 
 def parse_params(items: list[str]) -> dict:

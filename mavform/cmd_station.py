@@ -23,7 +23,7 @@ import signal
 import time
 from pathlib import Path
 
-from .cli import CliError, floats
+from .cli import CliError, add_command, floats
 
 
 def add_common(p: argparse.ArgumentParser, role: str) -> None:
@@ -66,25 +66,24 @@ def add_common(p: argparse.ArgumentParser, role: str) -> None:
 
 
 def register(sub) -> None:
-    lp = sub.add_parser(
-        "leader", help="ground station of the leader: MOCAP -> vision, waypoint plan -> setpoints",
+    lp = add_command(
+        sub, "leader", func=run, role="leader",
+        help="ground station of the leader: MOCAP -> vision, waypoint plan -> setpoints",
         description=(
             "Ground station of the leader drone (the paper's 'UAV' = body 1, 'obstacle' = body 2). "
             "Forwards its rigid body from MOCAP to the vehicle as VISION_POSITION_ESTIMATE, arms, "
             "takes off in OFFBOARD, flies the plan with shaped setpoints (position, velocity and "
-            "acceleration feed-forward), lands and disarms."),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+            "acceleration feed-forward), lands and disarms."))
     add_common(lp, "leader")
     lp.add_argument("--plan", default="box", help="hover, box or a plan file (TOML)")
-    lp.set_defaults(func=run, role="leader")
-    fp = sub.add_parser(
-        "follower", help="ground station of a follower: leader's body + offset -> setpoints",
+    fp = add_command(
+        sub, "follower", func=run, role="follower",
+        help="ground station of a follower: leader's body + offset -> setpoints",
         description=(
             "Ground station of a follower drone (own body 2, leader body 1 by default): flies the "
             "leader's filtered MOCAP track plus an offset (default 1 m behind), with the leader's "
             "velocity fed forward, a separation filter and a geofence; lands when the leader lands "
-            "and holds its place if the leader is lost."),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+            "and holds its place if the leader is lost."))
     add_common(fp, "follower")
     fp.add_argument("--offset", type=floats, default=[-1.0, 0.0, 0.0], metavar="X,Y,Z",
                     help="desired = leader + offset (NED m)")
@@ -92,7 +91,6 @@ def register(sub) -> None:
                     help="offset in the world frame or rotating with the leader's heading")
     fp.add_argument("--leader-name", default="leader", help="the leader station's name on the bus")
     fp.add_argument("--plan", help="the leader's plan, to check the offset path before flight")
-    fp.set_defaults(func=run, role="follower")
 
 
 def _station_overrides(args) -> dict:
