@@ -65,21 +65,18 @@ class FakeVehicle:
         return self.st
 
     def arm(self, t, force=False):
-        if not isinstance(force, bool):
-            self._bad(f"arm force {force!r}")
-        self.calls.append(("arm", t, force))
-        r = self._res("arm")
-        if r[0] == Result.ACCEPTED:
-            self.st.armed = True
-        return r
+        return self._set_armed("arm", t, force, True)
 
     def disarm(self, t, force=False):
+        return self._set_armed("disarm", t, force, False)
+
+    def _set_armed(self, what, t, force, armed):
         if not isinstance(force, bool):
-            self._bad(f"disarm force {force!r}")
-        self.calls.append(("disarm", t, force))
-        r = self._res("disarm")
+            self._bad(f"{what} force {force!r}")
+        self.calls.append((what, t, force))
+        r = self._res(what)
         if r[0] == Result.ACCEPTED:
-            self.st.armed = False
+            self.st.armed = armed
         return r
 
     def takeoff(self, t, altitude=None):
@@ -616,20 +613,18 @@ def test_param_no_reply_for_unknown_or_mismatch(rig):
 # --------------------------------------------------------------------- offboard
 
 
+#: The fields of the SET_POSITION_TARGET_LOCAL_NED that _sp sends by default.
+SP_VALUES = {"x": 1.0, "y": 2.0, "z": -3.0, "vx": 0.4, "vy": 0.5, "vz": 0.6,
+             "afx": 0.7, "afy": 0.8, "afz": 0.9, "yaw": 0.3, "yaw_rate": 0.2}
+
+
+def _only(**given):
+    """Setpoint fields for _sp: ``given``, every other field 0."""
+    return {**dict.fromkeys(SP_VALUES, 0.0), **given}
+
+
 def _sp(rig, mask, frame=1, vals=None, target=(SYSID, 1)):
-    v = vals or {
-        "x": 1.0,
-        "y": 2.0,
-        "z": -3.0,
-        "vx": 0.4,
-        "vy": 0.5,
-        "vz": 0.6,
-        "afx": 0.7,
-        "afy": 0.8,
-        "afz": 0.9,
-        "yaw": 0.3,
-        "yaw_rate": 0.2,
-    }
+    v = vals or SP_VALUES
     rig.send(
         rig.c.enc.set_position_target_local_ned_encode(
             0,
@@ -689,19 +684,7 @@ def test_body_ned_rotation(rig):
         rig,
         1479,
         8,
-        {
-            "x": 0,
-            "y": 0,
-            "z": 0,
-            "vx": 1.0,
-            "vy": 0.0,
-            "vz": 0.5,
-            "afx": 0,
-            "afy": 0,
-            "afz": 0,
-            "yaw": 0,
-            "yaw_rate": 0.1,
-        },
+        _only(vx=1.0, vz=0.5, yaw_rate=0.1),
     )
     assert sp.vel == pytest.approx((0.0, 1.0, 0.5), abs=1e-6)
     assert all(v != v for v in sp.pos)
@@ -713,19 +696,7 @@ def test_body_ned_rotation(rig):
         rig,
         0b000111111 | 2048,
         8,  # ignore position and velocity
-        {
-            "x": 0,
-            "y": 0,
-            "z": 0,
-            "vx": 0,
-            "vy": 0,
-            "vz": 0,
-            "afx": 0.0,
-            "afy": 1.0,
-            "afz": 0.0,
-            "yaw": 0.2,
-            "yaw_rate": 0,
-        },
+        _only(afy=1.0, yaw=0.2),
     )
     assert sp.acc == pytest.approx((0.0, 0.0, 1.0), abs=1e-6)
     assert all(v != v for v in sp.vel)
@@ -745,22 +716,9 @@ def test_setpoint_refusals_rate_limited(rig):
         {"mask": 2552, "frame": 1, "vals": {"x": NAN}},  # NaN in a used field
         {"mask": 2552, "frame": 1, "vals": {"z": math.inf}},
     ]
-    base = {
-        "x": 1.0,
-        "y": 2.0,
-        "z": -3.0,
-        "vx": 0.4,
-        "vy": 0.5,
-        "vz": 0.6,
-        "afx": 0.7,
-        "afy": 0.8,
-        "afz": 0.9,
-        "yaw": 0.3,
-        "yaw_rate": 0.2,
-    }
     texts = []
     for case in bad:
-        vals = dict(base, **case.get("vals", {}))
+        vals = dict(SP_VALUES, **case.get("vals", {}))
         mask = case["mask"] | (512 if case.get("force") else 0)
         for k in range(5):  # a burst of the same bad message within 1 s
             rig.t += 0.05
@@ -1096,17 +1054,16 @@ _SPECIAL = [
     21196.0,
     1.0,
 ]
-_INT_RANGE = {
-    "uint8_t": (0, 255),
-    "int8_t": (-128, 127),
-    "uint16_t": (0, 65535),
-    "int16_t": (-32768, 32767),
-    "uint32_t": (0, 2**32 - 1),
-    "int32_t": (-(2**31), 2**31 - 1),
-    "uint64_t": (0, 2**64 - 1),
-    "int64_t": (-(2**63), 2**63 - 1),
-    "uint8_t_mavlink_version": (0, 255),
-}
+
+
+def _int_range(ftype: str) -> tuple[int, int]:
+    """The range of a MAVLink integer field type: uint8_t -> (0, 255), int16_t -> (-32768, 32767)."""
+    if ftype == "uint8_t_mavlink_version":
+        ftype = "uint8_t"
+    bits = int(ftype.removeprefix("u").removeprefix("int").removesuffix("_t"))
+    if ftype.startswith("u"):
+        return 0, 2**bits - 1
+    return -(2 ** (bits - 1)), 2 ** (bits - 1) - 1
 
 
 def _rand_value(rng, ftype, name):
@@ -1114,7 +1071,7 @@ def _rand_value(rng, ftype, name):
         if rng.random() < 0.3:
             return rng.choice(_SPECIAL)
         return rng.uniform(-3, 3) * 10 ** rng.randint(0, 4)
-    lo, hi = _INT_RANGE[ftype]
+    lo, hi = _int_range(ftype)
     if name in ("target_system",):
         return rng.choice([SYSID, SYSID, 0, 2, 255])
     if name == "target_component":
