@@ -9,6 +9,7 @@ on behaviour (errors in m, modes, messages), never on timing.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -168,6 +169,18 @@ def finish(proc: subprocess.Popen, timeout: float = 60.0) -> tuple[int, str, str
     return procs.finish(proc, timeout, what="companion")
 
 
+@contextlib.contextmanager
+def sitl_gcs(*args, **kw):
+    """``(sitl, Gcs on its GCS link)``: a simulator (``sitl(*args, **kw)``) and a
+    ground-station listener, stopped at the end."""
+    with sitl(*args, **kw) as s:
+        gcs = Gcs(s["gcs"])
+        try:
+            yield s, gcs
+        finally:
+            gcs.stop()
+
+
 def dist(a, b) -> float:
     return math.dist(a, b)
 
@@ -192,137 +205,121 @@ def test_companion_hover_then_step(output, reference):
     autopilot echoes to the companion as POSITION_TARGET_LOCAL_NED."""
     step_at, duration = 10.0, 17.5
     target2 = (HOLD[0] + 1.0, HOLD[1], HOLD[2])
-    with sitl(1, speed=1.0) as s:
-        gcs = Gcs(s["gcs"])
-        try:
-            if reference == "cli":
-                ref_args = ["--hold", ",".join(map(str, HOLD)), "--step", "1,0,0",
-                            "--step-at", str(step_at)]
-            else:
-                ref_args = ["--takeoff-alt", str(-HOLD[2])]
-            proc = companion(s["api"], "--output", output, "--takeoff", *ref_args,
-                             "--duration", str(duration), "--on-exit", "hold", "--json")
-            if reference == "echo":
-                t_off = gcs.wait(lambda: at_hold(gcs), 30, "OFFBOARD at the hold point")
-                time.sleep(max(0.0, t_off + step_at - 0.5 - time.monotonic()))
-                while proc.poll() is None:      # the ground station's setpoint stream
-                    gcs.m.mav.set_position_target_local_ned_send(
-                        0, 1, 1, 1, 2552, *target2, 0, 0, 0, 0, 0, 0, 0.0, 0.0)
-                    time.sleep(0.1)
-            rc, out, err = finish(proc)
-            assert rc == 0, err
-            t_exit = time.monotonic()
-            summary = json.loads(out)
-            # The companion's own figures.
-            assert summary["output"] == output and summary["engaged"]
-            assert summary["exit"] == {"reason": "duration reached", "code": 0,
-                                       "vehicle_mode": "HOLD"}
-            hover, step = summary["flight"]["segments"]
-            assert dist(hover["target"], HOLD) < 0.02 and hover["rms_m"] < 0.02
-            assert step["target"] == list(target2)
-            assert step["size_m"] == pytest.approx(1.0, abs=0.02)
-            assert step["settle_s"] is not None and step["settle_s"] < 5.0
-            assert summary["link"]["state_source"] == "odometry"
-            assert summary["loop"]["ticks"] > 0 and summary["link"]["sent"] > 0
-            # The same, seen from the ground station's link (the companion engages at
-            # the hold point: the climb to it is PX4's, in OFFBOARD too).
-            t_off = at_hold(gcs)
-            assert t_off is not None
-            pts = gcs.pos[1]
-            t_move = next(t for t, p in pts if t > t_off and abs(p[0] - HOLD[0]) > 0.03)
-            hov = gcs.window(t_off + 1.5, t_move - 0.05)
-            assert len(hov) > 250          # > 5 s at 50 Hz
-            assert max(dist(p, HOLD) for p in hov) < 0.02
-            t_hold = gcs.wait(lambda: gcs.t_mode("LOITER", after=t_off), 5, "HOLD")
-            settled = gcs.window(t_move + 5.0, t_hold)
-            assert settled and max(dist(p, target2) for p in settled) < 0.05
-            # Back on its own controller, the vehicle keeps holding the new point.
-            time.sleep(max(0.0, t_exit + 1.5 - time.monotonic()))
-            after = gcs.window(t_exit, t_exit + 1.5)
-            assert after and max(dist(p, target2) for p in after) < 0.05
-            assert gcs.modes[1][-1][1:] == ("LOITER", True)
-            assert not gcs.text_seen("Crash")
-        finally:
-            gcs.stop()
+    with sitl_gcs(1, speed=1.0) as (s, gcs):
+        if reference == "cli":
+            ref_args = ["--hold", ",".join(map(str, HOLD)), "--step", "1,0,0",
+                        "--step-at", str(step_at)]
+        else:
+            ref_args = ["--takeoff-alt", str(-HOLD[2])]
+        proc = companion(s["api"], "--output", output, "--takeoff", *ref_args,
+                         "--duration", str(duration), "--on-exit", "hold", "--json")
+        if reference == "echo":
+            t_off = gcs.wait(lambda: at_hold(gcs), 30, "OFFBOARD at the hold point")
+            time.sleep(max(0.0, t_off + step_at - 0.5 - time.monotonic()))
+            while proc.poll() is None:      # the ground station's setpoint stream
+                gcs.m.mav.set_position_target_local_ned_send(
+                    0, 1, 1, 1, 2552, *target2, 0, 0, 0, 0, 0, 0, 0.0, 0.0)
+                time.sleep(0.1)
+        rc, out, err = finish(proc)
+        assert rc == 0, err
+        t_exit = time.monotonic()
+        summary = json.loads(out)
+        # The companion's own figures.
+        assert summary["output"] == output and summary["engaged"]
+        assert summary["exit"] == {"reason": "duration reached", "code": 0,
+                                   "vehicle_mode": "HOLD"}
+        hover, step = summary["flight"]["segments"]
+        assert dist(hover["target"], HOLD) < 0.02 and hover["rms_m"] < 0.02
+        assert step["target"] == list(target2)
+        assert step["size_m"] == pytest.approx(1.0, abs=0.02)
+        assert step["settle_s"] is not None and step["settle_s"] < 5.0
+        assert summary["link"]["state_source"] == "odometry"
+        assert summary["loop"]["ticks"] > 0 and summary["link"]["sent"] > 0
+        # The same, seen from the ground station's link (the companion engages at
+        # the hold point: the climb to it is PX4's, in OFFBOARD too).
+        t_off = at_hold(gcs)
+        assert t_off is not None
+        pts = gcs.pos[1]
+        t_move = next(t for t, p in pts if t > t_off and abs(p[0] - HOLD[0]) > 0.03)
+        hov = gcs.window(t_off + 1.5, t_move - 0.05)
+        assert len(hov) > 250          # > 5 s at 50 Hz
+        assert max(dist(p, HOLD) for p in hov) < 0.02
+        t_hold = gcs.wait(lambda: gcs.t_mode("LOITER", after=t_off), 5, "HOLD")
+        settled = gcs.window(t_move + 5.0, t_hold)
+        assert settled and max(dist(p, target2) for p in settled) < 0.05
+        # Back on its own controller, the vehicle keeps holding the new point.
+        time.sleep(max(0.0, t_exit + 1.5 - time.monotonic()))
+        after = gcs.window(t_exit, t_exit + 1.5)
+        assert after and max(dist(p, target2) for p in after) < 0.05
+        assert gcs.modes[1][-1][1:] == ("LOITER", True)
+        assert not gcs.text_seen("Crash")
 
 
 @pytest.mark.timeout(60)
 def test_killed_companion_vehicle_falls_back_and_holds():
-    with sitl(1, speed=1.0) as s:
-        gcs = Gcs(s["gcs"])
+    with sitl_gcs(1, speed=1.0) as (s, gcs):
+        proc = companion(s["api"], "--takeoff", "--hold", ",".join(map(str, HOLD)))
         try:
-            proc = companion(s["api"], "--takeoff", "--hold", ",".join(map(str, HOLD)))
-            try:
-                t_off = gcs.wait(lambda: at_hold(gcs), 30, "OFFBOARD at the hold point")
-                time.sleep(1.5)
-                assert proc.poll() is None
-                proc.send_signal(signal.SIGKILL)      # no chance to say goodbye
-                t_kill = time.monotonic()
-            finally:
-                stop(proc, kill=True)
-            gcs.wait(lambda: gcs.text_seen("External control lost"), 3, "fallback STATUSTEXT")
-            gcs.wait(lambda: gcs.t_mode("LOITER", after=t_kill), 3, "HOLD after the kill")
-            time.sleep(2.5)
-            held = gcs.window(t_kill, t_kill + 2.5)
-            assert len(held) > 80 and max(dist(p, HOLD) for p in held) < 0.1
-            assert gcs.armed(1) is True and not gcs.text_seen("Crash")
-            assert t_off < t_kill
+            t_off = gcs.wait(lambda: at_hold(gcs), 30, "OFFBOARD at the hold point")
+            time.sleep(1.5)
+            assert proc.poll() is None
+            proc.send_signal(signal.SIGKILL)      # no chance to say goodbye
+            t_kill = time.monotonic()
         finally:
-            gcs.stop()
+            stop(proc, kill=True)
+        gcs.wait(lambda: gcs.text_seen("External control lost"), 3, "fallback STATUSTEXT")
+        gcs.wait(lambda: gcs.t_mode("LOITER", after=t_kill), 3, "HOLD after the kill")
+        time.sleep(2.5)
+        held = gcs.window(t_kill, t_kill + 2.5)
+        assert len(held) > 80 and max(dist(p, HOLD) for p in held) < 0.1
+        assert gcs.armed(1) is True and not gcs.text_seen("Crash")
+        assert t_off < t_kill
 
 
 @pytest.mark.timeout(60)
 def test_state_stream_stopping_in_flight_stops_commands_and_holds():
     """ODOMETRY stops on the companion's link mid-flight: the companion stops its
     commands at once, asks for HOLD and exits with one line; the vehicle holds."""
-    with sitl(1, speed=1.0) as s:
-        gcs = Gcs(s["gcs"])
-        try:
-            proc = companion(s["api"], "--takeoff", "--hold", ",".join(map(str, HOLD)),
-                             "--on-exit", "hold", "--quiet")
-            gcs.wait(lambda: at_hold(gcs), 30, "OFFBOARD at the hold point")
-            time.sleep(1.5)
-            # Another client on the vehicle's API link turns ODOMETRY off there.
-            other = mavutil.mavlink_connection(f"udpout:127.0.0.1:{s['api_local']}",
-                                               source_system=246, source_component=190,
-                                               dialect="common")
-            other.mav.command_long_send(1, 1, 511, 0, 331, -1, 0, 0, 0, 0, 0)
-            t_cut = time.monotonic()
-            rc, out, err = finish(proc, 20)
-            other.close()
-            assert rc == 1
-            lines = err.strip().splitlines()
-            assert len(lines) == 1 and "state stream stopped" in lines[0], err
-            gcs.wait(lambda: gcs.t_mode("LOITER", after=t_cut), 3, "HOLD")
-            time.sleep(2.0)
-            held = gcs.window(t_cut, t_cut + 2.0)
-            assert held and max(dist(p, HOLD) for p in held) < 0.1
-            assert not gcs.text_seen("Crash")
-        finally:
-            gcs.stop()
+    with sitl_gcs(1, speed=1.0) as (s, gcs):
+        proc = companion(s["api"], "--takeoff", "--hold", ",".join(map(str, HOLD)),
+                         "--on-exit", "hold", "--quiet")
+        gcs.wait(lambda: at_hold(gcs), 30, "OFFBOARD at the hold point")
+        time.sleep(1.5)
+        # Another client on the vehicle's API link turns ODOMETRY off there.
+        other = mavutil.mavlink_connection(f"udpout:127.0.0.1:{s['api_local']}",
+                                           source_system=246, source_component=190,
+                                           dialect="common")
+        other.mav.command_long_send(1, 1, 511, 0, 331, -1, 0, 0, 0, 0, 0)
+        t_cut = time.monotonic()
+        rc, out, err = finish(proc, 20)
+        other.close()
+        assert rc == 1
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and "state stream stopped" in lines[0], err
+        gcs.wait(lambda: gcs.t_mode("LOITER", after=t_cut), 3, "HOLD")
+        time.sleep(2.0)
+        held = gcs.window(t_cut, t_cut + 2.0)
+        assert held and max(dist(p, HOLD) for p in held) < 0.1
+        assert not gcs.text_seen("Crash")
 
 
 @pytest.mark.timeout(60)
 def test_ctrl_c_puts_the_vehicle_in_hold():
-    with sitl(1, speed=1.0) as s:
-        gcs = Gcs(s["gcs"])
-        try:
-            proc = companion(s["api"], "--output", "rates", "--takeoff", "--hold",
-                             ",".join(map(str, HOLD)), "--on-exit", "hold", "--json")
-            t_off = gcs.wait(lambda: at_hold(gcs), 30, "OFFBOARD at the hold point")
-            time.sleep(1.0)
-            proc.send_signal(signal.SIGINT)
-            rc, out, err = finish(proc, 20)
-            assert rc == 130, err
-            assert json.loads(out)["exit"]["vehicle_mode"] == "HOLD"
-            assert "interrupted (vehicle put in HOLD)" in err
-            t_hold = gcs.wait(lambda: gcs.t_mode("LOITER", after=t_off), 3, "HOLD")
-            time.sleep(1.5)
-            held = gcs.window(t_hold, t_hold + 1.5)
-            assert held and max(dist(p, HOLD) for p in held) < 0.05
-            assert not gcs.text_seen("External control lost")   # handed over, not lost
-        finally:
-            gcs.stop()
+    with sitl_gcs(1, speed=1.0) as (s, gcs):
+        proc = companion(s["api"], "--output", "rates", "--takeoff", "--hold",
+                         ",".join(map(str, HOLD)), "--on-exit", "hold", "--json")
+        t_off = gcs.wait(lambda: at_hold(gcs), 30, "OFFBOARD at the hold point")
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        rc, out, err = finish(proc, 20)
+        assert rc == 130, err
+        assert json.loads(out)["exit"]["vehicle_mode"] == "HOLD"
+        assert "interrupted (vehicle put in HOLD)" in err
+        t_hold = gcs.wait(lambda: gcs.t_mode("LOITER", after=t_off), 3, "HOLD")
+        time.sleep(1.5)
+        held = gcs.window(t_hold, t_hold + 1.5)
+        assert held and max(dist(p, HOLD) for p in held) < 0.05
+        assert not gcs.text_seen("External control lost")   # handed over, not lost
 
 
 @pytest.mark.timeout(60)
@@ -337,8 +334,7 @@ def test_follow_a_vehicle_on_the_bus_then_fleet_land_all():
     offset = (-1.0, 0.0, 0.0)
     slot_a = tuple(a + b for a, b in zip(lead_a, offset))
     slot_b = tuple(a + b for a, b in zip(lead_b, offset))
-    with Broker() as broker, sitl(1, speed=1.0) as s:
-        gcs = Gcs(s["gcs"])
+    with Broker() as broker, sitl_gcs(1, speed=1.0) as (s, gcs):
         bus = MqttBus(broker.url, fleet="lab")
         where = {"p": lead_a}
         halt = threading.Event()
@@ -377,7 +373,6 @@ def test_follow_a_vehicle_on_the_bus_then_fleet_land_all():
             halt.set()
             th.join(2)
             bus.close()
-            gcs.stop()
 
 
 def _run_cli(*args: str, timeout: float = 30) -> tuple[int, str, str]:
@@ -446,19 +441,15 @@ def test_unreachable_autopilot_one_line_nonzero():
 def test_refusals_before_anything_moves():
     """MFM_EXT_CTRL = 0 (like stock PX4 >= 1.14): motors refused before arming; and
     --offboard on a disarmed vehicle is refused."""
-    with sitl(1, speed=1.0, extra=("--param", "MFM_EXT_CTRL=0")) as s:
-        gcs = Gcs(s["gcs"])
-        try:
-            p = companion(s["api"], "--takeoff", "--hold", "0.5,-1,-1", "--quiet")
-            rc, out, err = finish(p, 20)
-            assert rc == 1 and "MFM_EXT_CTRL = 0" in err and len(err.strip().splitlines()) == 1
-            # --offboard on a vehicle still on the ground: refused, nothing switched.
-            p = companion(s["api"], "--output", "rates", "--offboard", "--hold", "0.5,-1,-1",
-                          "--quiet")
-            rc, out, err = finish(p, 20)
-            assert rc == 1 and "not armed" in err and len(err.strip().splitlines()) == 1
-            time.sleep(1.2)
-            assert gcs.modes.get(1) and not gcs.was_armed(1)
-            assert "OFFBOARD" not in {m for _, m, _ in gcs.modes[1]}
-        finally:
-            gcs.stop()
+    with sitl_gcs(1, speed=1.0, extra=("--param", "MFM_EXT_CTRL=0")) as (s, gcs):
+        p = companion(s["api"], "--takeoff", "--hold", "0.5,-1,-1", "--quiet")
+        rc, out, err = finish(p, 20)
+        assert rc == 1 and "MFM_EXT_CTRL = 0" in err and len(err.strip().splitlines()) == 1
+        # --offboard on a vehicle still on the ground: refused, nothing switched.
+        p = companion(s["api"], "--output", "rates", "--offboard", "--hold", "0.5,-1,-1",
+                      "--quiet")
+        rc, out, err = finish(p, 20)
+        assert rc == 1 and "not armed" in err and len(err.strip().splitlines()) == 1
+        time.sleep(1.2)
+        assert gcs.modes.get(1) and not gcs.was_armed(1)
+        assert "OFFBOARD" not in {m for _, m, _ in gcs.modes[1]}
