@@ -167,21 +167,27 @@ def test_figures_are_pngs_of_the_expected_size(flight, capsys, tmp_path):
         assert img[..., :3].std() > 0.05, f"{p} looks blank"
 
 
+def _shift_columns(src: Path, dst: Path, columns, delta: float) -> None:
+    """Write the log CSV ``src`` to ``dst`` with ``delta`` added to the given columns
+    (empty cells stay empty)."""
+    rows = list(csv.reader(io.StringIO(src.read_text(), newline="")))
+    idx = [rows[0].index(c) for c in columns]
+    for r in rows[1:]:
+        for i in idx:
+            if r[i]:
+                r[i] = f"{float(r[i]) + delta:.6f}"
+    buf = io.StringIO()
+    csv.writer(buf).writerows(rows)
+    dst.write_text(buf.getvalue())
+
+
 def test_three_vehicles_and_a_vehicle_filter(flight, capsys, tmp_path):
     """A third vehicle (a copy of the follower 1 m further back): three pairs, three tables."""
     _, log = flight
     three = tmp_path / "three"
     shutil.copytree(log, three)
-    rows = list(csv.reader(io.StringIO((three / "follower.csv").read_text(), newline="")))
-    head = rows[0]
-    xs = [head.index(c) for c in ("own_x", "des_x", "sp_x", "tel_x", "true_x")]
-    for r in rows[1:]:
-        for i in xs:
-            if r[i]:
-                r[i] = f"{float(r[i]) - 1.0:.6f}"
-    buf = io.StringIO()
-    csv.writer(buf).writerows(rows)
-    (three / "follower2.csv").write_text(buf.getvalue())
+    _shift_columns(three / "follower.csv", three / "follower2.csv",
+                   ("own_x", "des_x", "sp_x", "tel_x", "true_x"), -1.0)
     shutil.copy(three / "follower-events.csv", three / "follower2-events.csv")
     man = json.loads((three / "manifest.json").read_text())
     v2 = dict(next(v for v in man["vehicles"] if v["name"] == "follower"))
@@ -243,16 +249,7 @@ def test_compare_shows_what_changed(flight, capsys, tmp_path):
     _, log = flight
     shifted = tmp_path / "shifted"
     shutil.copytree(log, shifted)
-    p = shifted / "follower.csv"
-    rows = list(csv.reader(io.StringIO(p.read_text(), newline="")))
-    iz = [rows[0].index("own_z"), rows[0].index("true_z")]
-    for r in rows[1:]:
-        for i in iz:
-            if r[i]:
-                r[i] = f"{float(r[i]) + 0.05:.6f}"
-    buf = io.StringIO()
-    csv.writer(buf).writerows(rows)
-    p.write_text(buf.getvalue())
+    _shift_columns(shifted / "follower.csv", shifted / "follower.csv", ("own_z", "true_z"), 0.05)
     rc, out, err = run_cli(capsys, "--compare", log, shifted, "--json", "--no-plots")
     assert rc == 0, err
     diff = json.loads(out)["compare"]["vehicles"]["follower"]
@@ -344,6 +341,13 @@ def test_a_real_flights_log_unix_time_and_no_truth(flight, capsys, tmp_path):
 NL = b"\n"
 
 
+def _edit_lines(p: Path, edit) -> None:
+    """Rewrite the text file ``p`` after ``edit(lines)`` changed its lines (ends kept) in place."""
+    lines = p.read_text().splitlines(keepends=True)
+    edit(lines)
+    p.write_text("".join(lines))
+
+
 def _cut_mid_line(d: Path):
     p = d / "follower.csv"
     b = p.read_bytes()
@@ -360,28 +364,25 @@ def _cut_last_field(d: Path):
 
 
 def _not_a_number(d: Path):
-    p = d / "leader.csv"
-    lines = p.read_text().splitlines(keepends=True)
-    row = lines[99].split(",")
-    row[4] = "1.2.3"
-    lines[99] = ",".join(row)
-    p.write_text("".join(lines))
+    def edit(lines):
+        row = lines[99].split(",")
+        row[4] = "1.2.3"
+        lines[99] = ",".join(row)
+    _edit_lines(d / "leader.csv", edit)
     return "leader.csv", "line 100"
 
 
 def _short_row(d: Path):
-    p = d / "follower.csv"
-    lines = p.read_text().splitlines(keepends=True)
-    lines[41] = ",".join(lines[41].split(",")[:10]) + "\n"
-    p.write_text("".join(lines))
+    def edit(lines):
+        lines[41] = ",".join(lines[41].split(",")[:10]) + "\n"
+    _edit_lines(d / "follower.csv", edit)
     return "follower.csv", "line 42"
 
 
 def _time_backwards(d: Path):
-    p = d / "follower.csv"
-    lines = p.read_text().splitlines(keepends=True)
-    lines[300], lines[301] = lines[301], lines[300]
-    p.write_text("".join(lines))
+    def edit(lines):
+        lines[300], lines[301] = lines[301], lines[300]
+    _edit_lines(d / "follower.csv", edit)
     return "follower.csv", "line 302"
 
 
@@ -391,10 +392,9 @@ def _missing_manifest(d: Path):
 
 
 def _bad_manifest_json(d: Path):
-    p = d / "manifest.json"
-    lines = p.read_text().splitlines(keepends=True)
-    lines[3] = lines[3].rstrip().rstrip(",") + "\n"   # drop a comma
-    p.write_text("".join(lines))
+    def edit(lines):
+        lines[3] = lines[3].rstrip().rstrip(",") + "\n"   # drop a comma
+    _edit_lines(d / "manifest.json", edit)
     return "manifest.json", "line 5"
 
 
