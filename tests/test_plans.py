@@ -121,15 +121,20 @@ BAD_PLANS = [
 ]
 
 
-@pytest.mark.parametrize("text,key,what", BAD_PLANS)
-def test_bad_plan_is_one_line_naming_file_and_key(tmp_path, text, key, what):
-    path = write(tmp_path, "bad.toml", text)
+def assert_one_line_error(load, path, key: str, what: str) -> None:
+    """``load(path)`` raises a ValueError of one line that starts with the file and the key
+    and says ``what``."""
     with pytest.raises(ValueError) as ei:
-        load_plan(path)
+        load(path)
     msg = str(ei.value)
     assert "\n" not in msg
     assert msg.startswith(f"{path}: {key}"), msg
     assert what in msg, msg
+
+
+@pytest.mark.parametrize("text,key,what", BAD_PLANS)
+def test_bad_plan_is_one_line_naming_file_and_key(tmp_path, text, key, what):
+    assert_one_line_error(load_plan, write(tmp_path, "bad.toml", text), key, what)
 
 
 def test_unreadable_and_malformed_plan_files(tmp_path):
@@ -203,12 +208,7 @@ BAD_FLEETS = [
 @pytest.mark.parametrize("vehicles,key,what", BAD_FLEETS)
 def test_bad_fleet_is_one_line_naming_file_and_key(tmp_path, vehicles, key, what):
     path = write(tmp_path, "fleet.toml", fleet_text(*vehicles))
-    with pytest.raises(ValueError) as ei:
-        load_fleet(path)
-    msg = str(ei.value)
-    assert "\n" not in msg
-    assert msg.startswith(f"{path}: {key}"), msg
-    assert what in msg, msg
+    assert_one_line_error(load_fleet, path, key, what)
 
 
 def test_fleet_plan_errors_name_the_fleet_key(tmp_path):
