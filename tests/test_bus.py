@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
 import statistics
@@ -35,6 +36,18 @@ from mavform.bus import (
 from mavform.frames import MocapFrame, RigidBody
 
 broker = broker_fixture()
+
+
+@contextlib.contextmanager
+def bus_pair(url: str, **kw):
+    """``(pub, rx)``: two MQTT buses on ``url`` (``MqttBus(url, **kw)``), closed at the end."""
+    pub = MqttBus(url, **kw)
+    rx = MqttBus(url, **kw)
+    try:
+        yield pub, rx
+    finally:
+        pub.close()
+        rx.close()
 
 Q90 = (math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4))
 
@@ -352,9 +365,7 @@ def test_commander_beats_on_absolute_deadlines_and_numbers_commands():
 @pytest.mark.parametrize("impl", available_impls())
 def test_mqtt_round_trip_every_kind_in_order(impl):
     with Broker(impl=impl) as b:
-        pub = MqttBus(b.url, fleet="lab")
-        rx = MqttBus(b.url, fleet="lab")
-        try:
+        with bus_pair(b.url, fleet="lab") as (pub, rx):
             sub = rx.subscribe()
             sent = []
             for i in range(50):
@@ -382,9 +393,6 @@ def test_mqtt_round_trip_every_kind_in_order(impl):
             st = rx.stats()
             assert st.received == {"frame": 50, "state": 5, "command": 1, "heartbeat": 1} and not st.dropped
             assert math.isfinite(rx.last_rx) and rx.connected
-        finally:
-            pub.close()
-            rx.close()
 
 
 def test_mqtt_two_subscribers_both_receive(broker):
@@ -570,9 +578,7 @@ def test_mqtt_close_flushes_a_last_command(broker):
 
 
 def test_mqtt_subscribe_after_connect_and_vehicle_filter(broker):
-    pub = MqttBus(broker.url)
-    rx = MqttBus(broker.url)
-    try:
+    with bus_pair(broker.url) as (pub, rx):
         sub = rx.subscribe(Kind.STATE, vehicle="leader")
         pub.publish_state(state("follower"))
         pub.publish_state(state("leader", t=2.0))
@@ -580,15 +586,10 @@ def test_mqtt_subscribe_after_connect_and_vehicle_filter(broker):
         time.sleep(0.1)
         got += sub.poll()
         assert [s.name for s in got] == ["leader"]
-    finally:
-        pub.close()
-        rx.close()
 
 
 async def test_mqtt_async_face(broker):
-    pub = MqttBus(broker.url)
-    rx = MqttBus(broker.url)
-    try:
+    with bus_pair(broker.url) as (pub, rx):
         sub = rx.subscribe(Kind.HEARTBEAT)
         cmdr = FleetCommander(pub, "gcs", period=0.01)
         for _ in range(3):
@@ -601,16 +602,11 @@ async def test_mqtt_async_face(broker):
                 if len(seqs) == 3:
                     break
         assert seqs == [0, 1, 2]
-    finally:
-        pub.close()
-        rx.close()
 
 
 def test_mqtt_publish_cost_and_latency(broker):
     """50 Hz, 5 bodies: the caller's cost per publish_frame, and loopback latency."""
-    pub = MqttBus(broker.url)
-    rx = MqttBus(broker.url)
-    try:
+    with bus_pair(broker.url) as (pub, rx):
         sub = rx.subscribe(Kind.FRAME)
         bodies = {i: RigidBody(i, (1.0 + i, 2.0, -1.0), Q90) for i in range(1, 6)}
         costs = []
@@ -631,9 +627,6 @@ def test_mqtt_publish_cost_and_latency(broker):
               f"latency p50 {lat[50] * 1e3:.2f} ms, p99 {lat[98] * 1e3:.2f} ms")
         assert cost_us < 500 and statistics.mean(costs) < 1e-3
         assert lat[50] < 0.02
-    finally:
-        pub.close()
-        rx.close()
 
 
 def test_all_kinds_constant():
