@@ -32,6 +32,7 @@ interrupted (the vehicle was put in its --on-exit mode first).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import signal
@@ -359,18 +360,12 @@ class CompanionSession:
         if self._sub is not None:
             self._sub.close()
             self._sub = None
-        if self.bus is not None:
-            try:
-                self.bus.close()
-            except Exception:
-                pass
-            self.bus = None
-        if self.conn is not None:
-            try:
-                self.conn.close()
-            except Exception:
-                pass
-            self.conn = None
+        for name in ("bus", "conn"):
+            obj = getattr(self, name)
+            if obj is not None:
+                with contextlib.suppress(Exception):   # closing: nothing left to report to
+                    obj.close()
+                setattr(self, name, None)
 
     def drain(self, t: float) -> None:
         """Read and dispatch every message waiting (non-blocking)."""
