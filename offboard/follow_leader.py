@@ -37,21 +37,14 @@ NAME = "follow_leader"
 STATE: dict = {"systems": [], "sdks": []}
 
 
-async def run(args) -> None:
-    import box_flight
+async def connect_pair(args) -> tuple:
+    """Connect to the leader and the follower (remembered in STATE for the abort; the
+    follower lands first), ask for 50 Hz positions, wait until both are ready.
+    Returns ``((action, telemetry, offboard) of the leader, the same of the follower)``."""
     from mavsdk.asyncio.plugins.action import ActionAsync
-    from mavsdk.asyncio.plugins.offboard import (
-        AccelerationNed,
-        OffboardAsync,
-        PositionNedYaw,
-        VelocityNedYaw,
-    )
+    from mavsdk.asyncio.plugins.offboard import OffboardAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
-    from mavform.planning import FollowerPlanner, follower_slot
-
-    plan = None if args.leader_plan == "none" else box_flight.load_plan(args.leader_plan, args.half)
-    clock = common.PlanClock(args.sim_speed)
     sdk_l, sys_l = await common.connect(args.leader, args.timeout, NAME + " (leader)",
                                           args.signing_key)
     STATE["sdks"].append(sdk_l)
@@ -60,15 +53,22 @@ async def run(args) -> None:
                                           args.signing_key)
     STATE["sdks"].append(sdk_f)
     STATE["systems"].insert(0, sys_f)         # the follower lands first on abort
-    act_l, tel_l, off_l = ActionAsync(sys_l), TelemetryAsync(sys_l), OffboardAsync(sys_l)
-    act_f, tel_f, off_f = ActionAsync(sys_f), TelemetryAsync(sys_f), OffboardAsync(sys_f)
-    for tel in (tel_l, tel_f):
+    lead = ActionAsync(sys_l), TelemetryAsync(sys_l), OffboardAsync(sys_l)
+    wing = ActionAsync(sys_f), TelemetryAsync(sys_f), OffboardAsync(sys_f)
+    for tel in (lead[1], wing[1]):
         try:
             await tel.set_rate_position_velocity_ned(50.0)
         except Exception:
             pass
-    await asyncio.gather(common.wait_ready(tel_l, args.timeout * 3, NAME + " (leader)"),
-                         common.wait_ready(tel_f, args.timeout * 3, NAME + " (follower)"))
+    await asyncio.gather(common.wait_ready(lead[1], args.timeout * 3, NAME + " (leader)"),
+                         common.wait_ready(wing[1], args.timeout * 3, NAME + " (follower)"))
+    return lead, wing
+
+
+async def take_off(args, plan, lead, wing) -> None:
+    """The follower takes off; the leader too when it has a plan (else it must be flying)."""
+    act_l, tel_l, off_l = lead
+    act_f, tel_f, off_f = wing
     if plan is None:
         if not await common.in_air(tel_l):
             raise ScriptError("--leader-plan none: the leader must already be flying")
@@ -81,6 +81,29 @@ async def run(args) -> None:
             common.arm_and_takeoff(off_l, act_l, tel_l, alt_l, 30.0, NAME + " (leader)"),
             common.arm_and_takeoff(off_f, act_f, tel_f, args.altitude, 30.0,
                                    NAME + " (follower)"))
+
+
+def error_summary(errors: list[float]) -> dict:
+    """The follower's distances to its slot: count, RMS, p95, max (m; None without any)."""
+    e = sorted(errors)
+    return {"samples": len(e),
+            "rms_m": math.sqrt(sum(v * v for v in e) / len(e)) if e else None,
+            "p95_m": e[int(0.95 * (len(e) - 1))] if e else None,
+            "max_m": e[-1] if e else None}
+
+
+async def run(args) -> None:
+    import box_flight
+    from mavsdk.asyncio.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
+
+    from mavform.planning import FollowerPlanner, follower_slot
+
+    plan = None if args.leader_plan == "none" else box_flight.load_plan(args.leader_plan, args.half)
+    clock = common.PlanClock(args.sim_speed)
+    lead_plugins, wing_plugins = await connect_pair(args)
+    act_l, tel_l, off_l = lead_plugins
+    act_f, tel_f, off_f = wing_plugins
+    await take_off(args, plan, lead_plugins, wing_plugins)
 
     own, _ = await common.position_velocity(tel_f)
     planner = FollowerPlanner(offset=args.offset, yaw=math.radians(args.yaw), start=own,
@@ -159,11 +182,7 @@ async def run(args) -> None:
                              common.land_and_wait(act_l, tel_l, name=NAME + " (leader)"))
     else:
         await common.land_and_wait(act_f, tel_f, name=NAME + " (follower)")
-    e = sorted(errors)
-    summary = {"samples": len(e),
-               "rms_m": math.sqrt(sum(v * v for v in e) / len(e)) if e else None,
-               "p95_m": e[int(0.95 * (len(e) - 1))] if e else None,
-               "max_m": e[-1] if e else None}
+    summary = error_summary(errors)
     say(NAME, f"follower error to its slot: rms {summary['rms_m'] or 0:.3f} m, "
               f"max {summary['max_m'] or 0:.3f} m")
     for sdk in STATE["sdks"]:
