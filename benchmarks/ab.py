@@ -31,7 +31,10 @@ def _worker(root: str, n: int, workers: int, warmup: float) -> None:
     import bench_cosim
     from mavform.cosim import CoSim
     from mavform.parallel import ParallelCoSim
-    from sitl.fast import speed_up_world
+    try:                         # a checkout before the firmware step was written once
+        from sitl.fast import speed_up_world
+    except ImportError:
+        speed_up_world = None
 
     world, cfgs = bench_cosim.build(n, 0)
     if workers > 1:
@@ -40,7 +43,8 @@ def _worker(root: str, n: int, workers: int, warmup: float) -> None:
         def cpu() -> float:
             return sum(sim.stats["cpu_s"])
     else:
-        speed_up_world(world)
+        if speed_up_world is not None:
+            speed_up_world(world)
         sim = CoSim(world, cfgs, commander_period=0.2)
         cpu = time.process_time
     try:

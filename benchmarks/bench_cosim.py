@@ -103,13 +103,11 @@ def measure(n: int, workers: int = 1, warmup: float = 6.0, window: float = 5.0,
     """One run: real-time factor and CPU per vehicle over ``window`` s after ``warmup`` s."""
     from mavform.cosim import CoSim
     from mavform.parallel import ParallelCoSim
-    from sitl.fast import speed_up_world
 
     world, cfgs = build(n, seed)
     if workers > 1:
         sim = ParallelCoSim(world, cfgs, workers=workers, commander_period=0.2)
     else:
-        speed_up_world(world)         # as make_cosim / ParallelCoSim (fast=True)
         sim = CoSim(world, cfgs, commander_period=0.2)
     def cpu_now() -> float:
         return sum(sim.stats["cpu_s"]) if workers > 1 else time.process_time()

@@ -9,8 +9,8 @@
 Sections (``--only`` names):
 
 =========  ==============================================================================
-core       physics step (plain floats, the fast class, numpy batch N = 1..1000), LQR
-           controller step (plain, fast, integral), closed-loop hover real-time factor
+core       physics step, LQR controller step (plain, integral), closed-loop hover
+           real-time factor, the firmware tick (1 vehicle, a fleet of 100)
 mavlink    pymavlink encode and decode cost of the messages the co-simulation carries
 cosim      fast co-simulation real-time factor for 1, 2, 10, 100 vehicles with full
            MAVLink traffic (a ground station per vehicle), one process and parallel,
@@ -32,6 +32,7 @@ and marked so.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -77,42 +78,25 @@ def median_time(fn, n_inner: int, repeats: int = 7) -> float:
 def bench_core() -> list[dict]:
     from mavform.control import LQRController, Reference, design_gains
     from mavform.model import QuadParams
-    from sitl.dynamics import Quad, QuadBatch
-    from sitl.fast import FastQuad
+    from sitl.dynamics import Quad
 
     P = QuadParams()
     rep = 3 if QUICK else 7
     rows = []
     s = [P.hover_sigma] * 4
-    for cls, label, tgt in ((Quad, "plain floats", 15.0), (FastQuad, "sitl.fast.FastQuad", 15.0)):
-        q = cls(P)
-        q.set_hover((0.5, 0.5, -1.0))
-
-        def phys(n, q=q):
-            for _ in range(n):
-                q.step(s)
-
-        rows.append(row(f"physics step, one vehicle ({label})", median_time(phys, 2000, rep) * 1e6,
-                        "us", tgt))
-    for n in (1, 10, 100, 1000):
-        b = QuadBatch(n, P, positions=[[0.5, 0.5, -1.0]] * n)
-        b.sigma[:] = P.hover_sigma
-        cmd = b.sigma.copy()
-
-        def bat(k, b=b, cmd=cmd):
-            for _ in range(k):
-                b.step(cmd)
-
-        per = median_time(bat, 200 if n < 1000 else 50, rep) / n
-        rows.append(row(f"physics step, numpy batch N={n}, per vehicle", per * 1e6, "us",
-                        1.0 if n == 1000 else None))
     q = Quad(P)
     q.set_hover((0.5, 0.5, -1.0))
+
+    def phys(n, q=q):
+        for _ in range(n):
+            q.step(s)
+
+    rows.append(row("physics step, one vehicle (Quad.step from Python, compiled stage)",
+                    median_time(phys, 2000, rep) * 1e6, "us", 15.0))
     x = q.state
     ref = Reference(pos=(0.5, 0.5, -1.0))
     for label, make, tgt in (
             ("LQR + mixer", lambda: LQRController(design_gains(P)), 10.0),
-            ("LQR + mixer, sitl.fast", lambda: _fast_ctrl(design_gains(P)), 10.0),
             ("LQR + mixer with integral action", lambda: LQRController(design_gains(P, integral=True)),
              10.0)):
         c = make()
@@ -138,50 +122,43 @@ def bench_core() -> list[dict]:
 
 def _bench_vehicle_tick(rep: int) -> list[dict]:
     """The whole on-board 1 kHz tick of a flying vehicle (IMU, estimator, shaper, LQR,
-    mixer, RK4, the commander every 10th tick): Vehicle.step vs sitl.kernel.advance."""
+    mixer, RK4, the commander every 10th tick) in the firmware step, 1 and 10 ticks a
+    call, and per vehicle of a fleet of 100 in 10-tick calls."""
     import bench_cosim as bc
+    import numpy as np
 
+    from mavform import jit
     from mavform.cosim import CoSim
-    from sitl import kernel
-    from sitl.fast import speed_up_world
+    from sitl.vehicle import step_vehicles
 
-    def flying():
-        # A fresh vehicle in formation flight for each figure: on its own it holds
+    def flying(n=1):
+        # A fresh fleet in formation flight for each figure: on its own it holds
         # (offboard loss) for a few seconds, then lands; a figure flies 1.4 s of it.
-        world, cfgs = bc.build(1, 0)
-        speed_up_world(world)
+        world, cfgs = bc.build(n, 0)
         CoSim(world, cfgs, commander_period=0.2).run(6.0, stop_when_done=False)
-        return world.vehicles[0]
+        return world.vehicles
 
     rows = []
-    v = flying()
+    from sitl import fw
 
-    def py(n, v=v):
-        for _ in range(n):
-            v.step()
+    note = "numba " + str(fw.load().get("numba")) if jit.compiled() else "MAVFORM_JIT=0"
+    for k in (1, 10):
+        def tick(n, k=k, vs=flying()):
+            for _ in range(n // k):
+                step_vehicles(vs, k)
 
-    rows.append(row("vehicle 1 kHz tick (IMU, estimator, shaper, LQR, mixer, RK4), Vehicle.step",
-                    median_time(py, 200, rep) * 1e6, "us"))
-    if kernel.jit_enabled():
-        for k in (1, 10):
-            def jit(n, k=k, v=flying()):
-                for _ in range(n // k):
-                    kernel.advance(v, k)
+        rows.append(row(f"vehicle 1 kHz tick, firmware step in {k}-tick calls, per tick",
+                        median_time(tick, 200, rep) * 1e6, "us", note=note))
+    vs = flying(100)
+    rows_ = np.arange(100, dtype=np.int64)
 
-            rows.append(row(f"vehicle 1 kHz tick, sitl.kernel.advance in {k}-tick calls, per tick",
-                            median_time(jit, 200, rep) * 1e6, "us",
-                            note="numba " + str(kernel.stats().get("numba"))))
+    def fleet(n, vs=vs):
+        for _ in range(n // 10):
+            step_vehicles(vs, 10, rows_)
+
+    rows.append(row("vehicle 1 kHz tick, fleet of 100 in 10-tick calls, per vehicle and tick",
+                    median_time(fleet, 100, rep) * 1e6 / 100, "us", note=note))
     return rows
-
-
-def _fast_ctrl(gains):
-    from mavform.control import LQRController
-    from sitl.fast import FastLQRController, FastMixer
-
-    c = LQRController(gains)
-    c.__class__ = FastLQRController
-    c.mixer.__class__ = FastMixer
-    return c
 
 
 # -------------------------------------------------------------------------- mavlink
@@ -283,13 +260,15 @@ def bench_cosim() -> list[dict]:
 # ----------------------------------------------------------------------------- demo
 def bench_demo() -> list[dict]:
     from mavform.demo import DemoOptions, run_demo
-    from mavform.parallel import idle_cpus, run_parallel
+    from mavform.parallel import idle_cpus
 
     reps = 1 if QUICK else 3
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for label, fn in (("one process (--workers 1)", lambda o: run_parallel(o, workers=1)),
-                          ("2 processes (--workers 2)", lambda o: run_parallel(o, workers=2)),
+        for label, fn in (("one process (--workers 1)",
+                           lambda o: run_demo(dataclasses.replace(o, workers=1))),
+                          ("2 processes (--workers 2)",
+                           lambda o: run_demo(dataclasses.replace(o, workers=2))),
                           ("automatic (mavform demo's default: workers by idle CPUs)",
                            lambda o: run_demo(o))):
             walls, totals, sim, idles = [], [], None, []

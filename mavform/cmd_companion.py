@@ -428,7 +428,8 @@ class CompanionSession:
             self.t_heartbeat = t
             self.heartbeats += 1
         elif mid == _POSITION_TARGET_LOCAL_NED:
-            if self.cfg.hold is None and self.cfg.follow is None and m.coordinate_frame == 1:
+            if (self.cfg.hold is None and self.cfg.follow is None and m.coordinate_frame == 1
+                    and not self._finishing):
                 from .companion import parse_position_target
 
                 pos, vel, acc, yaw, yaw_rate = parse_position_target(
@@ -723,7 +724,9 @@ class CompanionSession:
             return
         if k % self.send_every == 0:
             self._control(t)
-        if self.engaged:
+        if self.engaged and not self._finishing:
+            # The flight's figures end where the companion hands the vehicle back (on
+            # the way out the autopilot echoes its own Hold, not a target of ours).
             self.metrics.record(t - self.t_engaged, self.x, self.refm.target_pos)
         if k % 10 == 0:
             self._housekeeping(t)

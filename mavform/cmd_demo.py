@@ -88,13 +88,14 @@ def run(args) -> int:
     if args.workers is not None and args.workers < 1:
         raise CliError(f"--workers must be >= 1, got {args.workers}", 2)
     err = Console(stderr=True)
-    from sitl import kernel
+    from mavform import jit
+    from sitl import fw
 
-    if not kernel.loaded():
-        # The first run on a machine compiles the simulator's 1 kHz kernel (~10 s).
-        with err.status("loading the simulator kernel (compiled on the first run only)",
-                        spinner="dots") if not args.json else contextlib.nullcontext():
-            kernel.jit_enabled()
+    if not jit.loaded():
+        # The first run on a machine compiles the simulator's 1 kHz step (~25 s).
+        with err.status("loading the simulator's firmware step (compiled on the first run "
+                        "only)", spinner="dots") if not args.json else contextlib.nullcontext():
+            fw.load()
     with Progress(TextColumn("[bold]flying[/]"), BarColumn(), TextColumn("{task.description}"),
                   TimeElapsedColumn(), console=err, transient=True, disable=args.json) as prog:
         task = prog.add_task("", total=1.0)

@@ -200,14 +200,13 @@ def run(args) -> int:
     from sitl.server import PortInUse, Ports, Server
 
     err = Console(stderr=True)
-    world = build_world(args)
-    from sitl import kernel
+    from sitl import fw
 
-    # Compile (first run) or load the 1 kHz step and the vision fusion now, before the
-    # real-time loop: loaded lazily, the first vision message stalled it ~0.65 s.
-    with err.status("loading the simulator kernel (compiled on the first run only)",
+    # Compile (first run) or load the 1 kHz step now, before the real-time loop.
+    with err.status("loading the simulator's firmware step (compiled on the first run only)",
                     spinner="dots"):
-        kernel.jit_enabled()
+        fw.load()
+    world = build_world(args)
     injector = None
     if args.faults:
         from .faults import FaultInjector

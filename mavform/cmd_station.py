@@ -16,6 +16,7 @@ that missed their deadline.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -243,6 +244,9 @@ class _StationLoop:
 
         gs = self.gs
         rc = 0
+        # The set-up's objects live as long as the process: frozen, a full collection
+        # scans only what the loop makes (~0.1 ms, not ~100 ms of a late MOCAP frame).
+        gc.freeze()
         try:
             while True:
                 now = time.time()

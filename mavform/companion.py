@@ -71,6 +71,7 @@ from array import array
 from dataclasses import dataclass
 from typing import Sequence
 
+from . import rotations
 from .control import GainSet, IntegralConfig, LQRController, Reference
 from .model import QuadParams
 from .shaping import ReferenceShaper, ShapingLimits
@@ -82,7 +83,6 @@ __all__ = [
     "ReferenceManager",
     "StatePredictor",
     "TimeOffset",
-    "euler_of_quat",
     "parse_position_target",
     "rate_gains",
 ]
@@ -100,15 +100,6 @@ _LOCAL_FRAMES = (_FRAME_LOCAL_NED, _FRAME_LOCAL_FRD)
 _BODY_FRAMES = (_FRAME_BODY_FRD, _FRAME_BODY_NED, _FRAME_BODY_OFFSET_NED)
 
 _TWO_PI = 2.0 * math.pi
-
-
-def euler_of_quat(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
-    """ZYX (yaw, pitch, roll) in rad of the body-to-NED unit quaternion (w, x, y, z)."""
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    s = 2.0 * (w * y - z * x)
-    pitch = math.asin(1.0 if s > 1.0 else -1.0 if s < -1.0 else s)
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    return yaw, pitch, roll
 
 
 def rate_gains(gains: GainSet) -> tuple[float, float, float]:
@@ -251,7 +242,7 @@ class StatePredictor:
             self.rejected += 1
             return False
         t = self.clock.update(t_rx, t_sample)
-        yaw, pitch, roll = euler_of_quat(w, x, y, z)
+        yaw, pitch, roll = rotations.euler_from_quat((float(w), float(x), float(y), float(z)))
         self.t_pos = self.t_att = t
         p, v, e, r = self.pos, self.vel, self.euler, self.rates
         p[0], p[1], p[2] = px, py, pz

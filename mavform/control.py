@@ -1,10 +1,10 @@
 """The paper's LQR, with and without integral action, its mixer and the 1 kHz controller.
 
 Design once, step cheaply: :func:`design_gains` solves the Riccati equation with
-python-control, :class:`LQRController` then runs on plain floats (a 4x12 or 4x15
-matrix-vector product, a rotation into the heading frame and the mixer), so one
-step costs a few microseconds and the same object serves the simulator's on-board
-controller and the companion-side process.
+python-control; the step itself (a 4x12 or 4x15 matrix-vector product, a rotation
+into the heading frame and the mixer) is :mod:`mavform.flight`, the code the
+simulator's firmware runs compiled and the companion-side process runs through
+:class:`LQRController`.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from typing import Sequence
 
 import numpy as np
 
+from . import flight, jit
 from .model import (
     INPUT_NAMES,
     INTEGRAL_NAMES,
@@ -266,7 +267,7 @@ def _design_cached(params: QuadParams, q: tuple, r: tuple, integral: bool) -> np
     return K
 
 
-class Mixer:
+class Mixer(jit.Row):
     """Torques and thrust to integer motor commands, and back.
 
     ``u -> s = mix^-1 u`` (squared spin rates), ``sigma = sqrt(s)``,
@@ -281,96 +282,43 @@ class Mixer:
     (first-order error diffusion): at 1 kHz, behind a 20 ms motor lag, the mean
     spin rate is then the requested one and the dead band vanishes. ``dither=False``
     rounds each step on its own, as the paper did.
+
+    The arithmetic is :func:`mavform.flight.mixer_commands`; this object is a view
+    over one :data:`mavform.flight.CTRL` row (shared with its :class:`LQRController`).
     """
 
-    def __init__(self, params: QuadParams = QuadParams(), dither: bool = True):
+    DTYPE = flight.CTRL
+    saturated = jit.field("mix_sat", bool)
+
+    def __init__(self, params: QuadParams = QuadParams(), dither: bool = True,
+                 array=None, row: int = 0):
+        self._bind(array, row)
         self.p = params
-        self.dither = dither
-        self._res = [0.0, 0.0, 0.0, 0.0]
-        Mi = params.mix_inv
-        self._Mi = [[float(Mi[i, j]) for j in range(4)] for i in range(4)]
-        self._lo = params.sigma_min**2
-        self._hi = params.sigma_max**2
-        self.saturated = False
+        r = self.record
+        r["Mi"] = np.asarray(params.mix_inv, dtype=float)
+        r["s_lo"], r["s_hi"] = params.sigma_min ** 2, params.sigma_max ** 2
+        r["alpha"], r["beta"] = params.alpha, params.beta
+        r["mu_lo"], r["mu_hi"] = params.mu_min, params.mu_max
+        r["dither"] = bool(dither)
+        r["res"] = 0.0
+        r["mix_sat"] = 0
+
+    @property
+    def dither(self) -> bool:
+        return bool(self._a["dither"][self._i])
 
     def spin_squared(self, u: Sequence[float]) -> list[float]:
         """Squared spin rates ``s`` (rad^2/s^2) for ``u`` after desaturation."""
-        Mi = self._Mi
-        t1, t2, t3, T = u[0], u[1], u[2], u[3]
-        lo, hi = self._lo, self._hi
-        m0, m1, m2, m3 = Mi
-        rp = [m0[0] * t1 + m0[1] * t2, m1[0] * t1 + m1[1] * t2,
-              m2[0] * t1 + m2[1] * t2, m3[0] * t1 + m3[1] * t2]
-        yw = [m0[2] * t3, m1[2] * t3, m2[2] * t3, m3[2] * t3]
-        sat = False
-        # Thrust share per motor is equal (the mixer is symmetric); clamp it first.
-        b = m0[3] * T
-        if b < lo:
-            b, sat = lo, True
-        elif b > hi:
-            b, sat = hi, True
-        # Roll/pitch: shift thrust to fit, else scale the torque.
-        dmax, dmin = max(rp), min(rp)
-        if dmax - dmin > hi - lo:
-            k = (hi - lo) / (dmax - dmin)
-            rp = [k * d for d in rp]
-            dmax, dmin = dmax * k, dmin * k
-            sat = True
-        if b + dmax > hi:
-            b, sat = hi - dmax, True
-        elif b + dmin < lo:
-            b, sat = lo - dmin, True
-        # Yaw: scale into the remaining margin.
-        ky = 1.0
-        for i in range(4):
-            s = b + rp[i]
-            y = yw[i]
-            if y > 0.0 and s + y > hi:
-                ky = min(ky, (hi - s) / y)
-            elif y < 0.0 and s + y < lo:
-                ky = min(ky, (lo - s) / y)
-        if ky < 1.0:
-            sat = True
-            ky = max(ky, 0.0)
-        self.saturated = sat
-        return [b + rp[i] + ky * yw[i] for i in range(4)]
+        return [float(v) for v in jit.call(flight.spin_squared, self._arg, self._i, *_floats(u, 4))]
 
     def motor_commands(self, u: Sequence[float]) -> list[int]:
         """Integer motor commands ``mu`` in ``[mu_min, mu_max]`` for ``u``."""
-        p = self.p
-        a, beta, lo, hi = p.alpha, p.beta, p.mu_min, p.mu_max
-        res = self._res
-        dither = self.dither
-        # Fast path: the request fits the motors as it is (no desaturation needed).
-        m0, m1, m2, m3 = self._Mi
-        t1, t2, t3, T = u[0], u[1], u[2], u[3]
-        ss = (m0[0] * t1 + m0[1] * t2 + m0[2] * t3 + m0[3] * T,
-              m1[0] * t1 + m1[1] * t2 + m1[2] * t3 + m1[3] * T,
-              m2[0] * t1 + m2[1] * t2 + m2[2] * t3 + m2[3] * T,
-              m3[0] * t1 + m3[1] * t2 + m3[2] * t3 + m3[3] * T)
-        slo, shi = self._lo, self._hi
-        if slo <= min(ss) and max(ss) <= shi:
-            self.saturated = False
-        else:
-            ss = self.spin_squared(u)
-        out = []
-        for i, s in enumerate(ss):
-            want = (math.sqrt(s) - beta) / a if s > 0.0 else float(lo)
-            if dither:
-                want += res[i]
-            mu = round(want)
-            if mu < lo:
-                mu, res[i] = lo, 0.0
-            elif mu > hi:
-                mu, res[i] = hi, 0.0
-            elif dither:
-                res[i] = want - mu
-            out.append(mu)
-        return out
+        jit.call(flight.mixer_commands, self._arg, self._i, *_floats(u, 4))
+        return self._a["mu"][self._i].tolist()
 
     def reset(self) -> None:
         """Forget the dither residuals."""
-        self._res = [0.0, 0.0, 0.0, 0.0]
+        self._a["res"][self._i] = 0.0
 
     def sigma_of(self, mu: Sequence[float]) -> list[float]:
         """Inverse map for the simulator: motor command -> spin rate (rad/s)."""
@@ -381,6 +329,13 @@ class Mixer:
         """Torques and thrust produced by motor commands ``mu`` (at steady spin)."""
         s = np.array(self.sigma_of(mu)) ** 2
         return self.p.mix @ s
+
+
+def _floats(v, n: int) -> list[float]:
+    out = [float(x) for x in v]
+    if len(out) != n:
+        raise ValueError(f"expected {n} numbers, got {len(out)}")
+    return out
 
 
 @dataclass
@@ -439,13 +394,16 @@ class Reference:
                 f"yaw={self.yaw:.3f}, yaw_rate={self.yaw_rate:.3f})")
 
 
-class LQRController:
+class LQRController(jit.Row):
     """The on-board controller: ``step(estimate, reference) -> motor commands``.
 
     Errors are expressed in the heading frame (rotated by the current yaw), so
     the gains designed at yaw = 0 hold at any heading; the yaw error is wrapped
     to [-pi, pi). Acceleration feed-forward sets the attitude and thrust trim;
     the thrust is divided by the tilt so height holds while the vehicle leans.
+    The arithmetic is :func:`mavform.flight.lqr_step` (the same code the
+    simulator's firmware runs compiled); this object is a view over one
+    :data:`mavform.flight.CTRL` row.
 
     Parameters
     ----------
@@ -462,116 +420,92 @@ class LQRController:
         Divide thrust by cos(roll) cos(pitch).
     dither : bool
         Error-diffusion rounding of the motor commands (see :class:`Mixer`).
+    array, row :
+        The control record array and row to live in (default: its own).
     """
+
+    DTYPE = flight.CTRL
+    saturated = jit.field("saturated", bool)
 
     def __init__(self, gains: GainSet, params: QuadParams | None = None, dt: float = 0.001,
                  integral: IntegralConfig | None = None, tilt_compensation: bool = True,
-                 dither: bool = True):
+                 dither: bool = True, array=None, row: int = 0):
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be > 0 s, got {dt!r}")
+        self._bind(array, row)
         self.gains = gains
         self.params = params or gains.params
         self.dt = float(dt)
-        self.mixer = Mixer(self.params, dither=dither)
+        self.mixer = Mixer(self.params, dither=dither, array=self._a, row=self._i)
         self.integral_cfg = integral or IntegralConfig()
         self.has_integral = gains.integral
         self.tilt_compensation = tilt_compensation
-        self._K = [[float(v) for v in row] for row in gains.K]
-        # The gain matrix is sparse (the paper's has 4 non-zeros a row): keep only those.
-        self._Ksparse = [[(j, k) for j, k in enumerate(row) if k != 0.0] for row in self._K]
-        self._gate = GATE_AXES[self.integral_cfg.gate_axis]
+        self.configure(gains, self.integral_cfg)
+        self._mu = self._span("mu", 4)
+        p = self.params
+        r = self.record
+        r["tilt_comp"] = bool(tilt_compensation)
+        r["dt"] = self.dt
+        r["m"], r["g"] = p.m, p.g
+        r["hover_thrust"], r["max_thrust"] = p.hover_thrust, p.max_thrust
         self.reset()
+
+    def configure(self, gains: GainSet, integral: IntegralConfig | None = None) -> None:
+        """Fly ``gains`` (and the integrator's gate) from the next step on."""
+        self.gains = gains
+        self.has_integral = gains.integral
+        if integral is not None:
+            self.integral_cfg = integral
+        r = self.record
+        K = np.zeros((4, 15))
+        K[:, :gains.K.shape[1]] = gains.K
+        r["K"] = K
+        r["has_int"] = bool(gains.integral)
+        r["gate_axis"] = GATE_AXES[self.integral_cfg.gate_axis]
+        r["gate_thr"] = self.integral_cfg.gate_threshold
+        r["int_limit"] = self.integral_cfg.limit
+        r["rate_gain"] = (gains.K[0, 9], gains.K[1, 10], gains.K[2, 11])
 
     def reset(self) -> None:
         """Clear the integrator (on arming, mode change or reference jump)."""
-        self.integ = [0.0, 0.0, 0.0]
-        self._e_prev = None
-        self.mixer.reset()
-        self.u = [0.0, 0.0, 0.0, self.params.hover_thrust]
-        self.saturated = False
+        jit.call(flight.ctrl_reset, self._arg, self._i)
 
-    def control(self, x: Sequence[float], ref: Reference) -> list[float]:
-        """Torques and thrust ``u = u_e - K x_c`` (before the mixer), list of 4."""
+    @property
+    def u(self) -> list[float]:
+        """The last torques and thrust (N m, N)."""
+        return self._a["u"][self._i].tolist()
+
+    @property
+    def integ(self) -> list[float]:
+        """The integral states (m s), world frame."""
+        return self._a["integ"][self._i].tolist()
+
+    def _args(self, x, ref):
         if type(x) is np.ndarray:
             x = x.tolist()
         if len(x) != 12:
             raise ValueError(f"estimate must have 12 elements, got {len(x)}")
+        x = tuple(float(v) for v in x)
         if not math.isfinite(sum(x)):
             bad = [i for i, v in enumerate(x) if not math.isfinite(v)]
             raise ValueError(f"estimate.{STATE_NAMES[bad[0]] if bad else '?'} must be finite")
-        px, py, pz = ref.pos
-        vx, vy, vz = ref.vel
-        ax, ay, az = ref.acc
-        if not math.isfinite(px + py + pz + vx + vy + vz + ax + ay + az + ref.yaw + ref.yaw_rate):
-            ref.check()
-        p = self.params
-        g = p.g
-        yaw = x[3]
-        c, s = math.cos(yaw), math.sin(yaw)
-        # World-frame errors.
-        ex, ey, ez = x[0] - px, x[1] - py, x[2] - pz
-        evx, evy, evz = x[6] - vx, x[7] - vy, x[8] - vz
-        # Heading frame (rotate by -yaw).
-        hx, hy = c * ex + s * ey, -s * ex + c * ey
-        hvx, hvy = c * evx + s * evy, -s * evx + c * evy
-        hax, hay = c * ax + s * ay, -s * ax + c * ay
-        # Attitude and thrust trim from the acceleration feed-forward.
-        gz = g - az
-        if gz < 0.2 * g:
-            gz = 0.2 * g  # never ask for a downward thrust
-        pitch_ff = math.atan2(-hax, gz)
-        roll_ff = math.atan2(hay, math.sqrt(hax * hax + gz * gz))
-        thrust_ff = p.m * math.sqrt(hax * hax + hay * hay + gz * gz)
-        eyaw = (yaw - ref.yaw + math.pi) % (2.0 * math.pi) - math.pi
-        xc = [hx, hy, ez, eyaw, x[4] - pitch_ff, x[5] - roll_ff, hvx, hvy, evz,
-              x[9], x[10], x[11] - ref.yaw_rate]
-        if self.has_integral:
-            self._integrate(ex, ey, ez)
-            ix, iy = c * self.integ[0] + s * self.integ[1], -s * self.integ[0] + c * self.integ[1]
-            xc.extend((ix, iy, self.integ[2]))
-        u = [0.0, 0.0, 0.0, thrust_ff]
-        for i, row in enumerate(self._Ksparse):
-            acc = 0.0
-            for j, k in row:
-                acc += k * xc[j]
-            u[i] -= acc
-        if self.tilt_compensation:
-            ct_ = math.cos(x[4]) * math.cos(x[5])
-            if ct_ < 0.5:
-                ct_ = 0.5
-            u[3] /= ct_
-        self.u = u
-        return u
+        ref.check()
+        return (self._arg, self._i, x, ref.pos, ref.vel, ref.acc, ref.yaw, ref.yaw_rate)
 
-    def _integrate(self, ex: float, ey: float, ez: float) -> None:
-        gate = self._gate
-        thr = self.integral_cfg.gate_threshold
-        if gate < 0:
-            gate_err = math.sqrt(ex * ex + ey * ey + ez * ez)
-        else:
-            gate_err = abs((ex, ey, ez)[gate])
-        if gate_err >= thr:
-            # The paper: outside the gate, reinitialise the integral.
-            self.integ = [0.0, 0.0, 0.0]
-            self._e_prev = (ex, ey, ez)
-            return
-        prev = self._e_prev or (ex, ey, ez)
-        self._e_prev = (ex, ey, ez)
-        if self.saturated:
-            return  # anti-windup: hold the integral while the motors saturate
-        h = 0.5 * self.dt
-        lim = self.integral_cfg.limit
-        out = []
-        for k, e in enumerate((ex, ey, ez)):
-            v = self.integ[k] + h * (e + prev[k])
-            out.append(lim if v > lim else -lim if v < -lim else v)
-        self.integ = out
+    def control(self, x: Sequence[float], ref: Reference) -> list[float]:
+        """Torques and thrust ``u = u_e - K x_c`` (before the mixer), list of 4."""
+        jit.call(flight.lqr_control, *self._args(x, ref))
+        return self.u
 
     def step(self, estimate: Sequence[float], reference: Reference) -> list[int]:
         """One control step: integer motor commands (4, in ``[mu_min, mu_max]``)."""
-        u = self.control(estimate, reference)
-        mu = self.mixer.motor_commands(u)
-        self.saturated = self.mixer.saturated or any(
-            m <= self.params.mu_min or m >= self.params.mu_max for m in mu
-        )
-        return mu
+        jit.call(flight.lqr_step, *self._args(estimate, reference))
+        return self._mu.tolist()
+
+    def rate_step(self, estimate: Sequence[float], rates, thrust: float) -> list[int]:
+        """Body-rate setpoints (rad/s) and normalised thrust (0..1) flown by the LQR's
+        own rate gains: motor commands."""
+        x = tuple(float(v) for v in estimate)
+        jit.call(flight.rate_control, self._arg, self._i, x, float(rates[0]), float(rates[1]),
+                            float(rates[2]), float(thrust))
+        return self._a["mu"][self._i].tolist()

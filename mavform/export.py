@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import rotations
 from .analysis import FormationResult, analyse, reference_error
 from .flightlog import VehicleLog
 
@@ -131,7 +132,8 @@ def _stamp(t: float) -> dict:
 def _yaw_quat(yaw: float) -> dict:
     if not math.isfinite(yaw):
         return {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
-    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}
+    w, x, y, z = rotations.quat_from_euler(float(yaw), 0.0, 0.0)
+    return {"x": x, "y": y, "z": z, "w": w}
 
 
 def _f(v) -> float | None:

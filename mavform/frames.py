@@ -16,6 +16,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from . import rotations
+
 
 @dataclass(frozen=True, slots=True)
 class RigidBody:
@@ -64,8 +66,7 @@ class RigidBody:
     @property
     def yaw(self) -> float:
         """Heading (rad) of the ZYX decomposition."""
-        w, x, y, z = self.quat
-        return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        return rotations.yaw_from_quat(tuple(map(float, self.quat)))
 
 
 @dataclass(frozen=True, slots=True)

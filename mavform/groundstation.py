@@ -53,6 +53,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from . import link as ml
+from . import rotations
 from .frames import MocapFrame, RigidBody
 from .px4modes import mode_name as px4_mode_name
 from .shaping import ReferenceShaper, ShapingLimits
@@ -220,15 +221,6 @@ class Track:
 
     def fresh(self, t: float, timeout: float) -> bool:
         return t - self.t_received <= timeout
-
-
-def _rpy(q) -> tuple[float, float, float]:
-    w, x, y, z = q
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    sp = 2.0 * (w * y - x * z)
-    pitch = math.asin(max(-1.0, min(1.0, sp)))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
 
 
 class _WindowMin:
@@ -407,7 +399,7 @@ class GroundStation:
         if b is not None:
             tr = self.own
             quat = b.quat
-            roll, pitch, yaw = _rpy(quat)
+            yaw, pitch, roll = rotations.euler_from_quat(tuple(map(float, quat)))
             # RigidBody.yaw is _rpy's yaw (the same expression)
             byaw = yaw if type(b) is RigidBody else b.yaw
             tr.pos, tr.quat, tr.yaw = b.pos, quat, byaw

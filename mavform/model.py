@@ -296,8 +296,3 @@ def numerical_jacobians(p: QuadParams, x_e, u_e, eps: float = 1e-6):
         d[i] = eps
         B[:, i] = (dynamics(x_e, u_e + d, p) - dynamics(x_e, u_e - d, p)) / (2 * eps)
     return A, B
-
-
-def wrap_angle(a: float) -> float:
-    """Wrap an angle to [-pi, pi) (rad)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi

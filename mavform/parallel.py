@@ -54,10 +54,6 @@ state of shard 0's vehicles and, for the others, the final flags and true state
 :attr:`ParallelCoSim.stations` holds shard 0's ground stations and, for the
 others, :class:`StationView` snapshots (phase, events, counters).
 
-The vehicles are also switched to the bit-identical fast classes of
-:mod:`sitl.fast` (``fast=True``, the default; :func:`make_cosim` does the same for
-one process).
-
 Costs: one barrier per 20 ms of simulated time while the vehicles are apart (per
 10 ms, and mid-tick syncs, when two are close; a few kB of pickled floats posted
 on a shared-memory :class:`_Board`, read by spinning then sleeping: no system call
@@ -85,7 +81,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from sitl.fast import speed_up_world
+from sitl.vehicle import step_vehicles
 from sitl.world import NUMPY_PAIRS, pair_candidates, tick_before
 
 from .bus import InProcessBus
@@ -109,23 +105,23 @@ SPIN_BOARD_S = 500e-6
 T_EPS = 1e-9
 _PROTO = pickle.HIGHEST_PROTOCOL
 
-_VEHICLE_ATTRS = ("t", "_tick", "armed", "nav", "failsafe", "landed", "crashed", "mu",
-                  "control_mode", "_bat_used_mah", "_bat_current", "home", "_took_off",
-                  "last_gyro", "last_accel")
-_QUAD_ATTRS = ("pos", "vel", "q", "omega", "sigma", "on_ground", "impact_speed",
-               "specific_force")
+#: The commander's state outside the fleet arrays, reported back from the shards.
+_VEHICLE_ATTRS = ("nav", "failsafe", "_bat_used_mah", "_bat_current", "home", "_took_off")
+#: The fleet arrays (each vehicle's rows are its whole firmware state).
+_FLEET_ARRAYS = ("af", "imu", "sensor", "est", "shaper", "ctrl", "cmd", "noise")
 _STATION_ATTRS = ("phase", "phase_t", "t", "events", "desired", "setpoint", "failsafe",
                   "frames_seen", "vision_sent", "setpoints_sent", "last_latency", "armed", "mode",
                   "armable", "statustext", "own", "tel_pos", "tel_vel", "hb_t")
 
 
 def vehicle_fingerprint(v, ap=None) -> tuple:
-    """Everything that evolves in one simulated vehicle (airframe, estimator, controller,
-    commander, MAVLink counters), as exact reprs: equal fingerprints = the same flight."""
-    q, e, c = v.quad, v.est, v.ctrl
-    fp = (q.pos, q.vel, q.q, q.omega, q.sigma, q.on_ground, e._p, e._v, e._q, e._ba, e._bg,
-          v.mu, v.armed, v.nav, v.landed, v.crashed, v.failsafe, c.integ, c.u,
-          v.shaper.p, v.shaper.v, v._bat_used_mah, v.t)
+    """Everything that evolves in one simulated vehicle (every byte of its rows of the
+    fleet arrays: airframe, IMU, sensor, estimator, shaper, controller, step record;
+    the commander's state; MAVLink counters): equal fingerprints = the same flight."""
+    f, i = v.fleet, v.row
+    rows = b"".join(a[i].tobytes() for a in (f.af, f.imu, f.sensor, f.est, f.shaper, f.ctrl,
+                                              f.cmd, f.noise))
+    fp = (rows, v.nav, v.failsafe, v._bat_used_mah, v.home)
     if ap is not None:
         fp = fp + (sorted(ap.tx.items()), sorted(ap.rx.items()), ap.bad_frames, ap.refusals)
     return tuple(repr(x) for x in fp)
@@ -385,6 +381,7 @@ class ShardWorld:
         self.local = sorted(local)
         self._lset = set(self.local)
         self._lv = [world.vehicles[i] for i in self.local]
+        self._rows = np.array([v.row for v in self._lv], dtype=np.int64)
         self._lap = [(i, world.autopilots[i]) for i in self.local] if world.autopilots else []
         self.comm = comm
         self.cosim = None                 # the shard's CoSim, for done flags and states
@@ -443,15 +440,7 @@ class ShardWorld:
         w.ticks += k
         tick = w.ticks
         t = w.t = tick * w.dt
-        if w.use_kernel:
-            from sitl.kernel import advance
-
-            for v in self._lv:
-                advance(v, k)
-        else:
-            for v in self._lv:
-                for _ in range(k):
-                    v.step()
+        step_vehicles(self._lv, k, self._rows)
         m = self.mocap
         if m.schedule(t):
             # A capture: the barrier at the end of this tick exchanges the poses and
@@ -532,8 +521,9 @@ class ShardWorld:
 
     # ------------------------------------------------------------------ exchanges
     def _poses(self) -> list:
-        return [(i, v.quad.pos, v.quad.q, v.quad.vel, v.quad.on_ground, v.crashed)
-                for i, v in zip(self.local, self._lv)]
+        q = self.w.fleet.af
+        return [(i, q["pos"][i].tolist(), q["q"][i].tolist(), q["vel"][i].tolist(),
+                 bool(q["on_ground"][i]), v.crashed) for i, v in zip(self.local, self._lv)]
 
     def _apply_poses(self, items) -> None:
         vs = self.vehicles
@@ -590,7 +580,7 @@ class ShardWorld:
             vs = self.vehicles
             m = self.mocap
             for k, tc in enumerate(self._caps):
-                saved = [(v.quad, v.quad.pos, v.quad.q) for v in self._lv]
+                saved = [(v.quad, v.quad.pos.copy(), v.quad.q.copy()) for v in self._lv]
                 for it in items:
                     for i, pos, q in it["snaps"][k]:
                         quad = vs[i].quad
@@ -654,13 +644,13 @@ class ShardWorld:
     def _candidates(self, lim: float):
         """Pairs (in the single-process loop order) that may lower the minimum
         separation or touch: screened with numpy, decided exactly by the caller."""
-        return pair_candidates(self.vehicles, self._iu, self.w.min_separation, lim)
+        return pair_candidates(self.w.fleet.af, self._iu, self.w.min_separation, lim)
 
     def _late_pairs(self, poses) -> None:
         """The pair check of a skipped contact tick, from every vehicle's ``(i, pos,
         on_ground, crashed)`` of that tick (the current state is put back after)."""
         vs = self.vehicles
-        saved = [(v, v.quad.pos, v.quad.on_ground, v.crashed) for v in vs]
+        saved = [(v, v.quad.pos.copy(), v.quad.on_ground, v.crashed) for v in vs]
         for i, pos, og, crashed in poses:
             v = vs[i]
             v.quad.pos, v.quad.on_ground, v.crashed = pos, og, crashed
@@ -769,7 +759,7 @@ class _ShardCoSim(CoSim):
         veh = {}
         for i, v in zip(sw.local, sw._lv):
             d = {a: getattr(v, a) for a in _VEHICLE_ATTRS if hasattr(v, a)}
-            d["quad"] = {a: getattr(v.quad, a) for a in _QUAD_ATTRS}
+            d["rows"] = {a: getattr(v.fleet, a)[v.row].copy() for a in _FLEET_ARRAYS}
             veh[i] = d
         sta = {}
         for g, gs in zip(self.gidx, self.stations):
@@ -879,14 +869,12 @@ class ParallelCoSim:
     workers : int or None
         Processes (this one included); None = :func:`default_workers`. Capped at
         the number of vehicles.
-    fast : bool
-        Switch the vehicles to the bit-identical fast classes of :mod:`sitl.fast`.
     **kw
         Passed on to each shard's :class:`CoSim` (e.g. ``commander_period``).
     """
 
     def __init__(self, world, stations, log_factory: Callable | None = None, bus=None,
-                 workers: int | None = None, fast: bool = True, idle: float | None = ...,
+                 workers: int | None = None, idle: float | None = ...,
                  **kw):
         if bus is not None:
             raise ValueError("the parallel co-simulation makes its own in-process buses "
@@ -905,8 +893,6 @@ class ParallelCoSim:
         if idle is ...:
             idle = idle_cpus()
         k = default_workers(n, idle) if workers is None else max(1, min(int(workers), n))
-        if fast:
-            speed_up_world(world)
         self.world = world
         self.workers = k
         self.shards = shard_vehicles(n, k)
@@ -1029,11 +1015,10 @@ class ParallelCoSim:
                 if i in local:
                     continue
                 v = w.vehicles[i]
-                quad = d.pop("quad")
+                for a, row in d.pop("rows").items():
+                    getattr(v.fleet, a)[v.row] = row
                 for a, val in d.items():
                     setattr(v, a, val)
-                for a, val in quad.items():
-                    setattr(v.quad, a, val)
             for g, d in rep["stations"].items():
                 sv = self.stations[g]
                 for a, val in d.items():
@@ -1074,50 +1059,15 @@ class ParallelCoSim:
 
 # ------------------------------------------------------------------------- entry points
 def make_cosim(world, stations, log_factory: Callable | None = None, workers: int | None = None,
-               fast: bool = True, **kw):
+               **kw):
     """The fastest co-simulation for this world: a :class:`ParallelCoSim` when more than
-    one worker is useful (and allowed), else the plain :class:`CoSim`; with ``fast``
-    the vehicles use the bit-identical classes of :mod:`sitl.fast` either way.
+    one worker is useful (and allowed), else the plain :class:`CoSim`.
     ``workers`` None = automatic (:func:`default_workers`). The flight is the same
     whatever is chosen."""
     n = len(world.vehicles)
     idle = idle_cpus() if n > 1 and (workers is None or workers > 1) else None
     k = default_workers(n, idle) if workers is None else max(1, min(int(workers), n))
-    if fast:
-        speed_up_world(world)
     if k <= 1 or kw.get("bus") is not None or not fork_supported():
         return CoSim(world, stations, log_factory=log_factory, **kw)
-    return ParallelCoSim(world, stations, log_factory=log_factory, workers=k, fast=fast,
+    return ParallelCoSim(world, stations, log_factory=log_factory, workers=k,
                          idle=idle, **kw)
-
-
-def run_parallel(opts, progress: Callable[[float, float], None] | None = None,
-                 workers: int | None = None) -> dict:
-    """:func:`mavform.demo.run_demo` on ``workers`` processes (None = automatic): the same
-    flight, log, figures and results dictionary. With fault injection the demo runs
-    in one process.
-
-    ``run_demo`` takes the count as ``DemoOptions.workers``; with an older
-    ``run_demo`` without it, this swaps its co-simulation class for
-    :func:`make_cosim` for the duration of the call (not thread-safe).
-    """
-    import dataclasses
-
-    from . import demo
-
-    specs = getattr(demo, "fault_specs", None)
-    if specs is not None and specs(opts):
-        workers = 1                      # fault injection reaches into every vehicle
-    if "workers" in {f.name for f in dataclasses.fields(opts)}:
-        # run_demo has the hook (make_cosim with opts.workers): use it as it is.
-        return demo.run_demo(dataclasses.replace(opts, workers=workers), progress=progress)
-    orig = demo.CoSim
-
-    def factory(world, stations, **kw):
-        return make_cosim(world, stations, workers=workers, **kw)
-
-    demo.CoSim = factory
-    try:
-        return demo.run_demo(opts, progress=progress)
-    finally:
-        demo.CoSim = orig

@@ -42,6 +42,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from . import rotations
 from .plans import (
     DEFAULT_GEOFENCE,
     DEFAULT_MARGIN,
@@ -67,13 +68,7 @@ __all__ = [
     "follower_slot",
     "preflight_check",
     "preflight_fleet",
-    "wrap_angle",
 ]
-
-
-def wrap_angle(a: float) -> float:
-    """Angle wrapped to [-pi, pi) (rad)."""
-    return (a + math.pi) % TWO_PI - math.pi
 
 
 def follower_slot(leader_pos, offset: Sequence[float], frame: str = "world", leader_yaw=0.0):
@@ -347,7 +342,7 @@ class WaypointPlanner:
             d = math.sqrt(dx * dx + dy * dy + dz * dz)
             u = (dx / d, dy / d, dz / d) if d > 1e-12 else ZERO3
             ramp = _Ramp(d if d > 1e-12 else 0.0, plan.speed_of(i), plan.accel)
-            dyaw = wrap_angle(plan.yaw_of(i) - y)
+            dyaw = rotations.wrap_pi(plan.yaw_of(i) - y)
             yramp = _Ramp(abs(dyaw), plan.yaw_rate, plan.yaw_accel)
             move = max(ramp.dur, yramp.dur)
             hold = plan.hold_of(i)
@@ -364,7 +359,7 @@ class WaypointPlanner:
     def _eval(self, tau: float) -> Setpoint:
         if tau >= self.duration:
             p, y = self._end
-            return Setpoint(p, yaw=wrap_angle(y), done=True, hold=True)
+            return Setpoint(p, yaw=rotations.wrap_pi(y), done=True, hold=True)
         tau = max(tau, 0.0)
         k = bisect.bisect_right(self._starts, tau) - 1
         seg = self._segs[max(k, 0)]
@@ -376,7 +371,7 @@ class WaypointPlanner:
             pos=(p0[0] + u[0] * s, p0[1] + u[1] * s, p0[2] + u[2] * s),
             vel=(u[0] * v, u[1] * v, u[2] * v),
             acc=(u[0] * a, u[1] * a, u[2] * a),
-            yaw=wrap_angle(seg.yaw0 + seg.ysign * ys),
+            yaw=rotations.wrap_pi(seg.yaw0 + seg.ysign * ys),
             yaw_rate=seg.ysign * yv,
             hold=ts >= seg.move,
         )
@@ -642,7 +637,7 @@ class FollowerPlanner:
         if dt <= 0.0:
             return
         pred = y0 + w0 * dt
-        r = wrap_angle(yaw - pred)
+        r = rotations.wrap_pi(yaw - pred)
         if abs(r) > math.radians(30.0):
             self._yaw_rejects += 1
             if self._yaw_rejects >= self.max_rejects:
@@ -688,7 +683,7 @@ class FollowerPlanner:
             return 0.0, 0.0
         t0, y, w = self._yaw
         tau = min(max(t - t0, 0.0), self.max_predict)
-        return wrap_angle(y + w * tau), w
+        return rotations.wrap_pi(y + w * tau), w
 
     def target(self, t: float) -> Setpoint:
         """The slot setpoint at ``t`` (leader estimate + offset), ignoring loss and rejoin."""
@@ -707,7 +702,7 @@ class FollowerPlanner:
         vel = _clip_norm((vx, vy, vz), self.max_speed)
         acc = _clip_norm((ax, ay, az), self.max_accel)
         if self.fixed_yaw is not None:
-            yaw, yaw_rate = wrap_angle(self.fixed_yaw), 0.0
+            yaw, yaw_rate = rotations.wrap_pi(self.fixed_yaw), 0.0
         elif self._yaw is not None:
             yaw, yaw_rate = psi, (w if self.feedforward else 0.0)
         else:
@@ -716,7 +711,7 @@ class FollowerPlanner:
 
     def _own_yaw(self) -> float:
         if self._own is not None and self._own[2] is not None:
-            return wrap_angle(self._own[2])
+            return rotations.wrap_pi(self._own[2])
         return self._last_yaw
 
     # ---- output

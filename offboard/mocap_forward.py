@@ -102,7 +102,7 @@ async def forward(mocap, frames, args, stats: dict) -> None:
         VisionPositionEstimate,
     )
 
-    from mavform.companion import euler_of_quat
+    from mavform.rotations import euler_from_quat
 
     cov = Covariance(covariance(args.pos_sigma, math.radians(args.att_sigma)))
     min_gap = 1.0 / args.rate
@@ -120,7 +120,7 @@ async def forward(mocap, frames, args, stats: dict) -> None:
         if tc - t_last < min_gap * 0.9 and tc >= t_last:
             continue
         t_last = tc
-        yaw, pitch, roll = euler_of_quat(*body.quat)
+        yaw, pitch, roll = euler_from_quat(tuple(map(float, body.quat)))
         usec = int(tc * 1e6) if 1e9 < tc < 1e10 else int(now * 1e6)   # UNIX time, else now
         await mocap.set_vision_position_estimate(VisionPositionEstimate(
             usec, PositionBody(*body.pos), AngleBody(roll, pitch, yaw), cov, 0))

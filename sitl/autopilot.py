@@ -42,6 +42,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavform import rotations
 from mavform.link import undo_stream_timestamp
 from mavform.px4modes import custom_mode, split_custom_mode
 
@@ -249,41 +250,14 @@ _NAN21 = (NAN,) * 21
 _MAG_NED = (0.21, 0.015, 0.43)  # gauss, a plausible Zurich field for HIGHRES_IMU
 
 
-def _quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple:
-    cr, sr = math.cos(roll * 0.5), math.sin(roll * 0.5)
-    cp, sp = math.cos(pitch * 0.5), math.sin(pitch * 0.5)
-    cy, sy = math.cos(yaw * 0.5), math.sin(yaw * 0.5)
-    return (
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    )
+#: SET_POSITION_TARGET_* fields and their type_mask bits (a set bit: field ignored).
+_SP_FIELDS = ((1, "x"), (2, "y"), (4, "z"), (8, "vx"), (16, "vy"), (32, "vz"), (64, "afx"),
+              (128, "afy"), (256, "afz"), (1024, "yaw"), (2048, "yaw_rate"))
 
 
-def _rotate(q: tuple, v: tuple) -> tuple:
-    """R(q) v for a body->NED quaternion (w, x, y, z)."""
-    w, x, y, z = q
-    vx, vy, vz = v
-    # t = 2 q_vec x v ; v' = v + w t + q_vec x t
-    tx = 2.0 * (y * vz - z * vy)
-    ty = 2.0 * (z * vx - x * vz)
-    tz = 2.0 * (x * vy - y * vx)
-    return (
-        vx + w * tx + (y * tz - z * ty),
-        vy + w * ty + (z * tx - x * tz),
-        vz + w * tz + (x * ty - y * tx),
-    )
-
-
-def _rotate_inv(q: tuple, v: tuple) -> tuple:
-    w, x, y, z = q
-    return _rotate((w, -x, -y, -z), v)
-
-
-def _yaw_of(q: tuple) -> float:
-    w, x, y, z = q
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+def _used_fields(m, tm: int, fields) -> tuple:
+    """The values of ``fields`` (bit, name) that ``type_mask`` ``tm`` does not mask."""
+    return tuple(getattr(m, name) for bit, name in fields if not tm & bit)
 
 
 def _i(x: float, default: int, lo: int, hi: int) -> int:
@@ -335,10 +309,6 @@ def _clamp_fields(msg) -> None:
 def _var_ok(v: float) -> float:
     """A variance as given if finite and >= 0, else NaN (unknown)."""
     return v if _isfinite(v) and v >= 0.0 else NAN
-
-
-def _wrap_pi(a: float) -> float:
-    return math.remainder(a, 2.0 * math.pi)
 
 
 class _Link:
@@ -1221,7 +1191,7 @@ class Autopilot:
         st = self._status()
         ax, ay, az = st.accel
         gx, gy, gz = st.gyro
-        mx, my, mz = _rotate_inv(st.quat, _MAG_NED) if st.att_valid else _MAG_NED
+        mx, my, mz = rotations.rotate_inv(st.quat, _MAG_NED) if st.att_valid else _MAG_NED
         alt0 = st.origin[2] if st.origin is not None else 0.0
         alt = alt0 - st.pos[2] if st.pos_valid else alt0
         h = alt if -1000.0 < alt < 40000.0 else 0.0
@@ -1739,7 +1709,7 @@ class Autopilot:
                 d = st.origin[2] - alt
         if max(abs(n), abs(e), abs(d)) > MAX_POSITION:
             return Result.DENIED, "Reposition: target more than 1 km away"
-        yaw = _wrap_pi(yaw) if _isfinite(yaw) and abs(yaw) < MAX_YAW else float(st.euler[0])
+        yaw = rotations.wrap_pi(yaw) if _isfinite(yaw) and abs(yaw) < MAX_YAW else float(st.euler[0])
         return self._call(fn, t, (float(n), float(e), float(d)), float(yaw))
 
     def _h_set_mode(self, t, L, m):
@@ -1944,11 +1914,11 @@ class Autopilot:
                 self._refuse(t, "sp_noatt", f"{name}: BODY_NED needs a valid attitude")
                 return
             if vel[0] == vel[0]:
-                yw = _yaw_of(q)
+                yw = rotations.yaw_from_quat(q)
                 c, s = math.cos(yw), math.sin(yw)
                 vel = (c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2])
             if acc[0] == acc[0]:
-                acc = _rotate(q, acc)
+                acc = rotations.rotate(q, acc)
         self._offboard_position(
             t, PositionSetpoint(pos=pos, vel=vel, acc=acc, yaw=yaw, yaw_rate=yaw_rate)
         )
@@ -1959,31 +1929,15 @@ class Autopilot:
         if frame == _M.MAV_FRAME_LOCAL_NED and not tm & 0xDFF:
             # nothing masked (the usual full setpoint): all eleven fields, in order
             return (m.x, m.y, m.z, m.vx, m.vy, m.vz, m.afx, m.afy, m.afz, m.yaw, m.yaw_rate)
-        vals = []
         if frame == _M.MAV_FRAME_LOCAL_NED:
-            for bit, v in (
-                (1, m.x),
-                (2, m.y),
-                (4, m.z),
-                (8, m.vx),
-                (16, m.vy),
-                (32, m.vz),
-                (64, m.afx),
-                (128, m.afy),
-                (256, m.afz),
-            ):
-                if not tm & bit:
-                    vals.append(v)
-        else:
-            if not tm & 0x38:
-                vals += (m.vx, m.vy, m.vz)
-            if not tm & 0x1C0:
-                vals += (m.afx, m.afy, m.afz)
-        if not tm & 1024:
-            vals.append(m.yaw)
-        if not tm & 2048:
-            vals.append(m.yaw_rate)
-        return tuple(vals)
+            return _used_fields(m, tm, _SP_FIELDS)
+        # Body frames: a vector is used unless all three of its bits are set.
+        vals = []
+        if not tm & 0x38:
+            vals += (m.vx, m.vy, m.vz)
+        if not tm & 0x1C0:
+            vals += (m.afx, m.afy, m.afz)
+        return tuple(vals) + _used_fields(m, tm, _SP_FIELDS[9:])
 
     def _check_sp(self, t, name, tm, raw, yaw, yaw_rate, unmasked) -> tuple | None:
         """PX4's validity rules plus absurd-value guards; None = refused."""
@@ -2016,7 +1970,7 @@ class Autopilot:
             if abs(yaw) > MAX_YAW:
                 self._refuse(t, "sp_yaw", f"{name}: yaw {yaw:.3g} rad refused")
                 return None
-            yaw = _wrap_pi(yaw)
+            yaw = rotations.wrap_pi(yaw)
         if yaw_rate == yaw_rate and abs(yaw_rate) > MAX_RATE:
             self._refuse(t, "sp_yawrate", f"{name}: yaw rate above {MAX_RATE:.0f} rad/s refused")
             return None
@@ -2038,7 +1992,6 @@ class Autopilot:
             return
         name = "SET_POSITION_TARGET_GLOBAL_INT"
         tm = m.type_mask
-        unmasked = []
         pos = _NAN3
         if not tm & 7:
             frame = m.coordinate_frame
@@ -2048,7 +2001,6 @@ class Autopilot:
             st = self._status()
             if not st.pos_valid:
                 return  # PX4: needs a global reference
-            unmasked.append(m.alt)
             if not _isfinite(m.alt):
                 self._refuse(t, "sp_nonfinite", f"{name}: non-finite value in a used field")
                 return
@@ -2057,21 +2009,10 @@ class Autopilot:
             pos = (n, e, d)
         vel = (NAN if tm & 8 else m.vx, NAN if tm & 16 else m.vy, NAN if tm & 32 else m.vz)
         acc = (NAN if tm & 64 else m.afx, NAN if tm & 128 else m.afy, NAN if tm & 256 else m.afz)
-        for bit, v in (
-            (8, m.vx),
-            (16, m.vy),
-            (32, m.vz),
-            (64, m.afx),
-            (128, m.afy),
-            (256, m.afz),
-            (1024, m.yaw),
-            (2048, m.yaw_rate),
-        ):
-            if not tm & bit:
-                unmasked.append(v)
+        unmasked = _used_fields(m, tm, _SP_FIELDS[3:]) + (() if tm & 7 else (m.alt,))
         yaw = NAN if tm & 1024 else m.yaw
         yaw_rate = NAN if tm & 2048 else m.yaw_rate
-        checked = self._check_sp(t, name, tm, (pos, vel, acc), yaw, yaw_rate, tuple(unmasked))
+        checked = self._check_sp(t, name, tm, (pos, vel, acc), yaw, yaw_rate, unmasked)
         if checked is None:
             return
         pos, vel, acc, yaw, yaw_rate = checked
@@ -2207,7 +2148,7 @@ class Autopilot:
             and abs(p) < MAX_YAW
             and abs(yw) < MAX_YAW
         ):
-            quat = _quat_from_euler(r, p, yw)
+            quat = rotations.quat_from_euler(yw, p, r)
         pv, av = self._variances(m.covariance)
         self._vision(
             t,

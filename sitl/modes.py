@@ -43,9 +43,14 @@ class NavState:
     mission: bool = False            # a valid mission uploaded
     manual: bool = False             # a pilot's sticks (RC); for arming only
     prevent_arming: bool = False
+    #: What the 1 kHz step flies in this state (``sitl.fw.step.CONTROL``): "position"
+    #: (the shaper and the LQR), "offboard" (a companion's motors or rates while fresh,
+    #: else position setpoints), "land" (descend at MPC_LAND_SPEED where landing began),
+    #: "descend" (no position: level, sink on the IMU).
+    control: str = "position"
 
 
-def _state(name: str, mode: str, label: str, **needs: bool) -> NavState:
+def _state(name: str, mode: str, label: str, **needs) -> NavState:
     """State ``name`` shown on MAVLink as PX4 mode ``mode`` (a key of ``MODES``)."""
     main, sub = MODES[mode]
     return NavState(name, main, sub, label, **needs)
@@ -53,14 +58,14 @@ def _state(name: str, mode: str, label: str, **needs: bool) -> NavState:
 
 _STATES = (
     _state("POSCTL", "POSCTL", "Position", position=True, manual=True),
-    _state("OFFBOARD", "OFFBOARD", "Offboard", offboard=True),
+    _state("OFFBOARD", "OFFBOARD", "Offboard", offboard=True, control="offboard"),
     _state("LOITER", "HOLD", "Hold", position=True, global_position=True),
     _state("MISSION", "MISSION", "Mission", position=True, global_position=True, mission=True),
     _state("TAKEOFF", "TAKEOFF", "Takeoff", position=True),
-    _state("LAND", "LAND", "Land", position=True, prevent_arming=True),
+    _state("LAND", "LAND", "Land", position=True, prevent_arming=True, control="land"),
     _state("RTL", "RTL", "Return", position=True, global_position=True, home=True,
            prevent_arming=True),
-    _state("DESCEND", "LAND", "Descend", prevent_arming=True),
+    _state("DESCEND", "LAND", "Descend", prevent_arming=True, control="descend"),
     _state("TERMINATION", "MANUAL", "Termination", prevent_arming=True),
 )
 

@@ -7,8 +7,10 @@ position source.
   at a fixed rate, per-sample noise, a constant latency, a capture volume, random
   dropouts, and fault hooks (freeze, drop, jump, swap) for the failsafe tests.
 * :class:`PositionSensor` -- the vehicle's own MOCAP-quality position source when no
-  ground station feeds it (the role GPS plays in PX4 SITL); a one-body
-  :class:`MocapSystem` underneath, so noise and latency are modelled once.
+  ground station feeds it (the role GPS plays in PX4 SITL).
+
+:class:`Imu` and :class:`PositionSensor` are views over their rows of the vehicle's
+state; their code is :mod:`sitl.fw.sense`, which the vehicle step runs compiled.
 
 Conventions: NED world frame, body FRD, SI units, radians inside (degrees only in
 ``att_noise_deg``), quaternions body-to-NED ``(w, x, y, z)``. No I/O and no clocks:
@@ -25,9 +27,14 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from mavform import jit, rotations
 from mavform.frames import MocapFrame, RigidBody
 
 from .api import VisionMeasurement
+from . import fw
+from .fw import sense as fsense
+from .fw.physics import AIRFRAME
+from .fw.state import NOISE_WIDTH
 
 NAN = float("nan")
 #: Time tolerance (s) for schedule and latency comparisons (float round-off of t).
@@ -130,29 +137,8 @@ def _vec3(name: str, v) -> tuple[float, float, float]:
     return vals  # type: ignore[return-value]
 
 
-def quat_mul(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float, float]:
-    """Hamilton product ``a * b`` of quaternions ``(w, x, y, z)``."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    )
-
-
-def quat_exp(rx: float, ry: float, rz: float) -> tuple[float, float, float, float]:
-    """Unit quaternion of the rotation vector ``(rx, ry, rz)`` (rad)."""
-    a = math.sqrt(rx * rx + ry * ry + rz * rz)
-    if a < 1e-12:
-        return (1.0, 0.5 * rx, 0.5 * ry, 0.5 * rz)
-    s = math.sin(0.5 * a) / a
-    return (math.cos(0.5 * a), s * rx, s * ry, s * rz)
-
-
 # ---------------------------------------------------------------------------- IMU
-class Imu:
+class Imu(jit.Row):
     """A 1 kHz MEMS gyro + accelerometer of one vehicle, body FRD.
 
     ``gyro = omega + b_g + n_g`` and ``accel = f + b_a + n_a``, with ``omega`` the
@@ -191,10 +177,17 @@ class Imu:
         Samples taken.
     """
 
+    DTYPE = fsense.IMU
+    MODULES = fw.MODULES
+    gyro_bias = jit.field("bg")
+    accel_bias = jit.field("ba")
+    count = jit.field("count", int)
+
     def __init__(self, rng: np.random.Generator, gyro_noise: float = 0.004,
                  accel_noise: float = 0.03, gyro_bias: float | Sequence[float] = 0.003,
                  accel_bias: float | Sequence[float] = 0.05,
-                 bias_walk: Sequence[float] = (0.0, 0.0), rate_hz: float = 1000.0):
+                 bias_walk: Sequence[float] = (0.0, 0.0), rate_hz: float = 1000.0,
+                 array=None, row: int = 0, noise=None):
         self.rng = _check_rng(rng)
         self.gyro_noise = _nonneg("gyro_noise", gyro_noise)
         self.accel_noise = _nonneg("accel_noise", accel_noise)
@@ -205,14 +198,18 @@ class Imu:
             raise ValueError(
                 f"bias_walk must be (gyro, accel) intensities, got {bias_walk!r}") from None
         self.bias_walk = (_nonneg("bias_walk[0] (gyro)", gw), _nonneg("bias_walk[1] (accel)", aw))
-        self.gyro_bias = self._turn_on("gyro_bias", gyro_bias)
-        self.accel_bias = self._turn_on("accel_bias", accel_bias)
+        self._bind(array, row)
+        #: The random numbers this IMU draws from (a fleet's, or its own row).
+        self.noise = noise if noise is not None else np.zeros((1, NOISE_WIDTH))
+        r = self.record
+        r["gyro_noise"], r["accel_noise"] = self.gyro_noise, self.accel_noise
+        r["bg"] = self._turn_on("gyro_bias", gyro_bias)
+        r["ba"] = self._turn_on("accel_bias", accel_bias)
         sq = math.sqrt(1.0 / self.rate_hz)
-        self._walk = (self.bias_walk[0] * sq, self.bias_walk[1] * sq)
-        self._noise = _Block(self.rng, 6000)
-        self.gyro: tuple[float, float, float] = (0.0, 0.0, 0.0)
-        self.accel: tuple[float, float, float] = (0.0, 0.0, 0.0)
-        self.count = 0
+        r["walk_g"], r["walk_a"] = self.bias_walk[0] * sq, self.bias_walk[1] * sq
+        r["ni"] = self.noise.shape[1]
+        r["gyro"] = r["accel"] = 0.0
+        r["count"] = 0
 
     def _turn_on(self, name: str, spec) -> list[float]:
         if isinstance(spec, (int, float)):
@@ -220,36 +217,43 @@ class Imu:
             return [sigma * float(v) for v in self.rng.standard_normal(3)]
         return list(_vec3(name, spec))
 
+    def refill(self) -> None:
+        """New random numbers when fewer than a tick's worth are left."""
+        i = self._i
+        ni = self._a["ni"]
+        if ni[i] + fsense.DRAWS_PER_TICK > self.noise.shape[1]:
+            self.noise[i] = self.rng.standard_normal(self.noise.shape[1])
+            ni[i] = 0
+
+    @property
+    def gyro(self) -> tuple[float, float, float]:
+        """The last gyro sample (rad/s), body FRD."""
+        return tuple(self._a["gyro"][self._i].tolist())
+
+    @property
+    def accel(self) -> tuple[float, float, float]:
+        """The last accelerometer sample (m/s^2), body FRD."""
+        return tuple(self._a["accel"][self._i].tolist())
+
     def measure(self, omega: Sequence[float], specific_force: Sequence[float]
                 ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         """One sample from true body rates (rad/s) and specific force (m/s^2), FRD."""
-        nb = self._noise
-        i = nb.take(6)
-        n = nb.buf
-        bg, ba = self.gyro_bias, self.accel_bias
-        sg, sa = self.gyro_noise, self.accel_noise
-        gyro = (omega[0] + bg[0] + sg * n[i], omega[1] + bg[1] + sg * n[i + 1],
-                omega[2] + bg[2] + sg * n[i + 2])
-        accel = (specific_force[0] + ba[0] + sa * n[i + 3],
-                 specific_force[1] + ba[1] + sa * n[i + 4],
-                 specific_force[2] + ba[2] + sa * n[i + 5])
-        wg, wa = self._walk
-        if wg > 0.0 or wa > 0.0:
-            j = nb.take(6)
-            n = nb.buf
-            for k in range(3):
-                bg[k] += wg * n[j + k]
-                ba[k] += wa * n[j + 3 + k]
-        self.gyro, self.accel = gyro, accel
-        self.count += 1
-        return gyro, accel
+        af = np.zeros(self._i + 1, AIRFRAME)
+        af["omega"][self._i] = _vec3("omega", omega)
+        af["sf"][self._i] = _vec3("specific_force", specific_force)
+        return self._sample(jit.arg(af))
 
     def sample(self, quad) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-        """Sample ``quad`` (a :class:`sitl.dynamics.Quad`): ``(gyro(3), accel(3))``, FRD.
-
-        Reads ``quad.omega`` (rad/s) and ``quad.specific_force`` (m/s^2).
-        """
+        """Sample ``quad`` (a :class:`sitl.dynamics.Quad` in the same row of its fleet, or
+        any object with ``omega`` and ``specific_force``): ``(gyro(3), accel(3))``, FRD."""
+        if getattr(quad, "_i", None) == self._i:
+            return self._sample(quad._arg)
         return self.measure(quad.omega, quad.specific_force)
+
+    def _sample(self, af):
+        self.refill()
+        jit.call(fsense.imu_sample, self._arg, af, self.noise, self._i)
+        return self.gyro, self.accel
 
 
 # ------------------------------------------------------------------------- MOCAP
@@ -439,8 +443,8 @@ class MocapSystem:
         sp, sa = self.pos_noise, self.att_noise
         p = (float(pos[0]) + sp * n[i], float(pos[1]) + sp * n[i + 1],
              float(pos[2]) + sp * n[i + 2])
-        q = quat_mul((float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])),
-                     quat_exp(sa * n[i + 3], sa * n[i + 4], sa * n[i + 5]))
+        q = rotations.quat_mul((float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])),
+                               rotations.quat_exp(sa * n[i + 3], sa * n[i + 4], sa * n[i + 5]))
         k = 1.0 / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
         return p, (q[0] * k, q[1] * k, q[2] * k, q[3] * k)
 
@@ -549,55 +553,84 @@ class MocapSystem:
 
 
 # --------------------------------------------------------------- on-board position
-class PositionSensor:
+class PositionSensor(jit.Row):
     """The vehicle's own position/attitude source (MOCAP quality, no ground station).
 
-    A one-body :class:`MocapSystem` without a capture volume; each released frame
-    becomes a :class:`sitl.api.VisionMeasurement` stamped with its capture time
-    (``t_sample``) and the sensor's noise as ``pos_var`` / ``att_var``. Untracked
-    samples (``dropout``) and faults (``sensor.mocap.freeze(1)``, ``drop``, ``jump``)
-    yield no measurement or a faulty one, as the MOCAP system would.
-
-    Parameters are those of :class:`MocapSystem` (``volume`` default None here).
+    Samples the airframe's true pose on a grid of ``rate_hz`` (from the first
+    :meth:`step`), adds noise (position per axis; attitude as a small body rotation),
+    and releases each sample ``latency`` s later as a
+    :class:`sitl.api.VisionMeasurement` stamped with its capture time (``t_sample``)
+    and the sensor's noise as ``pos_var`` / ``att_var``. Untracked samples
+    (``dropout``) and faults (:meth:`freeze`, :meth:`drop`, :meth:`jump`) yield no
+    measurement or a faulty one. The code is :mod:`sitl.fw.sense`'s, which the
+    vehicle step runs compiled, fusing the samples as they are released.
     """
 
-    BODY_ID = 1
+    DTYPE = fsense.SENSOR
+    MODULES = fw.MODULES
 
     def __init__(self, rng: np.random.Generator, rate_hz: float = 50.0,
                  pos_noise: float = 0.0005, att_noise_deg: float = 0.1,
                  latency: float = 0.010, dropout: float = 0.0,
-                 volume: Sequence[Sequence[float]] | None = None):
-        self.mocap = MocapSystem(rng, rate_hz=rate_hz, pos_noise=pos_noise,
-                                 att_noise_deg=att_noise_deg, latency=latency,
-                                 dropout=dropout, volume=volume)
-        self._quad = None
-        self.mocap.add_body(self.BODY_ID, self._pose)
-        pv = self.mocap.pos_noise ** 2
-        av = self.mocap.att_noise ** 2
+                 array=None, row: int = 0, imu: Imu | None = None):
+        rate = _positive("rate_hz", rate_hz)
+        self.latency = _nonneg("latency", latency)
+        if self.latency > (fsense.PEND - 1) / rate:
+            raise ValueError(f"latency must be at most {(fsense.PEND - 1) / rate:g} s at "
+                             f"{rate:g} Hz, got {latency!r}")
+        drop = _nonneg("dropout", dropout)
+        if drop > 1.0:
+            raise ValueError(f"dropout must be a probability in [0, 1], got {dropout!r}")
+        self._bind(array, row)
+        #: Where the random numbers come from (the vehicle's IMU row: one stream).
+        self.imu = imu if imu is not None else Imu(rng, gyro_bias=(0, 0, 0),
+                                                   accel_bias=(0, 0, 0))
+        r = self.record
+        r["on"] = 1
+        r["period"] = 1.0 / rate
+        r["latency"] = self.latency
+        r["t_first"] = math.nan
+        r["pos_noise"] = _nonneg("pos_noise", pos_noise)
+        r["att_noise"] = math.radians(_nonneg("att_noise_deg", att_noise_deg))
+        r["dropout"] = drop
+        r["freeze_until"] = r["drop_until"] = math.nan
+        pv = float(r["pos_noise"]) ** 2
+        av = float(r["att_noise"]) ** 2
         self.pos_var = (pv, pv, pv)
         self.att_var = (av, av, av)
 
-    def _pose(self):
-        q = self._quad
-        return q.pos, q.q
+    # -- faults (as MocapSystem's for a body) -----------------------------------------
+    def freeze(self, until: float | None = None) -> None:
+        """Report the last pose again and again (until ``until`` s, None: for good)."""
+        r = self.record
+        r["frozen"], r["has_frozen"] = 1, r["has_last"]
+        r["frozen_pose"] = r["last"]
+        r["freeze_until"] = math.nan if until is None else float(until)
 
-    @property
-    def latency(self) -> float:
-        """Capture to delivery (s)."""
-        return self.mocap.latency
+    def drop(self, until: float | None = None) -> None:
+        """No samples (until ``until`` s, None: for good)."""
+        r = self.record
+        r["dropped"] = 1
+        r["drop_until"] = math.nan if until is None else float(until)
+
+    def jump(self, offset: Sequence[float]) -> None:
+        """Add ``offset`` (NED m) to every position from now on."""
+        self._a["offset"][self._i] = _vec3("offset", offset)
 
     def step(self, t: float, quad) -> list[VisionMeasurement]:
-        """Advance to ``t`` (s) sampling ``quad`` (uses ``quad.pos``, ``quad.q``);
-        returns the measurements due now (usually none, one every 1/rate_hz s)."""
-        self._quad = quad
-        frames = self.mocap.step(t)
-        if not frames:
-            return []
+        """Advance to ``t`` (s) sampling ``quad`` (a :class:`sitl.dynamics.Quad` in the
+        same row of its fleet); returns the measurements due now (usually none, one
+        every 1/rate_hz s)."""
+        self.imu.refill()
+        a, i = self._arg, self._i
+        jit.call(fsense.sensor_tick, a, self.imu._arg, quad._arg, self.imu.noise, i, float(t))
         out = []
-        for f in frames:
-            b = f.bodies.get(self.BODY_ID)
-            if b is None or not b.tracked:
-                continue
-            out.append(VisionMeasurement(t_sample=f.t_capture, pos=b.pos, quat=b.quat,
-                                         pos_var=self.pos_var, att_var=self.att_var))
-        return out
+        while True:
+            slot = jit.call(fsense.sensor_release, a, i, float(t))
+            if slot < 0:
+                return out
+            row = self._a["pend"][i][slot].tolist()
+            if row[9]:
+                out.append(VisionMeasurement(t_sample=row[1], pos=tuple(row[2:5]),
+                                             quat=tuple(row[5:9]), pos_var=self.pos_var,
+                                             att_var=self.att_var))

@@ -14,6 +14,7 @@ absolute deadlines, so it does not drift.
 
 from __future__ import annotations
 
+import gc
 import select
 import socket
 import time
@@ -146,6 +147,17 @@ class Server:
     def run(self, duration: float | None = None) -> None:
         """Run until ``duration`` simulated seconds have passed (or :meth:`stop`)."""
         world = self.world
+        # Everything made before the loop (numba's compiled step, pymavlink, the world)
+        # lives as long as the process: frozen, a full collection scans only what the
+        # loop makes (~0.1 ms instead of ~130 ms, which stalled the 1 kHz clock: a
+        # companion's motor commands then looked 0.1 s stale, MFM_EXT_TOUT).
+        gc.freeze()
+        try:
+            self._run(world, duration)
+        finally:
+            gc.unfreeze()
+
+    def _run(self, world, duration: float | None) -> None:
         t_wall0 = time.monotonic()
         t_sim0 = world.t
         self._unix0, self._sim0 = time.time(), t_sim0

@@ -36,23 +36,20 @@ from .api import (
     PX4_SITL_ORIGIN, ActuatorSetpoint, LandedState, PositionSetpoint, RateSetpoint, Result,
     Severity, VehicleStatus, VisionMeasurement,
 )
-from .dynamics import Quad
-from .estimator import Estimator
-from .geo import geodetic_to_ne
-from .params import EXTERNAL_VISION_PARAMS, ParamStore
-from .sensors import Imu, PositionSensor
 from mavform.shaping import ReferenceShaper, ShapingLimits
 
-from .modes import BOOT_STATE, BY_PX4_MODE, FALLBACK_CHAIN, NAV  # noqa: E402
+from .dynamics import Quad
+from .estimator import Estimator
+from .failsafes import FAILSAFES, VERBS
+from . import fw
+from .fw import step as fstep
+from .fw.state import Fleet
+from .geo import geodetic_to_ne
+from .modes import BOOT_STATE, BY_PX4_MODE, FALLBACK_CHAIN, NAV
+from .params import EXTERNAL_VISION_PARAMS, ParamStore
+from .sensors import Imu, PositionSensor
 
-#: COM_OBL_RC_ACT -> what the commander does (``failsafe/failsafe.cpp``
-#: ``fromOffboardLossActParam``): 0 Position, 1 Altitude and 2 Manual need a pilot's
-#: sticks; with no RC the simulator flies Position as a hold (centred sticks) and
-#: Altitude/Manual as Descend (not matched: PX4 would enter them, a pilot absent).
-OFFBOARD_LOSS_ACTIONS = {0: "POSCTL", 1: "POSCTL", 2: "DESCEND", 3: "RTL", 4: "LAND",
-                         5: "LOITER", 6: "TERMINATE", 7: "DISARM"}
-
-COMMANDER_EVERY = 10          # commander runs every 10 control steps (100 Hz)
+COMMANDER_EVERY = fstep.COMMANDER_EVERY   # the commander runs after every 10th tick (100 Hz)
 BATTERY_CELLS = 4
 
 
@@ -139,48 +136,61 @@ class Vehicle:
     """A simulated PX4-like quadrotor; implements :class:`sitl.api.VehicleAPI`."""
 
     def __init__(self, cfg: VehicleConfig, rng: np.random.Generator | None = None,
-                 dt: float = 0.001):
+                 dt: float = 0.001, fleet: Fleet | None = None, row: int = 0):
+        fw.load()
         self.cfg = cfg
         self.sysid = int(cfg.sysid)
         self.dt = float(dt)
         self.rng = rng if rng is not None else np.random.default_rng(self.sysid)
+        #: The fleet arrays this vehicle's state lives in, and its row.
+        self.fleet = fleet if fleet is not None else Fleet(1)
+        self.row = i = int(row)
+        self._rows = np.array([i], dtype=np.int64)
+        f = self.fleet
+        f.rngs[i] = self.rng
+        self._c = f.cmd[i]                       # the commander <-> step record (a view)
         airframe = EXTERNAL_VISION_PARAMS if cfg.vision == "external" else {}
         self.params = ParamStore({"MAV_SYS_ID": self.sysid, **airframe, **cfg.params})
         self.model = cfg.model
         truth = cfg.true_params or cfg.model
         self.quad = Quad(truth, motor_tau=cfg.motor_tau, drag=cfg.drag, position=cfg.start,
-                         yaw=cfg.yaw)
-        self.imu = Imu(self.rng, **cfg.imu)
-        self.est = Estimator(noaid_timeout=self.params["EKF2_NOAID_TOUT"] * 1e-6)
+                         yaw=cfg.yaw, array=f.af, row=i)
+        self.imu = Imu(self.rng, **cfg.imu, array=f.imu, row=i, noise=f.noise)
+        self.est = Estimator(noaid_timeout=self.params["EKF2_NOAID_TOUT"] * 1e-6,
+                             array=f.est, row=i)
         self.est.reset(cfg.start, cfg.yaw)
         self.sensor = None
+        f.sensor[i] = np.zeros((), f.sensor.dtype)
         if cfg.vision == "internal":
             self.sensor = PositionSensor(self.rng, rate_hz=cfg.sensor_rate_hz,
-                                         latency=cfg.sensor_latency)
-        gains = cfg.gains or design_gains(self.model)
-        gains_i = cfg.gains_integral or design_gains(self.model, integral=True)
-        self.ctrl_plain = LQRController(gains, params=self.model, dt=self.dt,
-                                        dither=bool(self.params["MFM_DITHER"]))
-        self.ctrl_int = LQRController(
-            gains_i, params=self.model, dt=self.dt,
-            integral=IntegralConfig(gate_threshold=self.params["MFM_INT_GATE"]),
-            dither=bool(self.params["MFM_DITHER"]))
-        self.ctrl = self.ctrl_int if self.params["MFM_CTRL_INT"] else self.ctrl_plain
-        self.shaper = ReferenceShaper(ShapingLimits.from_params(self.params))
+                                         latency=cfg.sensor_latency, array=f.sensor, row=i,
+                                         imu=self.imu)
+        self._gains = cfg.gains or design_gains(self.model)
+        self._gains_i = cfg.gains_integral or design_gains(self.model, integral=True)
+        self.ctrl = LQRController(self._gains, params=self.model, dt=self.dt,
+                                  dither=bool(self.params["MFM_DITHER"]), array=f.ctrl, row=i)
+        self._configure_ctrl()
+        self.shaper = ReferenceShaper(ShapingLimits.from_params(self.params), array=f.shaper,
+                                      row=i)
         self.shaper.reset(cfg.start, yaw=cfg.yaw)
+        c = self._c
+        f.cmd[i] = np.zeros((), f.cmd.dtype)
+        c["dt"] = self.dt
+        c["t_act"] = c["t_rates"] = c["t_pos"] = -1e9
+        c["ref_pos"] = cfg.start
+        c["ref_yaw"] = cfg.yaw
+        c["home_z"] = cfg.start[2]
+        self._limits_to_step()
         self.params.on_change(self._param_changed)
-        # Rate gains (N m per rad/s) from the LQR's body-rate columns.
-        K = gains.K
-        self._rate_gain = (float(K[0, 9]), float(K[1, 10]), float(K[2, 11]))
 
         # Commander state.
-        self.t = 0.0
-        self._tick = 0
-        self.armed = False
         self.nav = BOOT_STATE
         self.failsafe: str | None = None
         self._fs_action_t: float | None = None   # a failsafe's action after COM_FAIL_ACT_T
         self._fs_action = ""
+        self._fs_cause = ""
+        self._fs_seen: dict[str, tuple[bool, float]] = {}   # latched rows: (active, since)
+        self._x = None
         self._takeoff_alt: float | None = None
         # The mission (sitl.mission.MissionItem list) and where the navigator is in it.
         self.mission: list = []
@@ -208,26 +218,82 @@ class Vehicle:
         self._pos_lost_t: float | None = None
         # Offboard inputs.
         self._sp_pos: PositionSetpoint | None = None
-        self._sp_rates: RateSetpoint | None = None
-        self._sp_act: ActuatorSetpoint | None = None
         self._sp_times = [-1e9, -1e9, -1e9]   # last three proof-of-life times
-        self._t_pos = self._t_rates = self._t_act = -1e9
-        self._ext_active = False
-        # Outputs.
-        self.mu = [0, 0, 0, 0]
-        self.ref = Reference(pos=cfg.start, yaw=cfg.yaw)
-        self.control_mode = "idle"
         # Battery.
         self._bat_used_mah = 0.0
         self.battery_capacity = float(cfg.battery_mah)
         self._bat_current = 0.0
-        self._bat_warned = 0
-        self.last_gyro = (0.0, 0.0, 0.0)
-        self.last_accel = (0.0, 0.0, -9.81)
         # Geofence.
         self.fence = cfg.geofence
-        self._fence_breached = False
-        self._fence_inside_t = 0.0
+
+    # ----------------------------------------------- the step's record (views)
+    def _flag(name):                                          # noqa: N805
+        def get(self):
+            return bool(self._c[name])
+
+        def put(self, value):
+            self._c[name] = bool(value)
+        return property(get, put)
+
+    armed = _flag("armed")
+    crashed = _flag("crashed")
+    landed = _flag("landed")
+    _ext_active = _flag("ext_active")
+    del _flag
+
+    @property
+    def t(self) -> float:
+        """The vehicle's clock (s)."""
+        return float(self._c["t"])
+
+    @property
+    def _tick(self) -> int:
+        return int(self._c["tick"])
+
+    @property
+    def nav(self) -> str:
+        """The navigation state (a :data:`sitl.modes.NAV` name)."""
+        return self._nav
+
+    @nav.setter
+    def nav(self, name: str) -> None:
+        self._nav = name
+        self._c["ctrl"] = fstep.CONTROL[NAV[name].control]
+
+    @property
+    def mu(self) -> list[int]:
+        """The motor commands of the last tick (0..200)."""
+        return self._c["mu"].tolist()
+
+    @mu.setter
+    def mu(self, value) -> None:
+        self._c["mu"] = value
+
+    @property
+    def control_mode(self) -> str:
+        """What the last tick flew: "idle", "position", "rates" or "actuators"."""
+        return fstep.FLOWN[int(self._c["flown"])]
+
+    @property
+    def ref(self) -> Reference:
+        """The reference the controller flew last."""
+        c = self._c
+        return Reference(c["ref_pos"].tolist(), c["ref_vel"].tolist(), c["ref_acc"].tolist(),
+                         float(c["ref_yaw"]), float(c["ref_yaw_rate"]))
+
+    def _configure_ctrl(self) -> None:
+        if self.params["MFM_CTRL_INT"]:
+            self.ctrl.configure(self._gains_i, IntegralConfig(
+                gate_threshold=self.params["MFM_INT_GATE"]))
+        else:
+            self.ctrl.configure(self._gains)
+
+    def _limits_to_step(self) -> None:
+        p, c = self.params, self._c
+        c["land_speed"] = p["MPC_LAND_SPEED"]
+        c["vel_dn_max"] = p["MPC_Z_VEL_MAX_DN"]
+        c["ext_tout"] = p["MFM_EXT_TOUT"]
+        c["of_loss_t"] = p["COM_OF_LOSS_T"]
 
     # ------------------------------------------------------------------ helpers
     def _say(self, severity: Severity, text: str) -> None:
@@ -236,15 +302,21 @@ class Vehicle:
     def _param_changed(self, name: str, value: float) -> None:
         if name.startswith("MPC_"):
             self.shaper.limits = ShapingLimits.from_params(self.params)
-        elif name == "MFM_CTRL_INT":
-            self.ctrl = self.ctrl_int if value else self.ctrl_plain
+        elif name in ("MFM_CTRL_INT", "MFM_INT_GATE"):
+            self._configure_ctrl()
             self.ctrl.reset()
         elif name == "EKF2_NOAID_TOUT":
             self.est.noaid_timeout = float(value) * 1e-6
+        self._limits_to_step()
 
     @property
     def est_state(self) -> list[float]:
         return self.est.state12()
+
+    def _after_tick(self) -> None:
+        """The commander's period: after every 10th tick."""
+        self._commander()
+        self._battery(self.dt * COMMANDER_EVERY)
 
     def _pos_valid(self) -> bool:
         return self.est.pos_valid(self.t)
@@ -259,12 +331,12 @@ class Vehicle:
             # reference from the vehicle, as PX4's position controller does.
             self.shaper.reset(x[0:3], x[6:9], x[3])
             self.ctrl.reset()
-            self.control_mode = "position"
+            self._c["flown"] = fstep.F_POSITION
         if nav in ("LOITER", "POSCTL"):
             self._hold_target = (x[0], x[1], x[2]) if not self.landed else tuple(x[0:3])
             self.shaper.hold(self.t, self._hold_target, x[3])
         elif nav == "LAND":
-            self._land_xy = (x[0], x[1])
+            self._c["land_xy"] = (x[0], x[1])
         elif nav == "RTL":
             self._rtl_phase = 0
         if why:
@@ -274,7 +346,7 @@ class Vehicle:
     def local_position(self) -> tuple[bool, list[float], list[float]]:
         """``(pos_valid, pos, vel)`` of :meth:`status`, without building the rest."""
         e = self.est
-        return e.pos_valid(self.t), e._p, e._v
+        return e.pos_valid(self.t), list(e.pos), list(e.vel)
 
     def status(self) -> VehicleStatus:
         x = self.est_state
@@ -302,7 +374,7 @@ class Vehicle:
             pos=(x[0], x[1], x[2]), vel=(x[6], x[7], x[8]), quat=tuple(self.est.quat),
             euler=(x[3], x[4], x[5]), rates=(x[9], x[10], x[11]),
             pos_valid=self._pos_valid(), att_valid=self.est.att_valid,
-            gyro=self.last_gyro, accel=self.last_accel,
+            gyro=self.imu.gyro, accel=self.imu.accel,
             battery_voltage=self.battery_voltage, battery_current=self._bat_current,
             battery_remaining=rem, battery_consumed_mah=self._bat_used_mah,
             target=target, home=self.home, origin=self.origin, gps=self.sensor is not None,
@@ -327,6 +399,7 @@ class Vehicle:
         self.landed = True
         self._landed_since = self.t
         self.home = (x[0], x[1], x[2])
+        self._c["home_z"] = x[2]
         self._home_set = True
         self.ctrl.reset()
         self.shaper.reset(x[0:3], yaw=x[3])
@@ -592,21 +665,23 @@ class Vehicle:
 
     def offboard_position(self, t: float, sp: PositionSetpoint) -> None:
         self._sp_pos = sp
-        self._t_pos = self.t
+        self._c["t_pos"] = self.t
         self._proof_of_life()
         if self.nav == "OFFBOARD":
             self._apply_offboard_setpoint()
 
     def offboard_rates(self, t: float, sp: RateSetpoint) -> None:
-        self._sp_rates = sp
-        self._t_rates = self.t
+        c = self._c
+        c["rates"], c["thrust"] = sp.rates, sp.thrust
+        c["has_rates"], c["t_rates"] = 1, self.t
         self._proof_of_life()
 
     def offboard_actuators(self, t: float, sp: ActuatorSetpoint) -> None:
         if not self.params["MFM_EXT_CTRL"]:
             return
-        self._sp_act = sp
-        self._t_act = self.t
+        c = self._c
+        c["act"] = sp.motors
+        c["has_act"], c["t_act"] = 1, self.t
         self._proof_of_life()
 
     def vision(self, t: float, meas: VisionMeasurement) -> None:
@@ -629,7 +704,8 @@ class Vehicle:
         setpoints (rates and motors need only the attitude)."""
         if self.t - self._sp_times[2] > self.params["COM_OF_LOSS_T"]:
             return False
-        pos_sp = self._t_pos >= max(self._t_rates, self._t_act)
+        c = self._c
+        pos_sp = c["t_pos"] >= max(c["t_rates"], c["t_act"])
         return not pos_sp or (self._pos_valid() if pos_ok is None else pos_ok)
 
     def _apply_offboard_setpoint(self) -> None:
@@ -684,31 +760,7 @@ class Vehicle:
             if pos_ok:
                 self._say(Severity.INFO, "Local position estimate valid again")
         pos_failed = self._pos_lost_t is not None and t - self._pos_lost_t >= p["COM_POS_FS_DELAY"]
-        if self.armed:
-            self._failsafes(t, x, not pos_failed)
-        # External (companion) motor control lost: the on-board controller takes over.
-        if self._ext_active and t - self._t_act > p["MFM_EXT_TOUT"]:
-            self._ext_active = False
-            if self.nav == "OFFBOARD" and self.armed:
-                self._say(Severity.CRITICAL, "Failsafe activated: External control lost, "
-                                                   "on-board controller holds")
-                self.failsafe = "offboard lost"
-                self.ctrl.reset()
-                self.shaper.reset(x[0:3], x[6:9], x[3])
-                self._fall_back("LOITER", not pos_failed)
-        # Battery.
-        rem = self.battery_remaining
-        if self.armed and rem < p["BAT_CRIT_THR"] and self._bat_warned < 2:
-            self._bat_warned = 2
-            act = p["COM_LOW_BAT_ACT"]
-            self._say(Severity.CRITICAL, f"Battery critical ({rem * 100:.0f} %)")
-            if act in (2, 3) and not self.landed:
-                self.failsafe = "battery critical"
-                self._fall_back("RTL" if act == 3 else "LAND", pos_ok)
-        elif self.armed and rem < p["BAT_LOW_THR"] and self._bat_warned < 1:
-            self._bat_warned = 1
-            self._say(Severity.WARNING, f"Battery low ({rem * 100:.0f} %)")
-        self._geofence(x, pos_ok)
+        self._failsafe_cycle(t, x, pos_ok, not pos_failed)
         # Flight tasks.
         if self.nav == "TAKEOFF" and self.armed and self._takeoff_target is not None:
             if abs(x[2] - self._takeoff_target[2]) < 0.1:
@@ -752,51 +804,86 @@ class Vehicle:
                           f"Failsafe activated: {cause}, switching to {NAV[nav].label}")
             self._set_nav(nav)
 
-    def _failsafes(self, t: float, x, pos_ok: bool) -> None:
-        """The failsafe table of ``failsafe/failsafe.cpp`` for what the simulator has:
-        offboard loss (COM_OBL_RC_ACT, after COM_FAIL_ACT_T in Hold) and a state that
-        can no longer run (at once, down the fallback chain). Geofence and battery
-        are checked by their own functions."""
-        p = self.params
-        nav = self.nav
+    def _failsafe_cycle(self, t: float, x, pos_now: bool, pos_fs: bool) -> None:
+        """Run the failsafe table (:data:`sitl.failsafes.FAILSAFES`): a delayed action
+        that is due, then each row in order. ``pos_now`` is the position's validity,
+        ``pos_fs`` the failsafes' delayed view of it (COM_POS_FS_DELAY)."""
+        holding = False
         if self._fs_action_t is not None:
             if t >= self._fs_action_t:
                 act, self._fs_action_t = self._fs_action, None
-                self._act(act, pos_ok)
-            elif nav == "DESCEND" or not self.cannot_run(nav, pos_ok=pos_ok):
-                return
-        if nav == "OFFBOARD" and self.cannot_run("OFFBOARD", pos_ok=pos_ok):
-            act = OFFBOARD_LOSS_ACTIONS.get(p["COM_OBL_RC_ACT"], "POSCTL")
-            self.failsafe = "offboard lost"
-            delay = p["COM_FAIL_ACT_T"]
-            if self.landed or delay <= 0.1 or act in ("LOITER", "TERMINATE", "DISARM"):
-                self._say(Severity.CRITICAL, "Failsafe activated: no offboard signal")
-                self._act(act, pos_ok)
+                self._act(act, pos_fs, self._fs_cause)
             else:
-                # framework.cpp: a delayed action holds first ("for the user to realise").
-                self._say(Severity.CRITICAL, "Failsafe activated: no offboard signal, "
-                                             f"entering Hold for {delay:.0f} seconds")
-                self._fs_action, self._fs_action_t = act, t + delay
-                self._fall_back("LOITER", pos_ok)
-        elif nav == "DESCEND" and self.failsafe and not self.cannot_run("LAND"):
-            self._set_nav("LAND", "Local position regained: landing")
-        elif nav != "DESCEND" and self.cannot_run(nav, pos_ok=pos_ok):
-            # failsafe.cpp checkModeFallback: the mode cannot run -> RTL, then the chain.
-            self.failsafe = self.failsafe or "mode cannot run"
-            self._fall_back("RTL" if nav != "LAND" else "LAND", pos_ok,
-                            self.cannot_run(nav, pos_ok=pos_ok).lower())
+                holding = self.nav == "DESCEND" or not self.cannot_run(self.nav, pos_ok=pos_fs)
+        self._x = x
+        for fs in FAILSAFES:
+            if holding and fs.skip_while_holding:
+                continue
+            pos_ok = pos_fs if fs.delayed_position else pos_now
+            cause = fs.condition(self, pos_ok)
+            if fs.latch is not None:
+                key = fs.condition.__name__
+                seen = self._fs_seen.get(key)
+                if not cause:
+                    if seen is not None and seen[0] and t - seen[1] > fs.latch:
+                        self._fs_seen[key] = (False, t)
+                    continue
+                if seen is not None and seen[0]:
+                    self._fs_seen[key] = (True, t)
+                    continue
+                self._fs_seen[key] = (True, t)
+            elif not cause:
+                continue
+            self._trigger(fs, cause, pos_ok)
 
-    def _act(self, act: str, pos_ok: bool) -> None:
+    def _trigger(self, fs, cause: str, pos_ok: bool) -> None:
+        """One row's condition holds: say so and act (at once, or Hold first)."""
+        act = fs.action(self.params)
+        text = fs.text.format(cause=cause)
+        if act == "NONE":
+            return
+        if act == "WARN" or (fs.in_air and self.landed):
+            self._say(Severity.WARNING if act == "WARN" else fs.severity, text)
+            return
+        if fs.name and (fs.overrides or not self.failsafe):
+            self.failsafe = fs.name
+        delay = self.params[fs.delay] if fs.delay else 0.0
+        if delay > 0.1 and not self.landed and act not in ("LOITER", "TERMINATE", "DISARM"):
+            self._say(fs.severity, f"{text}, entering Hold for {delay:.0f} seconds")
+            self._fs_action, self._fs_action_t, self._fs_cause = act, self.t + delay, cause
+            self._fall_back("LOITER", pos_ok)
+            return
+        nav = self.nav
+        if fs.announce:
+            self._say(fs.severity, text)
+            sev = Severity.EMERGENCY if act == "TERMINATE" else fs.severity
+            self._say(sev, f"Failsafe: {fs.name}, {VERBS[act]}")
+            self._act(act, pos_ok, "", announced=True)
+        elif fs.text == "Failsafe activated: {cause}" and act not in ("TERMINATE", "DISARM"):
+            self._act(act, pos_ok, cause)            # "..., switching to X"
+            if self.nav == nav:
+                self._say(fs.severity, text)
+        else:
+            self._say(fs.severity, text)
+            self._act(act, pos_ok, "")
+        if fs.hold_at and self.nav == "LOITER":
+            x = self._x
+            self._hold_target = fs.hold_at(self, x)
+            self.shaper.hold(self.t, self._hold_target, x[3])
+
+    def _act(self, act: str, pos_ok: bool, cause: str, announced: bool = False) -> None:
         """Carry out a failsafe action: a navigation state (down the chain while it
-        cannot run), or TERMINATE / DISARM."""
+        cannot run; "Failsafe activated: {cause}, switching to ..." when ``cause``), or
+        TERMINATE / DISARM."""
         if act == "TERMINATE":
-            self._say(Severity.EMERGENCY, "Failsafe activated: flight terminated")
+            if not announced:
+                self._say(Severity.EMERGENCY, "Failsafe activated: flight terminated")
             self._set_nav("TERMINATION")
             self._disarm("Flight terminated")
         elif act == "DISARM":
             self._disarm("Disarmed by failsafe")
         else:
-            self._fall_back(act, pos_ok, self.failsafe or "failsafe")
+            self._fall_back(act, pos_ok, cause)
 
     def _rtl(self, t: float, x) -> None:
         """Return (``navigator/rtl_direct.cpp``): climb at the current place to
@@ -867,48 +954,6 @@ class Vehicle:
             z = max(z, hz - max(ver - 0.1, 0.5 * ver))
         return (x, y, z)
 
-    def _geofence(self, x, pos_ok: bool) -> None:
-        """Geofence breach -> GF_ACTION (PX4: 0 none, 1 warn, 2 hold, 3 return,
-        4 terminate, 5 land). Checked on the estimate while flying with a valid
-        position; once per breach (re-armed after 1 s back inside). Inactive without
-        a global home (``navigator/geofence.cpp``: fences are global; no origin, no
-        fence)."""
-        if not (self.armed and not self.landed and pos_ok and self.origin is not None):
-            return
-        why = self.fence_violation(x)
-        t = self.t
-        if not why:
-            if self._fence_breached and t - self._fence_inside_t > 1.0:
-                self._fence_breached = False
-            return
-        self._fence_inside_t = t
-        if self._fence_breached:
-            return
-        self._fence_breached = True
-        act = self.params["GF_ACTION"]
-        if act == 0:
-            return
-        if act == 1:
-            self._say(Severity.WARNING, f"Geofence: {why}")
-            return
-        self.failsafe = "geofence breach"
-        self._say(Severity.CRITICAL, f"Geofence: {why}")
-        if act == 2:
-            self._say(Severity.CRITICAL, "Failsafe: geofence breach, holding inside")
-            self._set_nav("LOITER")
-            self._hold_target = self._fence_clamp(x)
-            self.shaper.hold(t, self._hold_target, x[3])
-        elif act == 3:
-            self._say(Severity.CRITICAL, "Failsafe: geofence breach, returning")
-            self._set_nav("RTL")
-        elif act == 4:
-            self._say(Severity.EMERGENCY, "Failsafe: geofence breach, terminating")
-            self._set_nav("TERMINATION")
-            self._disarm("Flight terminated")
-        else:
-            self._say(Severity.CRITICAL, "Failsafe: geofence breach, landing")
-            self._set_nav("LAND")
-
     def _land_detector(self, x) -> None:
         t = self.t
         if not self.armed:
@@ -924,7 +969,7 @@ class Vehicle:
                 self._say(Severity.INFO, "Takeoff detected")
             return
         low_thrust = self.ctrl.u[3] < 0.85 * self.model.hover_thrust or self.control_mode != "position"
-        wants_down = self.ref.pos[2] > x[2] + 0.05 or self.nav in ("LAND", "DESCEND")
+        wants_down = float(self._c["ref_pos"][2]) > x[2] + 0.05 or self.nav in ("LAND", "DESCEND")
         if pos_ok:
             speed = math.sqrt(x[6] * x[6] + x[7] * x[7] + x[8] * x[8])
             ground = height < 0.08 and speed < 0.2
@@ -944,101 +989,12 @@ class Vehicle:
         else:
             self._land_t0 = None
 
-    # -------------------------------------------------------------- control
-    def _control(self) -> list[int]:
-        t, dt = self.t, self.dt
-        if not self.armed:
-            self.control_mode = "idle"
-            return [0, 0, 0, 0]
-        x = self.est_state
-        nav = self.nav
-        if nav == "OFFBOARD":
-            if self._sp_act is not None and t - self._t_act <= self.params["MFM_EXT_TOUT"]:
-                self._ext_active = True
-                self.control_mode = "actuators"
-                mx = self.model.mu_max
-                return [min(max(int(round(m * mx)), 0), mx) for m in self._sp_act.motors]
-            if self._sp_rates is not None and self._t_rates >= self._t_pos and \
-                    t - self._t_rates <= self.params["COM_OF_LOSS_T"]:
-                self.control_mode = "rates"
-                return self._rate_control(x, self._sp_rates)
-        if nav == "DESCEND":
-            # No position: level, hold the heading, sink at the landing speed on the IMU.
-            self.control_mode = "position"
-            ref = self.ref
-            ref.pos = (x[0], x[1], x[2])
-            ref.vel = (0.0, 0.0, self.params["MPC_LAND_SPEED"])
-            ref.acc = (0.0, 0.0, 0.0)
-            ref.yaw_rate = 0.0
-            if self.landed:
-                return [0, 0, 0, 0]
-            return self.ctrl.step(x, ref)
-        if nav == "LAND":
-            if not self.landed:
-                lx, ly = getattr(self, "_land_xy", (x[0], x[1]))
-                self.shaper.limits.vel_down = self.params["MPC_LAND_SPEED"]
-                self.shaper.set_target(t, (lx, ly, self.home[2] + 1.0), None, None, self.shaper.yaw)
-        else:
-            self.shaper.limits.vel_down = self.params["MPC_Z_VEL_MAX_DN"]
-        self.control_mode = "position"
-        if self.landed and not self.shaper.wants_climb(x[2]):
-            # On the ground and not asked to climb: idle the motors, keep the reference here.
-            self.shaper.move_to(x[0:3], yaw=x[3])
-            self.ctrl.reset()
-            return [0, 0, 0, 0]
-        ref = self.shaper.step(t, dt)
-        self.ref = ref
-        return self.ctrl.step(x, ref)
-
-    def _rate_control(self, x, sp: RateSetpoint) -> list[int]:
-        kr = self._rate_gain
-        u = [
-            -kr[0] * (x[9] - sp.rates[0]),
-            -kr[1] * (x[10] - sp.rates[1]),
-            -kr[2] * (x[11] - sp.rates[2]),
-            min(max(sp.thrust, 0.0), 1.0) * self.model.max_thrust,
-        ]
-        return self.ctrl.mixer.motor_commands(u)
-
     # ---------------------------------------------------------------- step
     def step(self) -> None:
-        """Advance the vehicle by one control period (1 ms); every 10th ends with the
-        commander (its decisions act from the next period on)."""
-        self._step_sense()
-        self._step_act()
-        if self._tick % COMMANDER_EVERY == 0:
-            self._commander()
-            self._battery(self.dt * COMMANDER_EVERY)
-
-    # The two halves of a period before the commander (:mod:`sitl.kernel` runs them
-    # compiled, and stops after a commander period for the commander in Python).
-    def _step_sense(self) -> None:
-        """Clock, IMU, estimator prediction, position sensor, tick count."""
-        self.t += self.dt
-        t = self.t
-        q = self.quad
-        gyro, accel = self.imu.sample(q)
-        self.last_gyro, self.last_accel = gyro, accel
-        self.est.predict(t, gyro, accel)
-        if self.sensor is not None:
-            for m in self.sensor.step(t, q):
-                self.est.fuse(t, m)
-        self._tick += 1
-
-    def _step_act(self) -> None:
-        """Control (or idle motors when crashed) and the airframe's step."""
-        q = self.quad
-        if self.crashed:
-            mu = [0, 0, 0, 0]
-            self.armed = False
-        else:
-            mu = self._control()
-        self.mu = mu
-        if self.armed:
-            a, b = self.model.alpha, self.model.beta
-            q.step([a * m + b for m in mu], self.dt)
-        else:
-            q.step((0.0, 0.0, 0.0, 0.0), self.dt)
+        """Advance the vehicle by one control period (1 ms) in the firmware step
+        (:mod:`sitl.fw.step`); every 10th ends with the commander (its decisions act
+        from the next period on)."""
+        self.fleet.advance(self._rows, 1, self._after_tick)
 
     def crash(self, why: str) -> None:
         """End this vehicle's flight (contact, hard impact): motors off, disarmed."""
@@ -1052,3 +1008,19 @@ class Vehicle:
     @property
     def true_state(self) -> list[float]:
         return self.quad.state
+
+
+def step_vehicles(vehicles, k: int, rows=None) -> None:
+    """Advance ``vehicles`` (of one fleet, sharing their tick phase) by ``k`` ticks in
+    the firmware step, each one's commander after every 10th tick."""
+    if not vehicles:
+        return
+    fleet = vehicles[0].fleet
+    if rows is None:
+        rows = np.array([v.row for v in vehicles], dtype=np.int64)
+
+    def commander():
+        for v in vehicles:
+            v._after_tick()
+
+    fleet.advance(rows, k, commander)

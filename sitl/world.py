@@ -20,7 +20,8 @@ from mavform.frames import MocapFrame
 from .api import Severity
 from .autopilot import Autopilot
 from .sensors import MocapSystem
-from .vehicle import Vehicle, VehicleConfig
+from .fw.state import Fleet
+from .vehicle import Vehicle, VehicleConfig, step_vehicles
 
 #: Rotor-disc radius of the paper's airframe class (8" props on 0.1725 m arms), m.
 VEHICLE_RADIUS = 0.1725 + 0.1016
@@ -44,19 +45,19 @@ def tick_before(t_event: float, dt: float) -> int:
 NUMPY_PAIRS = 12
 
 
-def pair_candidates(vehicles, iu, min_separation: float, lim: float) -> list[tuple[int, int]]:
+def pair_candidates(af, iu, min_separation: float, lim: float) -> list[tuple[int, int]]:
     """The vehicle pairs ``(i, j)``, ``i < j``, in loop order, that may lower
-    ``min_separation`` (m) or touch (closer than ``lim`` m), screened with numpy
-    (``iu = numpy.triu_indices(n, 1)``); the caller decides each exactly."""
+    ``min_separation`` (m) or touch (closer than ``lim`` m), screened with numpy from
+    the fleet's airframe rows ``af`` (``iu = numpy.triu_indices(n, 1)``); the caller
+    decides each exactly."""
     from scipy.spatial.distance import pdist
 
     i_, j_ = iu
     # pdist: the distances of the pairs in triu_indices order (a screen only: the
     # caller recomputes each candidate's distance exactly).
-    da = pdist(np.array([v.quad.pos for v in vehicles], dtype=float))
-    og = [v.quad.on_ground for v in vehicles]
-    if any(og):
-        og = np.array(og, dtype=bool)
+    da = pdist(af["pos"])
+    og = af["on_ground"] != 0
+    if og.any():
         air = ~(og[i_] & og[j_])
         if not air.any():
             return []
@@ -64,17 +65,6 @@ def pair_candidates(vehicles, iu, min_separation: float, lim: float) -> list[tup
     thr = max(min(float(da.min()), min_separation), lim) * (1.0 + 1e-9) + 1e-12
     idx = np.nonzero(da <= thr)[0]
     return list(zip(i_[idx].tolist(), j_[idx].tolist()))
-
-
-_ADVANCE = None
-
-
-def _kernel_advance():
-    global _ADVANCE
-    from .kernel import advance
-
-    _ADVANCE = advance
-    return advance
 
 
 #: MOCAP capture volume of PAPER.md (x, y, z ranges, NED m).
@@ -131,12 +121,15 @@ class World:
         self.cfg = cfg
         self.rng = np.random.default_rng(cfg.seed)
         starts = default_starts(cfg.n)
+        #: Every vehicle's state, one row each (views: ``fleet.af["pos"]`` is (n, 3)).
+        self.fleet = Fleet(cfg.n)
         self.vehicles: list[Vehicle] = []
         for i in range(cfg.n):
             vc = cfg.vehicles[i] if i < len(cfg.vehicles) else VehicleConfig(
                 sysid=i + 1, start=starts[i], vision=cfg.vision)
             sub = np.random.default_rng([cfg.seed, i + 1])
-            self.vehicles.append(Vehicle(vc, rng=sub, dt=self.dt))
+            self.vehicles.append(Vehicle(vc, rng=sub, dt=self.dt, fleet=self.fleet, row=i))
+        self.rows = np.arange(cfg.n, dtype=np.int64)
         ids = [v.sysid for v in self.vehicles]
         if len(set(ids)) != len(ids):
             raise ValueError(f"system ids must be unique, got {ids}")
@@ -157,9 +150,6 @@ class World:
         self.events: list[tuple[float, int, int, str]] = []   # t, sysid, severity, text
         self.min_separation = math.inf
         self._contact_every = 10
-        #: Step vehicles with :func:`sitl.kernel.advance` (same results, compiled when
-        #: numba is installed); :func:`sitl.fast.speed_up_world` turns it on.
-        self.use_kernel = False
         self._iu = None
 
     # ----------------------------------------------------------------- links
@@ -185,17 +175,7 @@ class World:
         k = quiet + 1
         self.ticks += k
         self.t = self.ticks * self.dt
-        if self.use_kernel:
-            advance = _ADVANCE or _kernel_advance()
-            for v in self.vehicles:
-                advance(v, k)
-        elif k == 1:
-            for v in self.vehicles:
-                v.step()
-        else:
-            for v in self.vehicles:
-                for _ in range(k):
-                    v.step()
+        step_vehicles(self.vehicles, k, self.rows)
         m = self.mocap
         if self.t >= m.next_event() - QUIET_EPS:      # else its step would do nothing
             frames = m.step(self.t)
@@ -239,11 +219,13 @@ class World:
 
     def _contacts(self) -> None:
         vs = self.vehicles
-        for v in vs:
-            q = v.quad
-            if q.on_ground and q.impact_speed > HARD_IMPACT and not v.crashed:
-                self._crash(v, f"hard ground impact at {q.impact_speed:.1f} m/s")
-            q.impact_speed = 0.0 if q.on_ground else q.impact_speed
+        af = self.fleet.af
+        og = af["on_ground"] != 0
+        imp = af["impact_speed"]
+        for i in np.nonzero(og & (imp > HARD_IMPACT))[0].tolist():
+            if not vs[i].crashed:
+                self._crash(vs[i], f"hard ground impact at {imp[i]:.1f} m/s")
+        imp[og] = 0.0
         n = len(vs)
         if n < 2:
             return
@@ -251,7 +233,7 @@ class World:
         if n > NUMPY_PAIRS:
             if self._iu is None or len(self._iu[0]) != n * (n - 1) // 2:
                 self._iu = np.triu_indices(n, 1)
-            pairs = pair_candidates(vs, self._iu, self.min_separation, lim)
+            pairs = pair_candidates(af, self._iu, self.min_separation, lim)
         else:
             pairs = ((i, j) for i in range(n) for j in range(i + 1, n))
         self.check_pairs(pairs, lim)

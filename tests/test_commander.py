@@ -282,3 +282,20 @@ def test_offboard_setpoint_step_is_flown_at_px4s_limits_not_smoothed():
         assert r.run(8, until=lambda r: abs(r.v().quad.pos[0] - (x0 + 3.0)) < 0.05)
         peaks.append(peak[0])
     assert peaks[0] > 2.5 and peaks[1] < 1.3, peaks     # (measured 2.96 and 1.20 m/s)
+
+
+def test_failsafe_table_names_real_parameters_and_actions():
+    """Every row of the failsafe table names parameters the vehicle has and actions the
+    commander can take (a navigation state, TERMINATE, DISARM, WARN, NONE)."""
+    from sitl.failsafes import FAILSAFES, VERBS
+    from sitl.modes import NAV
+    from sitl.params import DEFINITIONS
+
+    actions = set(NAV) | {"TERMINATE", "DISARM", "WARN", "NONE"}
+    names = {d.name for d in DEFINITIONS}
+    for fs in FAILSAFES:
+        assert fs.param is None or fs.param in names, fs.param
+        assert fs.delay is None or fs.delay in names, fs.delay
+        assert {fs.default, *fs.actions.values()} <= actions, fs.name
+        if fs.announce:
+            assert {a for a in fs.actions.values() if a not in ("NONE", "WARN")} <= set(VERBS)

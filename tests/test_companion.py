@@ -33,10 +33,10 @@ from mavform.companion import (
     ReferenceManager,
     StatePredictor,
     TimeOffset,
-    euler_of_quat,
     parse_position_target,
     rate_gains,
 )
+from mavform.rotations import euler_from_quat
 from mavform.control import GainSet, LQRController, Reference, design_gains
 
 HOLD = (0.5, -1.0, -1.0)          # vehicle 0 starts at (0.5, -1, 0)
@@ -87,7 +87,7 @@ def test_predictor_constant_rates_and_imu_acceleration():
     assert not p2.on_odometry(0.0, 0.0, 1, 1, (math.nan, 0, 0), q90, (0, 0, 0), (0, 0, 0))
     assert not p2.on_odometry(0.0, 0.0, 1, 1, (0, 0, 0), (2, 0, 0, 0), (0, 0, 0), (0, 0, 0))
     assert p2.rejected == 3
-    assert euler_of_quat(*q90) == pytest.approx((math.pi / 2, 0.0, 0.0))
+    assert euler_from_quat(q90) == pytest.approx((math.pi / 2, 0.0, 0.0))
 
 
 def test_position_target_mask_and_reference_manager_bumpless_engage():

@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 
 from mavform.model import QuadParams, dynamics
-from sitl.dynamics import Quad, QuadBatch, euler_from_quat, quat_from_euler
+from mavform.rotations import euler_from_quat, quat_from_euler
+from sitl.dynamics import Quad
+from sitl.fw.physics import AIRFRAME
 
 P = QuadParams()
 
@@ -63,7 +65,7 @@ def test_ground_plane_holds_vehicles_and_records_impact():
     assert q.on_ground
     for _ in range(500):
         q.step([P.beta] * 4)  # idle: thrust far below weight
-    assert q.pos[2] == 0.0 and q.vel == [0.0, 0.0, 0.0]
+    assert q.pos[2] == 0.0 and q.vel.tolist() == [0.0, 0.0, 0.0]
     q.set_hover((0, 0, -0.5))
     q.sigma = [0.0] * 4
     for _ in range(2000):
@@ -93,29 +95,34 @@ def test_euler_quaternion_round_trip():
     rng = np.random.default_rng(1)
     for _ in range(200):
         e = (rng.uniform(-math.pi, math.pi), rng.uniform(-1.5, 1.5), rng.uniform(-math.pi, math.pi))
-        assert euler_from_quat(*quat_from_euler(*e)) == pytest.approx(e, abs=1e-9)
+        assert euler_from_quat(quat_from_euler(*e)) == pytest.approx(e, abs=1e-9)
 
 
-def test_batched_and_single_agree():
+def test_rows_of_one_fleet_array_fly_as_standalone_quads():
+    """Quads living in rows of one airframe array (as a fleet's) step exactly as
+    standalone ones, and each step changes only its own row."""
     rng = np.random.default_rng(7)
     n = 5
     singles = [Quad(P) for _ in range(n)]
-    batch = QuadBatch(n, P)
-    x0 = np.zeros((n, 12))
+    arr = np.zeros(n, AIRFRAME)
+    rows = [Quad(P, array=arr, row=i) for i in range(n)]
     for i in range(n):
-        x0[i, :3] = rng.uniform(-2, 2, 3) - [0, 0, 3]
-        x0[i, 3:6] = rng.uniform(-0.3, 0.3, 3)
-        x0[i, 6:] = rng.uniform(-1, 1, 6)
-        singles[i].set_state(x0[i])
-    batch.set_states(x0)
-    for k in range(1000):
+        x0 = np.concatenate([rng.uniform(-2, 2, 3) - [0, 0, 3], rng.uniform(-0.3, 0.3, 3),
+                             rng.uniform(-1, 1, 6)])
+        singles[i].set_state(x0)
+        rows[i].set_state(x0)
+    for _ in range(1000):
         cmd = rng.uniform(300, 700, (n, 4))
         for i in range(n):
+            before = arr.copy()
             singles[i].step(cmd[i].tolist())
-        batch.step(cmd)
+            rows[i].step(cmd[i].tolist())
+            others = [j for j in range(n) if j != i]
+            assert arr[others].tobytes() == before[others].tobytes()
     for i in range(n):
-        assert np.abs(np.array(singles[i].state) - batch.states[i]).max() < 1e-9
-        assert np.abs(np.array(singles[i].sigma) - batch.sigma[i]).max() < 1e-9
+        assert singles[i].state == rows[i].state
+        assert singles[i].sigma.tolist() == rows[i].sigma.tolist()
+    assert arr["pos"].shape == (n, 3)
 
 
 def test_bad_construction():

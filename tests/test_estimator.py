@@ -6,7 +6,8 @@ import pytest
 from mavform.control import LQRController, Reference, design_gains
 from mavform.model import QuadParams
 from sitl.api import VisionMeasurement
-from sitl.dynamics import Quad, quat_from_euler
+from mavform.rotations import quat_from_euler
+from sitl.dynamics import Quad
 from sitl.estimator import Estimator
 from sitl.params import ParamStore
 from sitl.sensors import Imu, MocapSystem, PositionSensor
@@ -119,7 +120,7 @@ def test_tracked_covariance_settles_on_the_steady_state():
         est.predict(t, (0.0, 0.0, 0.0), (0.0, 0.0, -G))
         if k % 20 == 0:
             assert est.fuse(t, VisionMeasurement(t - 0.01, HOVER, (1.0, 0.0, 0.0, 0.0)))
-    assert np.allclose(est.pos_model.P, est.pos_model.P_post, rtol=1e-3)
+    assert np.allclose(est.record["P"], est.pos_model.P_post, rtol=1e-3)
 
 
 # ----------------------------------------------------------------- prediction

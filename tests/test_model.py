@@ -3,8 +3,9 @@ import math
 import numpy as np
 import pytest
 
+from mavform.rotations import wrap_pi
 from mavform.model import (
-    QuadParams, dynamics, hover_trim, linearize, numerical_jacobians, rotation_zyx, wrap_angle,
+    QuadParams, dynamics, hover_trim, linearize, numerical_jacobians, rotation_zyx,
 )
 
 P = QuadParams()
@@ -80,6 +81,6 @@ def test_dynamics_rejects_bad_shapes():
         hover_trim((0, float("nan"), -1))
 
 
-def test_wrap_angle():
-    assert wrap_angle(math.pi + 0.1) == pytest.approx(-math.pi + 0.1)
-    assert wrap_angle(-3 * math.pi / 2) == pytest.approx(math.pi / 2)
+def test_wrap_pi():
+    assert wrap_pi(math.pi + 0.1) == pytest.approx(-math.pi + 0.1)
+    assert wrap_pi(-3 * math.pi / 2) == pytest.approx(math.pi / 2)

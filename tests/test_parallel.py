@@ -1,18 +1,15 @@
-"""mavform.parallel and sitl.fast: the same flight, bit for bit, on several processes
-and with the fast classes; deterministic; the demo's accuracy targets still met."""
+"""mavform.parallel: the same flight, bit for bit, on several processes; deterministic;
+the demo's accuracy targets still met."""
 
 from __future__ import annotations
 
-import copy
 import filecmp
 import math
-import random
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from mavform.control import LQRController, Reference, design_gains
 from mavform.cosim import CoSim
 from mavform.demo import DemoOptions, build, run_demo
 from mavform.model import QuadParams
@@ -23,12 +20,9 @@ from mavform.parallel import (
     default_workers,
     fork_supported,
     make_cosim,
-    run_parallel,
     shard_vehicles,
     world_fingerprints,
 )
-from sitl.dynamics import Quad
-from sitl.fast import FastLQRController, FastMixer, FastQuad, speed_up_world
 from sitl.sensors import MocapSystem
 from sitl.world import MocapConfig, World, WorldConfig
 
@@ -52,7 +46,7 @@ def box_pair(tmp_path_factory):
     a = tmp_path_factory.mktemp("single")
     b = tmp_path_factory.mktemp("parallel")
     sa = run_demo(DemoOptions(plan="box", out=str(a), seed=3, plots=False, workers=1))
-    sb = run_parallel(DemoOptions(plan="box", out=str(b), seed=3, plots=False), workers=2)
+    sb = run_demo(DemoOptions(plan="box", out=str(b), seed=3, plots=False, workers=2))
     return sa, sb, a, b
 
 
@@ -80,8 +74,8 @@ def test_parallel_runs_are_deterministic(tmp_path):
     outs = []
     for k, w in enumerate((2, 3, 2)):
         out = tmp_path / f"run{k}"
-        s = run_parallel(DemoOptions(plan="hover", vehicles=3, duration=14.0, out=str(out),
-                                     seed=7, plots=False), workers=w)
+        s = run_demo(DemoOptions(plan="hover", vehicles=3, duration=14.0, out=str(out),
+                                 seed=7, plots=False, workers=w))
         outs.append((out, s))
     for out, s in outs[1:]:
         assert _same_logs(outs[0][0], out) == []
@@ -174,59 +168,6 @@ def test_mocap_split_step_equals_step():
     assert a.seq == b.seq > 90
 
 
-def test_fast_quad_is_bit_identical():
-    rnd = random.Random(2)
-    for trial in range(40):
-        a = Quad(P.with_(m=P.m * rnd.uniform(0.8, 1.2)), drag=rnd.choice([0.0, 0.3]),
-                 position=(0, 0, -rnd.uniform(0.0, 2.0)), yaw=rnd.uniform(-3, 3))
-        a.thrust_scale = [rnd.choice([1.0, 0.8]) for _ in range(4)]
-        a.ext_force = [rnd.gauss(0, 1) for _ in range(3)]
-        a.wind = [rnd.gauss(0, 1) for _ in range(3)]
-        a.vel = [rnd.gauss(0, 2) for _ in range(3)]
-        a.omega = [rnd.gauss(0, 1) for _ in range(3)]
-        a.sigma = [rnd.uniform(0, 900) for _ in range(4)]
-        b = copy.deepcopy(a)
-        b.__class__ = FastQuad
-        for _ in range(200):                                # includes touchdowns
-            s = [rnd.uniform(100, 870) for _ in range(4)]
-            a.step(s)
-            b.step(s)
-            for att in ("pos", "vel", "q", "omega", "sigma", "specific_force", "on_ground",
-                        "impact_speed"):
-                assert getattr(a, att) == getattr(b, att), att
-
-
-@pytest.mark.parametrize("dither", [True, False])
-def test_fast_controller_is_bit_identical(dither):
-    rnd = random.Random(4)
-    g = design_gains(P)
-    a = LQRController(g, dither=dither)
-    b = LQRController(g, dither=dither)
-    b.__class__ = FastLQRController
-    b.mixer.__class__ = FastMixer
-    for k in range(5000):
-        sig = 3.0 if k % 7 == 0 else 0.3                  # some requests saturate the motors
-        x = [rnd.gauss(0, sig) for _ in range(12)]
-        r = Reference(pos=[rnd.gauss(0, 1) for _ in range(3)],
-                      vel=[rnd.gauss(0, 1) for _ in range(3)],
-                      acc=[rnd.gauss(0, 3) for _ in range(3)], yaw=rnd.uniform(-4, 4),
-                      yaw_rate=rnd.gauss(0, 1))
-        assert a.step(x, r) == b.step(x, r)
-        assert a.u == b.u and a.saturated == b.saturated and a.mixer._res == b.mixer._res
-    with pytest.raises(ValueError):
-        b.step([math.nan] * 12, Reference())
-
-
-def test_fast_classes_fly_the_same_flight():
-    wa, ca = _demo_world(n=2, plan="box")
-    wb, cb = _demo_world(n=2, plan="box")
-    speed_up_world(wb)
-    assert type(wb.vehicles[0].quad) is FastQuad
-    CoSim(wa, ca, commander_period=0.2).run(14.0, stop_when_done=False)
-    CoSim(wb, cb, commander_period=0.2).run(14.0, stop_when_done=False)
-    assert world_fingerprints(wa) == world_fingerprints(wb)
-
-
 # --------------------------------------------------------------- entry points, errors
 def test_make_cosim_and_worker_counts():
     w, c = _demo_world(n=2)
@@ -269,21 +210,21 @@ def test_a_failing_worker_is_reported():
     sim.close()
 
 
-def test_fast_classes_under_injected_faults():
-    """Motor, gust and mass faults change the airframe mid-flight; the fast classes
-    follow them (the demo runs fault injection in one process, with the plain classes)."""
+def test_injected_faults_reach_the_airframe_rows_and_repeat():
+    """Motor, gust and mass faults change the airframe mid-flight (its rows of the fleet
+    arrays, which the compiled step reads); the same faults fly the same flight."""
     from mavform.faults import FaultInjector, parse_faults
 
     inj = ["motor_weak:vehicle=2,motor=1,scale=0.85,at=8", "gust:vehicle=1,fx=1.5,at=9,for=2",
            "mass:vehicle=2,scale=0.9,at=10"]
     fps = []
-    for fast in (False, True):
+    for _ in range(2):
         w, c = _demo_world(n=2, plan="box")
-        if fast:
-            speed_up_world(w)
         sim = CoSim(w, c, commander_period=0.2)
         injector = FaultInjector(parse_faults(inj), w, sim, seed=0)
         sim.run(13.0, stop_when_done=False, hooks=injector.step)
         assert len(injector.applied) == 4
+        assert w.fleet.af["thrust_scale"][1].tolist() == [0.85, 1.0, 1.0, 1.0]
+        assert w.fleet.af["ext_force"][0].tolist() == [0.0, 0.0, 0.0]     # the gust is over
         fps.append(world_fingerprints(w))
     assert fps[0] == fps[1]

@@ -16,6 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mavform.frames import MocapFrame, RigidBody
+from mavform.rotations import wrap_pi
 from mavform.planning import (
     FollowerPlanner,
     Geofence,
@@ -25,7 +26,6 @@ from mavform.planning import (
     follower_slot,
     preflight_check,
     preflight_fleet,
-    wrap_angle,
 )
 from mavform.plans import (
     CAPTURE_VOLUME,
@@ -117,7 +117,7 @@ def test_yaw_turns_the_shortest_way_rate_limited():
     assert np.all(np.abs(np.cos(s.yaw) + 1.0) < 1.0 - math.cos(math.radians(10)) + 1e-9)
     assert np.all(s.yaw_rate >= -1e-12)
     assert np.abs(s.yaw_rate).max() <= math.radians(30) + 1e-9
-    assert wrap_angle(s.yaw[-1] - math.radians(-170)) == pytest.approx(0.0, abs=1e-9)
+    assert wrap_pi(s.yaw[-1] - math.radians(-170)) == pytest.approx(0.0, abs=1e-9)
     unwrapped = np.unwrap(s.yaw)
     assert np.abs(np.gradient(unwrapped, s.t) - s.yaw_rate).max() < 1e-3
 
@@ -274,7 +274,7 @@ def test_heading_offset_rotates_with_the_leader_and_feeds_the_rotation_forward()
     w = math.radians(20)
     for k in range(200):                                # leader turning on the spot
         tc = k * 0.02
-        fp.update_leader(tc, (0.5, 0.5, -1.0), wrap_angle(math.pi / 2 + w * tc))
+        fp.update_leader(tc, (0.5, 0.5, -1.0), wrap_pi(math.pi / 2 + w * tc))
     t = 199 * 0.02
     yaw = math.pi / 2 + w * t
     sp = fp.step(t)

@@ -12,20 +12,16 @@ import pytest
 from mavform.cosim import CoSim
 from mavform.demo import DemoOptions, build
 from mavform.parallel import ParallelCoSim, fork_supported, world_fingerprints
-from sitl.fast import speed_up_world
 from sitl.sensors import MocapSystem
 from sitl.world import World, WorldConfig, tick_before
 
 
-def _flight(quiet: bool, n=3, seed=2, plan="box", duration=14.0, workers=1, fast=True,
+def _flight(quiet: bool, n=3, seed=2, plan="box", duration=14.0, workers=1,
             monkeypatch=None):
     monkeypatch.setattr(CoSim, "quiet_runs", quiet)
     _, world, cfgs = build(DemoOptions(plan=plan, vehicles=n, seed=seed, plots=False))
-    if fast:
-        speed_up_world(world)
     if workers > 1:
-        with ParallelCoSim(world, cfgs, workers=workers, commander_period=0.2,
-                           fast=fast) as sim:
+        with ParallelCoSim(world, cfgs, workers=workers, commander_period=0.2) as sim:
             sim.run(duration, stop_when_done=False)
             return (sim.fingerprints(), [gs.events for gs in sim.stations],
                     sim.trace.arrays()[1], world.summary())
@@ -53,9 +49,9 @@ def test_quiet_runs_fly_the_tick_by_tick_flight(monkeypatch):
     _same(_flight(False, monkeypatch=monkeypatch), _flight(True, monkeypatch=monkeypatch))
 
 
-def test_quiet_runs_with_the_plain_classes(monkeypatch):
-    a = _flight(False, n=2, plan="hover", duration=9.0, fast=False, monkeypatch=monkeypatch)
-    b = _flight(True, n=2, plan="hover", duration=9.0, fast=False, monkeypatch=monkeypatch)
+def test_quiet_runs_of_a_hovering_pair(monkeypatch):
+    a = _flight(False, n=2, plan="hover", duration=9.0, monkeypatch=monkeypatch)
+    b = _flight(True, n=2, plan="hover", duration=9.0, monkeypatch=monkeypatch)
     _same(a, b)
 
 

@@ -5,8 +5,10 @@ import pytest
 
 from mavform.model import QuadParams
 from sitl.api import VisionMeasurement
-from sitl.dynamics import Quad, quat_from_euler
-from sitl.sensors import Imu, MocapSystem, PositionSensor, quat_mul
+from mavform.rotations import quat_from_euler
+from sitl.dynamics import Quad
+from mavform.rotations import quat_mul
+from sitl.sensors import Imu, MocapSystem, PositionSensor
 
 P = QuadParams()
 G = P.g
@@ -67,7 +69,7 @@ def test_imu_same_seed_same_samples_other_seed_differs():
 
     def run(seed):
         imu = Imu(np.random.default_rng(seed))
-        return [imu.sample(quad) for _ in range(5000)], imu.gyro_bias, imu.accel_bias
+        return [imu.sample(quad) for _ in range(5000)], imu.gyro_bias.tolist(), imu.accel_bias.tolist()
 
     a, b, c = run(3), run(3), run(4)
     assert a == b
@@ -104,7 +106,7 @@ def test_imu_bias_random_walk_grows_as_sqrt_time():
     b0 = list(imu.gyro_bias)
     for _ in range(100):
         imu.sample(quad)
-    assert imu.gyro_bias == b0
+    assert imu.gyro_bias.tolist() == b0
 
 
 @pytest.mark.parametrize("kw,field", [
@@ -398,5 +400,5 @@ def test_position_sensor_dropout_and_faults_pass_through():
     n = sum(len(sens.step(k * 0.001, quad)) for k in range(1, 10001))
     assert abs(n / 500 - 0.5) < 0.1
     sens = PositionSensor(np.random.default_rng(2))
-    sens.mocap.drop(PositionSensor.BODY_ID)
+    sens.drop()
     assert sum(len(sens.step(k * 0.001, quad)) for k in range(1, 1001)) == 0

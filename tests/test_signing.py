@@ -430,5 +430,6 @@ def test_actuator_setpoints_only_when_signed(key, reaches):
     c.send(M.MAVLink_set_actuator_control_target_message(
         1000, 0, 1, 1, [0.5, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]))
     r.run(0.01)
-    assert (r.w.vehicles[0]._sp_act is not None) is reaches
+    v = r.w.vehicles[0]
+    assert bool(v.fleet.cmd["has_act"][v.row]) is reaches
     assert r.ap.signing_refused == (0 if reaches else 1)
