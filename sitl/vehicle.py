@@ -1,25 +1,25 @@
-"""One simulated vehicle: airframe, sensors, estimator, commander and controllers.
+"""One simulated vehicle: the commander over the firmware step's rows.
 
 This is the firmware side of :class:`sitl.api.VehicleAPI`: everything a PX4
-quadrotor does between its MAVLink link and its motors, as a plain object that
-is stepped at 1 kHz and never looks at a wall clock.
+quadrotor does between its MAVLink link and its motors, stepped at 1 kHz and never
+looking at a wall clock.
 
-* **Airframe**: :class:`sitl.dynamics.Quad` with the *true* parameters (which may
-  differ from the controller's model, e.g. a heavier vehicle).
-* **Sensors and estimate**: a 1 kHz IMU and the :class:`sitl.estimator.Estimator`
-  fusing it with the position source -- the on-board position sensor by default
+* **The 1 kHz step** is :mod:`sitl.fw` (IMU, estimator, on-board position sensor,
+  shaper, LQR, mixer, motors, rigid body, floor), written once and run compiled
+  over the fleet's arrays; this vehicle's state is its row of them
+  (:class:`sitl.fw.state.Fleet`), and :attr:`quad`, :attr:`imu`, :attr:`est`,
+  :attr:`shaper`, :attr:`ctrl` are views of that row. :meth:`step` advances it by
+  one tick, :func:`step_vehicles` a whole fleet by many.
+* **The commander** (Python, 100 Hz, after every 10th tick): arming checks, PX4's
+  navigation states (:mod:`sitl.modes`: what each needs and what the step flies in
+  it), the land detector, auto-disarm, the navigator's tasks (takeoff, Return,
+  missions, landing) and the failsafe table (:mod:`sitl.failsafes`).
+* **Airframe** with the *true* parameters (which may differ from the controller's
+  model, e.g. a heavier vehicle); **estimate** fusing the on-board position sensor
   (like PX4 SITL's GPS, at MOCAP quality) or only the external vision messages
   with ``vision="external"``. The controllers fly on the estimate, never on the
-  true state.
-* **Commander**: arming checks, PX4 modes (OFFBOARD, POSCTL, AUTO.LOITER,
-  AUTO.TAKEOFF, AUTO.LAND, AUTO.RTL), land detector, auto-disarm and failsafes
-  (offboard loss, position loss, low battery, external-control loss, geofence
-  breach, crash).
-* **Control**: setpoints shaped by :class:`mavform.shaping.ReferenceShaper` into a
-  reference for the paper's LQR at 1 kHz (with integral action when MFM_CTRL_INT
-  is 1); body-rate setpoints flown by the LQR's own rate gains; direct motor
-  commands from a companion (SET_ACTUATOR_CONTROL_TARGET, a documented non-PX4
-  extension) with a fallback to the on-board controller when they stop.
+  true state. Direct motor commands from a companion (SET_ACTUATOR_CONTROL_TARGET,
+  a documented non-PX4 extension) fall back to the on-board controller when they stop.
 """
 
 from __future__ import annotations
