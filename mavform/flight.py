@@ -27,7 +27,7 @@ import numpy as np
 
 from . import rotations
 
-JIT = ("limit_xy_z", "shaper_reset", "shaper_move_to", "shaper_wants_climb", "shaper_target",
+JIT = ("fill", "copy1", "copy2", "limit_xy_z", "shaper_reset", "shaper_move_to", "shaper_wants_climb", "shaper_target",
        "shaper_step", "approach", "ctrl_reset", "lqr_control", "integrate", "spin_squared",
        "mixer_commands", "lqr_step", "rate_control")
 
@@ -54,6 +54,28 @@ CTRL = np.dtype([
     ("mu_lo", "i8"), ("mu_hi", "i8"), ("dither", "i8"), ("res", "f8", 4), ("mix_sat", "i8"),
     ("mu", "i8", 4),
 ], align=True)
+
+
+# ---------------------------------------------------------- array helpers
+# (element loops: numba compiles a slice assignment ``a[:] = b`` in seconds, these in
+# milliseconds, and they run as fast)
+def fill(a, v):
+    """Every element of the 1-D array ``a`` set to ``v``."""
+    for k in range(a.shape[0]):
+        a[k] = v
+
+
+def copy1(dst, src):
+    """``dst[k] = src[k]`` for every element of the 1-D ``dst``."""
+    for k in range(dst.shape[0]):
+        dst[k] = src[k]
+
+
+def copy2(dst, src):
+    """``dst[j, k] = src[j, k]`` for every element of the 2-D ``dst``."""
+    for j in range(dst.shape[0]):
+        for k in range(dst.shape[1]):
+            dst[j, k] = src[j, k]
 
 
 # ------------------------------------------------------------------------ shaping

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from mavform import rotations
+from mavform import flight, rotations
 
 JIT = ("predict", "pos_valid", "state12", "reset", "corrected", "lookup", "prior3", "prior2",
        "update3", "update2", "reset_model", "_later", "log_correction", "_reject",
@@ -89,9 +89,9 @@ def reset(E, i, px, py, pz, yaw, vx, vy, vz, t):
     e.bn = 0
     e.log_head = 0
     e.log_n = 0
-    e.P[:, :] = e.P_post
-    e.Pt[:, :] = e.Pt_post
-    e.Py[:, :] = e.Py_post
+    flight.copy2(e.P, e.P_post)
+    flight.copy2(e.Pt, e.Pt_post)
+    flight.copy2(e.Py, e.Py_post)
     ts = t if t == t else e.t
     e.pts = ts
     e.tts = ts
@@ -208,27 +208,37 @@ def lookup(E, i, ts, strict):
 # ------------------------------------------------------- the axis error models
 def prior3(P, pts, ts, qa, qb):
     """The position model's covariance ``Phi P Phi^T + Qd`` propagated from ``pts`` to
-    ``ts`` (unchanged when not later), states (p, v, c), ``p' = v, v' = -c``."""
+    ``ts`` (unchanged when not later), states (p, v, c), ``p' = v, v' = -c``:
+    ``Phi = [[1, tau, -tau^2/2], [0, 1, -tau], [0, 0, 1]]``."""
     out = np.empty((3, 3))
-    out[:, :] = P
+    flight.copy2(out, P)
     if pts != pts or ts - pts <= 0.0:
         return out
     tau = ts - pts
-    F = np.array(((1.0, tau, -0.5 * tau * tau), (0.0, 1.0, -tau), (0.0, 0.0, 1.0)))
+    f02 = -0.5 * tau * tau
     t2, t3 = tau * tau, tau * tau * tau
     t4, t5 = t2 * t2, t2 * t3
-    Q = np.array(((qa * t3 / 3 + qb * t5 / 20, qa * t2 / 2 + qb * t4 / 8, -qb * t3 / 6),
-                  (qa * t2 / 2 + qb * t4 / 8, qa * tau + qb * t3 / 3, -qb * t2 / 2),
-                  (-qb * t3 / 6, -qb * t2 / 2, qb * tau)))
-    for r in range(3):
-        for c in range(3):
-            acc = 0.0
-            for j in range(3):
-                fp = 0.0
-                for m in range(3):
-                    fp += F[r, m] * P[m, j]
-                acc += fp * F[c, j]
-            out[r, c] = acc + Q[r, c]
+    fp = np.empty((3, 3))                # Phi P
+    for j in range(3):
+        fp[0, j] = P[0, j] + tau * P[1, j] + f02 * P[2, j]
+        fp[1, j] = P[1, j] - tau * P[2, j]
+        fp[2, j] = P[2, j]
+    for r in range(3):                   # (Phi P) Phi^T
+        out[r, 0] = fp[r, 0] + fp[r, 1] * tau + fp[r, 2] * f02
+        out[r, 1] = fp[r, 1] - fp[r, 2] * tau
+        out[r, 2] = fp[r, 2]
+    q01 = qa * t2 / 2 + qb * t4 / 8
+    q02 = -qb * t3 / 6
+    q12 = -qb * t2 / 2
+    out[0, 0] += qa * t3 / 3 + qb * t5 / 20
+    out[1, 1] += qa * tau + qb * t3 / 3
+    out[2, 2] += qb * tau
+    out[0, 1] += q01
+    out[1, 0] += q01
+    out[0, 2] += q02
+    out[2, 0] += q02
+    out[1, 2] += q12
+    out[2, 1] += q12
     return out
 
 
@@ -236,7 +246,7 @@ def prior2(P, pts, ts, qa, qb):
     """An angle model's covariance propagated to ``ts``: states (theta, c_g),
     ``theta' = -c_g``."""
     out = np.empty((2, 2))
-    out[:, :] = P
+    flight.copy2(out, P)
     if pts != pts or ts - pts <= 0.0:
         return out
     tau = ts - pts
@@ -271,7 +281,7 @@ def reset_model(P, Pp, r, rate_var):
     """State 0 set from a measurement (variance ``r``); state 1 too when ``rate_var``
     is not NaN."""
     n = P.shape[0]
-    P[:, :] = Pp
+    flight.copy2(P, Pp)
     for k in range(n):
         P[0, k] = 0.0
         P[k, 0] = 0.0

@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from mavform import rotations
+from mavform import flight, rotations
 
 from . import estimate
 
@@ -88,7 +88,8 @@ def sensor_capture(S, I, A, NZ, i, t):
         s.frozen = 0
         s.has_frozen = 0
     if s.frozen and s.has_frozen:
-        row[2:9] = s.frozen_pose
+        for k in range(7):
+            row[2 + k] = s.frozen_pose[k]
         row[9] = 1.0
         return
     n = NZ[i]
@@ -109,10 +110,11 @@ def sensor_capture(S, I, A, NZ, i, t):
             row[5 + k] = q[k]
         j += 6
         row[9] = 1.0
-        s.last[:] = row[2:9]
+        for k in range(7):
+            s.last[k] = row[2 + k]
         s.has_last = 1
         if s.frozen:
-            s.frozen_pose[:] = row[2:9]
+            flight.copy1(s.frozen_pose, s.last)
             s.has_frozen = 1
     m.ni = j
 

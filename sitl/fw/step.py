@@ -51,7 +51,7 @@ def control(C, SH, K, E, i):
     c = C[i]
     if not c.armed:
         c.flown = F_IDLE
-        c.mu[:] = 0
+        flight.fill(c.mu, 0)
         return
     t = c.t
     x = estimate.state12(E, i)
@@ -69,16 +69,16 @@ def control(C, SH, K, E, i):
         if c.has_rates and c.t_rates >= c.t_pos and t - c.t_rates <= c.of_loss_t:
             c.flown = F_RATES
             flight.rate_control(K, i, x, c.rates[0], c.rates[1], c.rates[2], c.thrust)
-            c.mu[:] = K[i].mu
+            flight.copy1(c.mu, K[i].mu)
             return
     c.flown = F_POSITION
     if mode == C_DESCEND:
         c.ref_pos[0], c.ref_pos[1], c.ref_pos[2] = x[0], x[1], x[2]
         c.ref_vel[0], c.ref_vel[1], c.ref_vel[2] = 0.0, 0.0, c.land_speed
-        c.ref_acc[:] = 0.0
+        flight.fill(c.ref_acc, 0.0)
         c.ref_yaw_rate = 0.0
         if c.landed:
-            c.mu[:] = 0
+            flight.fill(c.mu, 0)
             return
     else:
         s = SH[i]
@@ -93,18 +93,18 @@ def control(C, SH, K, E, i):
             # On the ground, not asked to climb: idle, the reference held here.
             flight.shaper_move_to(SH, i, x[0], x[1], x[2], 0.0, 0.0, 0.0, x[3], True)
             flight.ctrl_reset(K, i)
-            c.mu[:] = 0
+            flight.fill(c.mu, 0)
             return
         flight.shaper_step(SH, i, t, c.dt)
-        c.ref_pos[:] = s.ref_pos
-        c.ref_vel[:] = s.ref_vel
-        c.ref_acc[:] = s.ref_acc
+        flight.copy1(c.ref_pos, s.ref_pos)
+        flight.copy1(c.ref_vel, s.ref_vel)
+        flight.copy1(c.ref_acc, s.ref_acc)
         c.ref_yaw = s.ref_yaw
         c.ref_yaw_rate = s.ref_yaw_rate
     flight.lqr_step(K, i, x, (c.ref_pos[0], c.ref_pos[1], c.ref_pos[2]),
                     (c.ref_vel[0], c.ref_vel[1], c.ref_vel[2]),
                     (c.ref_acc[0], c.ref_acc[1], c.ref_acc[2]), c.ref_yaw, c.ref_yaw_rate)
-    c.mu[:] = K[i].mu
+    flight.copy1(c.mu, K[i].mu)
 
 
 def tick(A, I, S, E, SH, K, C, NZ, i):
@@ -122,7 +122,7 @@ def tick(A, I, S, E, SH, K, C, NZ, i):
     if c.crashed:
         c.armed = 0
         c.flown = F_IDLE
-        c.mu[:] = 0
+        flight.fill(c.mu, 0)
     else:
         control(C, SH, K, E, i)
     if c.armed:
