@@ -442,6 +442,7 @@ class LQRController(jit.Row):
         self.tilt_compensation = tilt_compensation
         self.configure(gains, self.integral_cfg)
         self._mu = self._span("mu", 4)
+        self._u = self._span("u", 4)
         p = self.params
         r = self.record
         r["tilt_comp"] = bool(tilt_compensation)
@@ -473,7 +474,12 @@ class LQRController(jit.Row):
     @property
     def u(self) -> list[float]:
         """The last torques and thrust (N m, N)."""
-        return self._a["u"][self._i].tolist()
+        return self._u.tolist()
+
+    @property
+    def thrust(self) -> float:
+        """The last thrust command (N)."""
+        return self._u[3]
 
     @property
     def integ(self) -> list[float]:

@@ -140,11 +140,9 @@ class Row:
             array = np.zeros(1, self.DTYPE)
         self._a = array
         self._i = int(row)
-        self._rec = array.view(np.recarray)
-
-    @property
-    def _arg(self):
-        return self._a if _STATE.get("jit") else self._rec
+        #: What the stages get: the array, or its recarray view when they run as Python
+        #: (decided by :func:`load` above, for the life of the process).
+        self._arg = arg(array)
 
     def _span(self, first: str, n: int) -> np.ndarray:
         """A view of ``n`` consecutive elements of this row starting at field ``first``
@@ -158,6 +156,13 @@ class Row:
     def record(self):
         """This object's row (a ``numpy.void`` view)."""
         return self._a[self._i]
+
+
+def cell(array, name: str, row: int) -> memoryview:
+    """A memoryview of scalar field ``name`` of ``array[row]``: ``cell[0]`` reads and
+    writes it in ~75 ns (a ``numpy.void`` field access takes ~500 ns), for the fields
+    the commander reads many times a cycle."""
+    return memoryview(array[name][row:row + 1])
 
 
 def field(name: str, kind=float, doc: str = ""):

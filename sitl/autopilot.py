@@ -46,6 +46,7 @@ from mavform import rotations
 from mavform.link import undo_stream_timestamp
 from mavform.px4modes import custom_mode, split_custom_mode
 
+from . import mission as _mission
 from .api import (
     NAN,
     ActuatorSetpoint,
@@ -59,11 +60,10 @@ from .api import (
     VehicleStatus,
     VisionMeasurement,
 )
-from .params import MAV_PARAM_TYPE, decode_value, encode_value
 from .geo import EARTH_RADIUS, ned_to_geodetic
 from .geo import geodetic_to_ne as _geodetic_to_ne
+from .params import MAV_PARAM_TYPE, decode_value, encode_value
 from .timesync import Timesync
-from . import mission as _mission
 
 __all__ = [
     "FLIGHT_SW_VERSION",

@@ -80,8 +80,8 @@ import scipy.linalg
 
 from mavform import jit, rotations
 
-from .api import VisionMeasurement
 from . import fw
+from .api import VisionMeasurement
 from .fw import estimate as fest
 
 G = 9.81
@@ -263,6 +263,11 @@ class Estimator(jit.Row):
         self._bind(array, row)
         r = self.record
         self._a[self._i] = np.zeros((), fest.EST)
+        i = self._i
+        self._aligned = jit.cell(self._a, "aligned", i)
+        self._lf = jit.cell(self._a, "last_fusion_t", i)
+        self._noaid = jit.cell(self._a, "noaid_timeout", i)
+        self._q = self._span("q", 4)
         r["q"] = (1.0, 0.0, 0.0, 0.0)
         for name in ("t", "last_fusion_t", "last_att_t", "reacq_until", "zp_t", "pts", "tts",
                      "yts"):
@@ -350,16 +355,18 @@ class Estimator(jit.Row):
     def att_valid(self) -> bool:
         """The attitude has been aligned (from a vision quaternion or :meth:`reset`)
         and the state is finite."""
-        return bool(self._a["aligned"][self._i]) and all(math.isfinite(v) for v in self.quat)
+        return self._aligned[0] != 0 and math.isfinite(sum(self._q.tolist()))
 
     def pos_valid(self, t: float) -> bool:
-        """True while a measurement was fused within :attr:`noaid_timeout` s of ``t`` (s)."""
-        return bool(jit.call(fest.pos_valid, self._arg, self._i, float(t)))
+        """True while a measurement was fused within :attr:`noaid_timeout` s of ``t`` (s)
+        (EKF2_NOAID_TOUT: until then the estimate dead-reckons on the IMU)."""
+        lf = self._lf[0]
+        return lf == lf and t - lf <= self._noaid[0]
 
     def state12(self) -> list[float]:
         """``[o1 o2 o3 yaw pitch roll v1 v2 v3 w1 w2 w3]`` (Eq. 6): NED position (m),
         ZYX angles (rad), NED velocity (m/s), bias-corrected body rates (rad/s)."""
-        return [float(v) for v in jit.call(fest.state12, self._arg, self._i)]
+        return list(jit.call(fest.state12, self._arg, self._i))
 
     # ----------------------------------------------------------------- reset
     def reset(self, pos: Sequence[float], yaw: float | None = None,

@@ -110,7 +110,8 @@ def offboard_lost(v, pos_ok: bool) -> str:
     return ""
 
 def mode_cannot_run(v, pos_ok: bool) -> str:
-    if v.armed and v.nav != "DESCEND":
+    # (OFFBOARD: the offboard row decides; DESCEND needs nothing)
+    if v.armed and v.nav not in ("DESCEND", "OFFBOARD"):
         return v.cannot_run(v.nav, pos_ok=pos_ok).lower()
     return ""
 

@@ -145,6 +145,9 @@ class ParamStore:
     def __init__(self, overrides: dict | None = None):
         self._values: dict[str, float] = {d.name: d.default for d in DEFINITIONS}
         self._raw: dict[str, float] = dict(self._values)
+        #: The values in force as read (int for INT32): one dict lookup per read, the
+        #: commander reads ~40 a cycle.
+        self._typed: dict = {d.name: self._as_type(d, d.default) for d in DEFINITIONS}
         self._callbacks: list[Callable[[str, float], None]] = []
         for k, v in (overrides or {}).items():
             self.set(k, v)
@@ -162,10 +165,12 @@ class ParamStore:
     def __contains__(self, name: str) -> bool:
         return name in _BY_NAME
 
-    def __getitem__(self, name: str):
-        d = _BY_NAME[name]
-        v = self._values[name]
+    @staticmethod
+    def _as_type(d, v: float):
         return int(v) if d.type == INT32 else v
+
+    def __getitem__(self, name: str):
+        return self._typed[name]
 
     def __len__(self) -> int:
         return len(DEFINITIONS)
@@ -197,6 +202,7 @@ class ParamStore:
         v = min(max(v, d.min), d.max)
         old = self._values[name]
         self._values[name] = v
+        self._typed[name] = self._as_type(d, v)
         if v != old or self._raw[name] != old_raw:
             for cb in self._callbacks:
                 cb(name, v)

@@ -30,8 +30,8 @@ import numpy as np
 from mavform import jit, rotations
 from mavform.frames import MocapFrame, RigidBody
 
-from .api import VisionMeasurement
 from . import fw
+from .api import VisionMeasurement
 from .fw import sense as fsense
 from .fw.physics import AIRFRAME
 from .fw.state import NOISE_WIDTH

@@ -29,19 +29,26 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mavform import jit
 from mavform.control import GainSet, IntegralConfig, LQRController, Reference, design_gains
 from mavform.model import QuadParams
-
-from .api import (
-    PX4_SITL_ORIGIN, ActuatorSetpoint, LandedState, PositionSetpoint, RateSetpoint, Result,
-    Severity, VehicleStatus, VisionMeasurement,
-)
 from mavform.shaping import ReferenceShaper, ShapingLimits
 
+from . import fw
+from .api import (
+    PX4_SITL_ORIGIN,
+    ActuatorSetpoint,
+    LandedState,
+    PositionSetpoint,
+    RateSetpoint,
+    Result,
+    Severity,
+    VehicleStatus,
+    VisionMeasurement,
+)
 from .dynamics import Quad
 from .estimator import Estimator
 from .failsafes import FAILSAFES, VERBS
-from . import fw
 from .fw import step as fstep
 from .fw.state import Fleet
 from .geo import geodetic_to_ne
@@ -149,12 +156,14 @@ class Vehicle:
         f = self.fleet
         f.rngs[i] = self.rng
         self._c = f.cmd[i]                       # the commander <-> step record (a view)
+        self._cells = {name: jit.cell(f.cmd, name, i) for name in self._CELLS}
         airframe = EXTERNAL_VISION_PARAMS if cfg.vision == "external" else {}
         self.params = ParamStore({"MAV_SYS_ID": self.sysid, **airframe, **cfg.params})
         self.model = cfg.model
         truth = cfg.true_params or cfg.model
         self.quad = Quad(truth, motor_tau=cfg.motor_tau, drag=cfg.drag, position=cfg.start,
                          yaw=cfg.yaw, array=f.af, row=i)
+        self._thrust = jit.cell(f.af, "thrust", i)       # the rotors' total thrust (N)
         self.imu = Imu(self.rng, **cfg.imu, array=f.imu, row=i, noise=f.noise)
         self.est = Estimator(noaid_timeout=self.params["EKF2_NOAID_TOUT"] * 1e-6,
                              array=f.est, row=i)
@@ -227,12 +236,15 @@ class Vehicle:
         self.fence = cfg.geofence
 
     # ----------------------------------------------- the step's record (views)
+    _CELLS = ("t", "tick", "armed", "crashed", "landed", "ext_active", "t_act", "t_pos",
+              "t_rates", "flown")
+
     def _flag(name):                                          # noqa: N805
         def get(self):
-            return bool(self._c[name])
+            return self._cells[name][0] != 0
 
         def put(self, value):
-            self._c[name] = bool(value)
+            self._cells[name][0] = 1 if value else 0
         return property(get, put)
 
     armed = _flag("armed")
@@ -244,11 +256,11 @@ class Vehicle:
     @property
     def t(self) -> float:
         """The vehicle's clock (s)."""
-        return float(self._c["t"])
+        return self._cells["t"][0]
 
     @property
     def _tick(self) -> int:
-        return int(self._c["tick"])
+        return self._cells["tick"][0]
 
     @property
     def nav(self) -> str:
@@ -272,7 +284,7 @@ class Vehicle:
     @property
     def control_mode(self) -> str:
         """What the last tick flew: "idle", "position", "rates" or "actuators"."""
-        return fstep.FLOWN[int(self._c["flown"])]
+        return fstep.FLOWN[self._cells["flown"][0]]
 
     @property
     def ref(self) -> Reference:
@@ -704,8 +716,8 @@ class Vehicle:
         setpoints (rates and motors need only the attitude)."""
         if self.t - self._sp_times[2] > self.params["COM_OF_LOSS_T"]:
             return False
-        c = self._c
-        pos_sp = c["t_pos"] >= max(c["t_rates"], c["t_act"])
+        c = self._cells
+        pos_sp = c["t_pos"][0] >= max(c["t_rates"][0], c["t_act"][0])
         return not pos_sp or (self._pos_valid() if pos_ok is None else pos_ok)
 
     def _apply_offboard_setpoint(self) -> None:
@@ -735,8 +747,7 @@ class Vehicle:
     def _battery(self, dt: float) -> None:
         if self.armed:
             # Electrical current ~ proportional to thrust^1.5 (momentum theory), 10 A at hover.
-            T = sum(self.quad.forces(self.quad.sigma)[3:4])
-            ratio = max(T / self.model.hover_thrust, 0.0)
+            ratio = max(self._thrust[0] / self.model.hover_thrust, 0.0)
             self._bat_current = 0.4 + 10.0 * ratio**1.5
         else:
             self._bat_current = 0.4
@@ -968,7 +979,8 @@ class Vehicle:
                 self._took_off = True
                 self._say(Severity.INFO, "Takeoff detected")
             return
-        low_thrust = self.ctrl.u[3] < 0.85 * self.model.hover_thrust or self.control_mode != "position"
+        low_thrust = self.ctrl.thrust < 0.85 * self.model.hover_thrust \
+            or self.control_mode != "position"
         wants_down = float(self._c["ref_pos"][2]) > x[2] + 0.05 or self.nav in ("LAND", "DESCEND")
         if pos_ok:
             speed = math.sqrt(x[6] * x[6] + x[7] * x[7] + x[8] * x[8])

@@ -19,8 +19,8 @@ from mavform.frames import MocapFrame
 
 from .api import Severity
 from .autopilot import Autopilot
-from .sensors import MocapSystem
 from .fw.state import Fleet
+from .sensors import MocapSystem
 from .vehicle import Vehicle, VehicleConfig, step_vehicles
 
 #: Rotor-disc radius of the paper's airframe class (8" props on 0.1725 m arms), m.

@@ -16,7 +16,7 @@ import numpy as np
 
 from mavform import flight, rotations
 
-JIT = ("predict", "pos_valid", "state12", "reset", "corrected", "lookup", "prior3", "prior2",
+JIT = ("predict", "state12", "reset", "corrected", "lookup", "prior3", "prior2",
        "update3", "update2", "reset_model", "_later", "log_correction", "_reject",
        "gate_position", "gate_attitude", "correct_attitude", "fuse")
 
@@ -54,12 +54,6 @@ EST = np.dtype([
 
 
 # --------------------------------------------------------------------- views
-def pos_valid(E, i, t):
-    """A measurement was fused within ``noaid_timeout`` s of ``t`` (EKF2_NOAID_TOUT)."""
-    lf = E[i].last_fusion_t
-    return lf == lf and t - lf <= E[i].noaid_timeout
-
-
 def state12(E, i):
     """``(o1 o2 o3 yaw pitch roll v1 v2 v3 w1 w2 w3)`` of Eq. 6 from the estimate."""
     e = E[i]

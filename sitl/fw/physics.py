@@ -3,7 +3,8 @@ with per-motor thrust factors, rigid-body dynamics by fixed-step RK4 on a unit
 quaternion, linear drag against the wind, an external force, and the floor.
 
 Record :data:`AIRFRAME` (one row per vehicle): true state (``pos q vel omega
-sigma``), what an accelerometer feels (``sf``), ground contact, disturbances
+sigma``), what an accelerometer feels (``sf``), the rotors' total thrust (``thrust``,
+N, at the end of the step), ground contact, disturbances
 (``ext_force wind thrust_scale``) and the true parameters. NED world, FRD body,
 quaternion body to NED (w, x, y, z), SI units.
 """
@@ -21,7 +22,7 @@ JIT = ("forces", "deriv", "_axpy", "integrate", "contact")
 V3 = ("f8", 3)
 AIRFRAME = np.dtype([
     ("pos", V3), ("q", "f8", 4), ("vel", V3), ("omega", V3), ("sigma", "f8", 4),
-    ("sf", V3), ("on_ground", "i8"), ("impact_speed", "f8"),
+    ("sf", V3), ("thrust", "f8"), ("on_ground", "i8"), ("impact_speed", "f8"),
     ("ext_force", V3), ("wind", V3), ("thrust_scale", "f8", 4),
     ("m", "f8"), ("J", V3), ("kF", "f8"), ("kM", "f8"), ("l", "f8"), ("g", "f8"),
     ("alpha", "f8"), ("beta", "f8"), ("motor_tau", "f8"), ("drag", "f8"),
@@ -83,6 +84,7 @@ def integrate(A, i, c0, c1, c2, c3, dt):
                       c2 + (sg[2] - c2) * lag, c3 + (sg[3] - c3) * lag)
     u1 = forces(A, i, e0, e1, e2, e3)
     sg[0], sg[1], sg[2], sg[3] = e0, e1, e2, e3
+    a.thrust = u1[3]
     im = 1.0 / a.m
     fx = (a.ext_force[0] + a.drag * a.wind[0]) * im
     fy = (a.ext_force[1] + a.drag * a.wind[1]) * im

@@ -93,7 +93,6 @@ def warm_up():
     estimate.fuse(a(f.est), 0, 0.0, 0.0, 0.0, 0.0, 0.0, True, 1.0, 0.0, 0.0, 0.0)
     estimate.reset(a(f.est), 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     estimate.predict(a(f.est), 0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -9.81)
-    estimate.pos_valid(a(f.est), 0, 0.0)
     estimate.state12(a(f.est), 0)
     estimate.lookup(a(f.est), 0, 0.0, False)
     sense.imu_sample(a(f.imu), a(f.af), f.noise, 0)
