@@ -165,6 +165,14 @@ def cell(array, name: str, row: int) -> memoryview:
     return memoryview(array[name][row:row + 1])
 
 
+def vector(name: str, doc: str) -> property:
+    """A read-only property: sub-array field ``name`` of the row as a tuple of floats."""
+    def get(self):
+        return tuple(self._a[name][self._i].tolist())
+
+    return property(get, doc=doc)
+
+
 def field(name: str, kind=float, doc: str = ""):
     """A property over field ``name`` of the row: a scalar as ``kind`` (float, int or
     bool), a sub-array as a writable numpy view; assignment writes the row."""

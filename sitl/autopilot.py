@@ -1874,9 +1874,7 @@ class Autopilot:
     def _h_set_position_target_local_ned(self, t, L, m):
         if self._param("MAV_FWDEXTSP", 1) != 1:
             return
-        ts, tc = m.target_system, m.target_component
-        if not ((ts == self.sysid or ts == 0) and (tc == COMPID or tc == 0)):
-            self.ignored += 1
+        if not self._for_us(m):
             return
         tm = m.type_mask
         frame = m.coordinate_frame
@@ -1976,6 +1974,14 @@ class Autopilot:
             return None
         return pos, vel, acc, yaw, yaw_rate
 
+    def _for_us(self, m) -> bool:
+        """A setpoint addressed to this vehicle (or to everyone); else counted ignored."""
+        ts, tc = m.target_system, m.target_component
+        if (ts == self.sysid or ts == 0) and (tc == COMPID or tc == 0):
+            return True
+        self.ignored += 1
+        return False
+
     def _offboard_position(self, t, sp: PositionSetpoint) -> None:
         try:
             self._inputs += 1
@@ -1986,9 +1992,7 @@ class Autopilot:
     def _h_set_position_target_global_int(self, t, L, m):
         if self._param("MAV_FWDEXTSP", 1) != 1:
             return
-        ts, tc = m.target_system, m.target_component
-        if not ((ts == self.sysid or ts == 0) and (tc == COMPID or tc == 0)):
-            self.ignored += 1
+        if not self._for_us(m):
             return
         name = "SET_POSITION_TARGET_GLOBAL_INT"
         tm = m.type_mask
@@ -2023,9 +2027,7 @@ class Autopilot:
     def _h_set_attitude_target(self, t, L, m):
         if self._param("MAV_FWDEXTSP", 1) != 1:
             return
-        ts, tc = m.target_system, m.target_component
-        if not ((ts == self.sysid or ts == 0) and (tc == COMPID or tc == 0)):
-            self.ignored += 1
+        if not self._for_us(m):
             return
         tm = m.type_mask
         attitude = not tm & 128
@@ -2067,9 +2069,7 @@ class Autopilot:
     def _h_set_actuator_control_target(self, t, L, m):
         if self._param("MFM_EXT_CTRL", 0) != 1:
             return  # PX4 >= 1.14 has no handler for message 139
-        ts, tc = m.target_system, m.target_component
-        if not ((ts == self.sysid or ts == 0) and (tc == COMPID or tc == 0)):
-            self.ignored += 1
+        if not self._for_us(m):
             return
         if m.group_mlx != 0:
             self._refuse(

@@ -294,38 +294,12 @@ class Estimator(jit.Row):
         return cls(**kw)
 
     # ------------------------------------------------------------------- views
-    def _v3(self, name):
-        return tuple(self._a[name][self._i].tolist())
-
-    @property
-    def quat(self) -> tuple[float, float, float, float]:
-        """Attitude, body-to-NED unit quaternion (w, x, y, z)."""
-        return self._v3("q")
-
-    @property
-    def pos(self) -> tuple[float, float, float]:
-        """Position, NED (m)."""
-        return self._v3("p")
-
-    @property
-    def vel(self) -> tuple[float, float, float]:
-        """Velocity, NED (m/s)."""
-        return self._v3("v")
-
-    @property
-    def rates(self) -> tuple[float, float, float]:
-        """Bias-corrected body rates of the last IMU sample, FRD (rad/s)."""
-        return self._v3("w")
-
-    @property
-    def gyro_bias(self) -> tuple[float, float, float]:
-        """Estimated gyro bias, body FRD (rad/s)."""
-        return self._v3("bg")
-
-    @property
-    def accel_bias(self) -> tuple[float, float, float]:
-        """Estimated accelerometer bias, body FRD (m/s^2)."""
-        return self._v3("ba")
+    quat = jit.vector("q", "Attitude, body-to-NED unit quaternion (w, x, y, z).")
+    pos = jit.vector("p", "Position, NED (m).")
+    vel = jit.vector("v", "Velocity, NED (m/s).")
+    rates = jit.vector("w", "Bias-corrected body rates of the last IMU sample, FRD (rad/s).")
+    gyro_bias = jit.vector("bg", "Estimated gyro bias, body FRD (rad/s).")
+    accel_bias = jit.vector("ba", "Estimated accelerometer bias, body FRD (m/s^2).")
 
     @property
     def euler(self) -> tuple[float, float, float]:
