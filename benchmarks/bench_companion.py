@@ -45,7 +45,7 @@ def micro(n: int = 20000) -> dict:
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink.dialects.v20 import common as m2
 
-    from mavform.cmd_companion import CompanionConfig, CompanionSession
+    from mavform.cli.companion import CompanionConfig, CompanionSession
 
     class Sink:
         def write(self, b):

@@ -31,7 +31,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from mavform.plans import BOX_CORNERS, Box, Fleet, Plan, VehicleSpec, Waypoint
+from mavform.station.plans import BOX_CORNERS, Box, Fleet, Plan, VehicleSpec, Waypoint
 
 TARGETS = {1: 50.0, 10: 5.0, 100: 1.0}      # issue 3 and issue 6 (real-time factor)
 PAIR_DX, PAIR_DY = 3.0, 2.0                  # grid pitch of the pairs (m)
@@ -73,9 +73,9 @@ def build(n: int, seed: int = 0):
     world: MOCAP-only vehicles, the api link only, dead-man heartbeat on the bus."""
     from dataclasses import replace
 
-    from mavform.formation import start_positions, station_configs
-    from mavform.model import QuadParams
-    from sitl.vehicle import VehicleConfig
+    from mavform.core.model import QuadParams
+    from mavform.station.formation import start_positions, station_configs
+    from sitl.commander.vehicle import VehicleConfig
     from sitl.world import MocapConfig, World, WorldConfig
 
     fleet = pair_fleet(n)
@@ -101,8 +101,8 @@ def build(n: int, seed: int = 0):
 def measure(n: int, workers: int = 1, warmup: float = 6.0, window: float = 5.0,
             seed: int = 0) -> dict:
     """One run: real-time factor and CPU per vehicle over ``window`` s after ``warmup`` s."""
-    from mavform.cosim import CoSim
-    from mavform.parallel import ParallelCoSim
+    from mavform.sim.cosim import CoSim
+    from mavform.sim.parallel import ParallelCoSim
 
     world, cfgs = build(n, seed)
     if workers > 1:

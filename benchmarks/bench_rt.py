@@ -1,4 +1,4 @@
-"""Timing of the 1 kHz real-time loop (mavform.rt.RealTimeLoop) on this machine.
+"""Timing of the 1 kHz real-time loop (mavform.core.rt.RealTimeLoop) on this machine.
 
     python benchmarks/bench_rt.py                  # 3 runs of 10 s, median, table
     python benchmarks/bench_rt.py --json           # the same as one JSON object
@@ -25,7 +25,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from mavform.rt import DEFAULT_BUSY_WAIT_S, RealTimeLoop  # noqa: E402
+from mavform.core.rt import DEFAULT_BUSY_WAIT_S, RealTimeLoop  # noqa: E402
 
 TARGETS = {  # figure -> (bound, "ge" | "le" | "lt")
     "mean_rate_hz": (999.0, "ge"),
@@ -78,8 +78,8 @@ def make_dummy_step(cost_us: float):
 
 def make_closedloop_step():
     """One LQR controller step plus one 1 ms physics step of a hovering quad."""
-    from mavform.control import LQRController, Reference, design_gains
-    from mavform.model import QuadParams
+    from mavform.core.model import QuadParams
+    from mavform.flight.control import LQRController, Reference, design_gains
     from sitl.dynamics import Quad
 
     p = QuadParams()

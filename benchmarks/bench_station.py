@@ -157,7 +157,7 @@ def measure(duration: float = 20.0, rate_hz: float = 50.0) -> dict:
     from broker import Broker
 
     from mavform.bus import MqttBus
-    from mavform.frames import MocapFrame, RigidBody
+    from mavform.core.frames import MocapFrame, RigidBody
 
     port = _free_udp_port()
     with Broker() as broker, tempfile.TemporaryDirectory() as tmp:

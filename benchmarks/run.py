@@ -76,8 +76,8 @@ def median_time(fn, n_inner: int, repeats: int = 7) -> float:
 
 # ----------------------------------------------------------------------------- core
 def bench_core() -> list[dict]:
-    from mavform.control import LQRController, Reference, design_gains
-    from mavform.model import QuadParams
+    from mavform.core.model import QuadParams
+    from mavform.flight.control import LQRController, Reference, design_gains
     from sitl.dynamics import Quad
 
     P = QuadParams()
@@ -127,9 +127,9 @@ def _bench_vehicle_tick(rep: int) -> list[dict]:
     import bench_cosim as bc
     import numpy as np
 
-    from mavform import jit
-    from mavform.cosim import CoSim
-    from sitl.vehicle import step_vehicles
+    from mavform.core import jit
+    from mavform.sim.cosim import CoSim
+    from sitl.commander.vehicle import step_vehicles
 
     def flying(n=1):
         # A fresh fleet in formation flight for each figure: on its own it holds
@@ -221,7 +221,7 @@ def _crc_note() -> str:
 def bench_cosim() -> list[dict]:
     import bench_cosim as bc
 
-    from mavform.parallel import default_workers, idle_cpus
+    from mavform.sim.parallel import default_workers, idle_cpus
 
     rows = []
     if QUICK:
@@ -253,14 +253,14 @@ def bench_cosim() -> list[dict]:
                         per_vehicle[(n, 1)] if (n, 1) in per_vehicle else per_vehicle[(n, 2)],
                         "ms", None, note="one process" if (n, 1) in per_vehicle else "2 processes"))
     rows.append(row("automatic worker count now (idle CPUs), for 2 vehicles", default_workers(2),
-                    "", None, note="mavform.parallel.default_workers"))
+                    "", None, note="mavform.sim.parallel.default_workers"))
     return rows
 
 
 # ----------------------------------------------------------------------------- demo
 def bench_demo() -> list[dict]:
-    from mavform.demo import DemoOptions, run_demo
-    from mavform.parallel import idle_cpus
+    from mavform.sim.demo import DemoOptions, run_demo
+    from mavform.sim.parallel import idle_cpus
 
     reps = 1 if QUICK else 3
     rows = []
@@ -379,7 +379,7 @@ SECTIONS = {"core": bench_core, "mavlink": bench_mavlink, "cosim": bench_cosim,
 def machine() -> dict:
     import numpy
 
-    from mavform.parallel import idle_cpus
+    from mavform.sim.parallel import idle_cpus
 
     model = platform.processor() or platform.machine()
     try:

@@ -2,7 +2,7 @@
 
 Three kinds of traffic travel on a bus, plus a heartbeat:
 
-- **frames** (:class:`~mavform.frames.MocapFrame`): every rigid body of one
+- **frames** (:class:`~mavform.core.frames.MocapFrame`): every rigid body of one
   capture instant, published by the MOCAP process (``mavform mocap``) or the
   simulator, 50 Hz typically;
 - **states** (:class:`VehicleState`): what each ground station knows of its own
@@ -69,7 +69,7 @@ from enum import StrEnum
 from typing import Any
 from urllib.parse import unquote, urlsplit
 
-from .frames import MocapFrame, RigidBody
+from mavform.core.frames import MocapFrame, RigidBody
 
 log = logging.getLogger(__name__)
 

@@ -22,7 +22,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from .px4modes import MODES  # noqa: E402
+from mavform.core.px4modes import MODES  # noqa: E402
 
 GCS_SYSID = 245        # as MAVSDK; QGroundControl uses 255
 GCS_COMPID = 190       # MAV_COMP_ID_MISSIONPLANNER
@@ -311,7 +311,7 @@ def arm(mav, target: int, arm: bool = True, force: bool = False) -> None:
 
 def set_mode(mav, target: int, name: str, armed: bool = False) -> None:
     """DO_SET_MODE with PX4 main/sub modes (as MAVSDK sends it); ``name`` a key of
-    :data:`mavform.px4modes.MODES`."""
+    :data:`mavform.core.px4modes.MODES`."""
     main, sub = MODES[name.upper()]
     base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (128 if armed else 0)
     command_long(mav, target, mavlink2.MAV_CMD_DO_SET_MODE, [base, main, sub])

@@ -41,7 +41,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import all as mavall
 
-from .link import (
+from mavform.link import (
     _SIGNING_EPOCH,
     load_signing_key,
     normalise_url,

@@ -6,7 +6,7 @@
 
 The plan (built-in ``box``: the 8 corners of x in {0, 1}, y in {0, 1}, z in
 {-1, -1.5} m at 0.25 m/s with 3 s holds, PAPER.md; or a plan file) is turned
-into a smooth reference by :class:`mavform.planning.WaypointPlanner` and streamed
+into a smooth reference by :class:`mavform.station.planning.WaypointPlanner` and streamed
 at ``--rate`` Hz as position + velocity + acceleration setpoints (MAVSDK
 ``set_position_velocity_acceleration_ned``, PX4 type_mask 2048), so PX4 gets the
 feed-forward and follows without lag. Positions are in the vehicle's local NED
@@ -33,7 +33,7 @@ STATE: dict = {}
 
 
 def load_plan(spec: str, half: bool):
-    from mavform.plans import load_plan as _load
+    from mavform.station.plans import load_plan as _load
 
     try:
         plan = _load(spec)
@@ -53,7 +53,7 @@ async def fly_plan(off, tel, plan, rate: float, clock: common.PlanClock, name: s
     """Stream the shaped plan as offboard setpoints until it is done (in OFFBOARD)."""
     from mavsdk.asyncio.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
 
-    from mavform.planning import WaypointPlanner
+    from mavform.station.planning import WaypointPlanner
 
     pos, _ = await common.position_velocity(tel)
     att = await common.first(tel.subscribe_attitude_euler(), what="attitude")

@@ -9,8 +9,8 @@ Two phases on one MAVLink link:
 1. MAVSDK (asyncio): connect, wait for a local position and the arming checks, arm,
    take off to ``--altitude`` with PX4's takeoff mode. Then MAVSDK lets go of the
    link (``Mavsdk.destroy``); the vehicle holds on its own meanwhile.
-2. :class:`mavform.cmd_companion.CompanionSession` (the core of ``mavform
-   companion``, built on :mod:`mavform.companion` and :mod:`mavform.rt`) takes the
+2. :class:`mavform.cli.companion.CompanionSession` (the core of ``mavform
+   companion``, built on :mod:`mavform.companion.controller` and :mod:`mavform.core.rt`) takes the
    same link: ODOMETRY + HIGHRES_IMU at 500 Hz, state prediction, the LQR at
    1 kHz on absolute deadlines, SET_ATTITUDE_TARGET (``rates``) or
    SET_ACTUATOR_CONTROL_TARGET (``motors``), OFFBOARD, ``--hold`` (default: where
@@ -46,7 +46,7 @@ def mavlink_url(url: str) -> str:
 
 
 async def run(args) -> None:
-    from mavform.cmd_companion import CompanionConfig, CompanionSession
+    from mavform.cli.companion import CompanionConfig, CompanionSession
 
     cfg = CompanionConfig(
         connect=mavlink_url(args.connect), output=args.output, gains=args.gains,
@@ -103,7 +103,7 @@ async def abort(why: str) -> None:
 
 
 def parse_args(argv=None):
-    from mavform.cmd_companion import _ints, _vec
+    from mavform.cli.companion import _ints, _vec
 
     p = common.script_parser(__doc__, "MAVLink URL, used by MAVSDK and then by the companion")
     p.add_argument("--output", choices=("motors", "rates"), default="rates",

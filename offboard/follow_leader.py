@@ -7,7 +7,7 @@
 
 Each vehicle is its own MAVSDK connection (PX4 SITL and ``mavform sitl``: vehicle i
 on udp 14540+i). The leader's LOCAL_POSITION_NED goes through
-:class:`mavform.planning.FollowerPlanner` (a constant-acceleration filter with a
+:class:`mavform.station.planning.FollowerPlanner` (a constant-acceleration filter with a
 jump gate, prediction, leader-lost hold, a smooth join into the slot) and the
 follower gets position + velocity + acceleration setpoints at ``--rate`` Hz:
 ``desired = leader + offset`` (PAPER.md: offset (-1, 0, 0) m, the paper's
@@ -96,7 +96,7 @@ async def run(args) -> None:
     import box_flight
     from mavsdk.asyncio.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
 
-    from mavform.planning import FollowerPlanner, follower_slot
+    from mavform.station.planning import FollowerPlanner, follower_slot
 
     plan = None if args.leader_plan == "none" else box_flight.load_plan(args.leader_plan, args.half)
     clock = common.PlanClock(args.sim_speed)

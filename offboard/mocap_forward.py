@@ -102,7 +102,7 @@ async def forward(mocap, frames, args, stats: dict) -> None:
         VisionPositionEstimate,
     )
 
-    from mavform.rotations import euler_from_quat
+    from mavform.core.rotations import euler_from_quat
 
     cov = Covariance(covariance(args.pos_sigma, math.radians(args.att_sigma)))
     min_gap = 1.0 / args.rate

@@ -1,5 +1,5 @@
 import sys
 
-from mavform.cmd_sitl import main
+from mavform.cli.sitl import main
 
 sys.exit(main())

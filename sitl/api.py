@@ -1,6 +1,6 @@
 """The boundary between a simulated vehicle's firmware and its MAVLink face.
 
-:mod:`sitl.vehicle` implements :class:`VehicleAPI` (physics, sensors, estimator,
+:mod:`sitl.commander.vehicle` implements :class:`VehicleAPI` (physics, sensors, estimator,
 commander, controllers); :mod:`sitl.autopilot` translates MAVLink to these calls
 and the :class:`VehicleStatus` snapshot back to telemetry. Neither side does I/O:
 time ``t`` is the vehicle's clock in seconds since boot.
@@ -13,10 +13,10 @@ from enum import IntEnum
 from typing import TYPE_CHECKING, Protocol
 
 if TYPE_CHECKING:
-    from .params import ParamStore
+    from sitl.params import ParamStore
 
+from mavform.core.px4modes import AutoSub, MainMode  # noqa: F401  (PX4's mode numbers, one table)
 from mavform.link import DEFAULT_ORIGIN as PX4_SITL_ORIGIN
-from mavform.px4modes import AutoSub, MainMode  # noqa: F401  (PX4's mode numbers, one table)
 
 NAN = float("nan")
 

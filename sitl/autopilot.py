@@ -42,12 +42,11 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mavform import rotations
+from mavform.core import rotations
+from mavform.core.px4modes import custom_mode, split_custom_mode
 from mavform.link import undo_stream_timestamp
-from mavform.px4modes import custom_mode, split_custom_mode
-
-from . import mission as _mission
-from .api import (
+from sitl import mission as _mission
+from sitl.api import (
     NAN,
     ActuatorSetpoint,
     AutoSub,
@@ -60,10 +59,10 @@ from .api import (
     VehicleStatus,
     VisionMeasurement,
 )
-from .geo import EARTH_RADIUS, ned_to_geodetic
-from .geo import geodetic_to_ne as _geodetic_to_ne
-from .params import MAV_PARAM_TYPE, decode_value, encode_value
-from .timesync import Timesync
+from sitl.geo import EARTH_RADIUS, ned_to_geodetic
+from sitl.geo import geodetic_to_ne as _geodetic_to_ne
+from sitl.params import MAV_PARAM_TYPE, decode_value, encode_value
+from sitl.timesync import Timesync
 
 __all__ = [
     "FLIGHT_SW_VERSION",

@@ -10,7 +10,7 @@ from typing import Callable
 
 import numpy as np
 
-from mavform.control import LQRController, Reference
+from mavform.flight.control import LQRController, Reference
 from sitl.dynamics import Quad
 
 

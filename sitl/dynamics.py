@@ -3,7 +3,7 @@
 The physics (fixed-step RK4 on a unit quaternion, exact first-order motor lag,
 Eq. 4's forces, drag, the floor z = 0) is :mod:`sitl.fw.physics`, written once and
 run compiled by the vehicle step; :class:`Quad` is the object a test, a tool or a
-:class:`sitl.vehicle.Vehicle` holds to read and push one airframe. NED world, FRD
+:class:`sitl.commander.vehicle.Vehicle` holds to read and push one airframe. NED world, FRD
 body, quaternion body to NED ``(w, x, y, z)``; :attr:`Quad.state` is the 12-state of
 Eq. 6 with ZYX Euler angles.
 """
@@ -13,12 +13,11 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
-from mavform import jit, rotations
-from mavform.jit import field
-from mavform.model import QuadParams
-
-from . import fw
-from .fw import physics
+from mavform.core import jit, rotations
+from mavform.core.jit import field
+from mavform.core.model import QuadParams
+from sitl import fw
+from sitl.fw import physics
 
 
 class Quad(jit.Row):

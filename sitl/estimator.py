@@ -78,11 +78,10 @@ from collections.abc import Sequence
 import numpy as np
 import scipy.linalg
 
-from mavform import jit, rotations
-
-from . import fw
-from .api import VisionMeasurement
-from .fw import estimate as fest
+from mavform.core import jit, rotations
+from sitl import fw
+from sitl.api import VisionMeasurement
+from sitl.fw import estimate as fest
 
 G = 9.81
 _isfinite = math.isfinite

@@ -10,7 +10,7 @@ and rally uploads are acknowledged and dropped.
 
 :class:`Upload` is the receiving side's state (no I/O): the autopilot feeds it
 messages and sends what it returns. The vehicle flies the stored
-:class:`MissionItem` list (``sitl.vehicle``: NAV_WAYPOINT, NAV_TAKEOFF, NAV_LAND,
+:class:`MissionItem` list (``sitl.commander.vehicle``: NAV_WAYPOINT, NAV_TAKEOFF, NAV_LAND,
 NAV_RETURN_TO_LAUNCH, NAV_LOITER_TIME; other commands are passed over at once, as
 PX4 does with DO_ items it has nothing to do for).
 """

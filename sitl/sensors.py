@@ -27,14 +27,13 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from mavform import jit, rotations
-from mavform.frames import MocapFrame, RigidBody
-
-from . import fw
-from .api import VisionMeasurement
-from .fw import sense as fsense
-from .fw.physics import AIRFRAME
-from .fw.state import NOISE_WIDTH
+from mavform.core import jit, rotations
+from mavform.core.frames import MocapFrame, RigidBody
+from sitl import fw
+from sitl.api import VisionMeasurement
+from sitl.fw import sense as fsense
+from sitl.fw.physics import AIRFRAME
+from sitl.fw.state import NOISE_WIDTH
 
 NAN = float("nan")
 #: Time tolerance (s) for schedule and latency comparisons (float round-off of t).
@@ -287,7 +286,7 @@ class MocapSystem:
     * inside the volume: ``tracked=True``, noisy pose;
     * outside the volume, or lost to a random dropout: ``tracked=False``, and the
       pose is the last tracked report of that body (stale; NaN if never tracked),
-      as :class:`mavform.frames.RigidBody` documents;
+      as :class:`mavform.core.frames.RigidBody` documents;
     * :meth:`drop`-ped: omitted from the frame altogether (the body id is absent
       from ``frame.bodies``), like a rigid body disabled in the MOCAP software.
 

@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
-from .world import World
+from sitl.world import World
 
 
 @dataclass

@@ -15,13 +15,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mavform.frames import MocapFrame
-
-from .api import Severity
-from .autopilot import Autopilot
-from .fw.state import Fleet
-from .sensors import MocapSystem
-from .vehicle import Vehicle, VehicleConfig, step_vehicles
+from mavform.core.frames import MocapFrame
+from sitl.api import Severity
+from sitl.autopilot import Autopilot
+from sitl.commander.vehicle import Vehicle, VehicleConfig, step_vehicles
+from sitl.fw.state import Fleet
+from sitl.sensors import MocapSystem
 
 #: Rotor-disc radius of the paper's airframe class (8" props on 0.1725 m arms), m.
 VEHICLE_RADIUS = 0.1725 + 0.1016

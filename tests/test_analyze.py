@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mavform.analysis import analyse_folder, mocap_quality
+from mavform.analysis.metrics import analyse_folder, mocap_quality
 from mavform.cli import main
-from mavform.demo import DemoOptions, run_demo
-from mavform.flightlog import read_log
+from mavform.core.flightlog import read_log
+from mavform.sim.demo import DemoOptions, run_demo
 
 SUMMARY_KEYS = ("follower_rms_m", "follower_std_m", "follower_p95_m", "leader_rms_m",
                 "z_mean_error_m", "z_mean_after_10s_m", "lag_s", "min_separation_m")
@@ -107,7 +107,7 @@ def test_json_numbers_are_the_demos(flight, capsys):
 
 
 def test_table_lists_every_vehicle_and_metric(flight, capsys):
-    from mavform.analysis import VEHICLE_METRICS
+    from mavform.analysis.metrics import VEHICLE_METRICS
 
     _, log = flight
     rc, out, err = run_cli(capsys, log, "--no-plots")
@@ -469,7 +469,7 @@ def test_stations_starting_together_are_all_in_the_manifest(tmp_path):
     lock this keeps about 10 of 200 entries and raises on the shared temporary file)."""
     import threading
 
-    from mavform.flightlog import write_manifest
+    from mavform.core.flightlog import write_manifest
 
     errors = []
 
@@ -505,7 +505,7 @@ def test_usage_errors(flight, capsys, tmp_path):
 
 def expected_topics(log: Path) -> dict:
     """Messages per topic, counted straight from the CSV files."""
-    from mavform.analysis import analyse, reference_error
+    from mavform.analysis.metrics import analyse, reference_error
 
     manifest, logs = read_log(log)
     res = analyse(manifest, logs)

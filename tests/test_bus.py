@@ -33,7 +33,7 @@ from mavform.bus import (
     make_bus,
     parse_mqtt_url,
 )
-from mavform.frames import MocapFrame, RigidBody
+from mavform.core.frames import MocapFrame, RigidBody
 
 broker = broker_fixture()
 

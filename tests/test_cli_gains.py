@@ -4,7 +4,7 @@ import sys
 
 import numpy as np
 
-from mavform.control import GainSet
+from mavform.flight.control import GainSet
 
 
 def mavform(*args):

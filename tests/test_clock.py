@@ -1,4 +1,4 @@
-"""Clocks and periodic schedules (mavform.clock): exact deadlines, no drift."""
+"""Clocks and periodic schedules (mavform.core.clock): exact deadlines, no drift."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from itertools import pairwise
 
 import pytest
 
-from mavform.clock import Clock, Periodic, RealClock, Schedule, SimClock, _count_upto
+from mavform.core.clock import Clock, Periodic, RealClock, Schedule, SimClock, _count_upto
 
 # ---------------------------------------------------------------- SimClock
 

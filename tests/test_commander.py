@@ -13,10 +13,10 @@ import struct
 
 import pytest
 from pymavlink.dialects.v20 import common as M
-
-from sitl.modes import NAV
-from sitl.params import DEFINITIONS, EXTERNAL_VISION_PARAMS, ParamStore
 from test_world import LOITER, OFFBOARD, PREARM, Rig, vision_stream
+
+from sitl.commander.modes import NAV
+from sitl.params import DEFINITIONS, EXTERNAL_VISION_PARAMS, ParamStore
 
 NAN = math.nan
 HOLD_MODE = (1, 4, 3)           # DO_SET_MODE p1..p3: custom, AUTO, LOITER
@@ -287,8 +287,8 @@ def test_offboard_setpoint_step_is_flown_at_px4s_limits_not_smoothed():
 def test_failsafe_table_names_real_parameters_and_actions():
     """Every row of the failsafe table names parameters the vehicle has and actions the
     commander can take (a navigation state, TERMINATE, DISARM, WARN, NONE)."""
-    from sitl.failsafes import FAILSAFES, VERBS
-    from sitl.modes import NAV
+    from sitl.commander.failsafes import FAILSAFES, VERBS
+    from sitl.commander.modes import NAV
     from sitl.params import DEFINITIONS
 
     actions = set(NAV) | {"TERMINATE", "DISARM", "WARN", "NONE"}

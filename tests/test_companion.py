@@ -1,4 +1,4 @@
-"""The companion-side 1 kHz LQR (mavform.companion, mavform companion) against `mavform sitl`.
+"""The companion-side 1 kHz LQR (mavform.companion.controller, mavform companion) against `mavform sitl`.
 
 Unit tests of the functional core first (prediction, time mapping, the rate form's
 derivation, metrics), then end-to-end flights over UDP in real time: the companion
@@ -27,7 +27,7 @@ from sitlproc import sitl
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
-from mavform.companion import (
+from mavform.companion.controller import (
     CompanionController,
     FlightMetrics,
     ReferenceManager,
@@ -36,8 +36,8 @@ from mavform.companion import (
     parse_position_target,
     rate_gains,
 )
-from mavform.rotations import euler_from_quat
-from mavform.control import GainSet, LQRController, Reference, design_gains
+from mavform.core.rotations import euler_from_quat
+from mavform.flight.control import GainSet, LQRController, Reference, design_gains
 
 HOLD = (0.5, -1.0, -1.0)          # vehicle 0 starts at (0.5, -1, 0)
 

@@ -6,11 +6,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mavform.control import (
-    PAPER_Q, PAPER_Q_INTEGRAL, PAPER_R, GainSet, IntegralConfig, LQRController, Mixer,
-    Reference, design_gains, design_lqr,
+from mavform.core.model import QuadParams, linearize
+from mavform.flight.control import (
+    PAPER_Q,
+    PAPER_Q_INTEGRAL,
+    PAPER_R,
+    GainSet,
+    IntegralConfig,
+    LQRController,
+    Mixer,
+    Reference,
+    design_gains,
+    design_lqr,
 )
-from mavform.model import QuadParams, linearize
 from sitl.closedloop import fly
 from sitl.dynamics import Quad
 

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from mavform.demo import DemoOptions, run_demo
-from mavform.flightlog import read_log
+from mavform.core.flightlog import read_log
+from mavform.sim.demo import DemoOptions, run_demo
 
 
 @pytest.fixture(scope="module")

@@ -3,8 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from mavform.model import QuadParams, dynamics
-from mavform.rotations import euler_from_quat, quat_from_euler
+from mavform.core.model import QuadParams, dynamics
+from mavform.core.rotations import euler_from_quat, quat_from_euler
 from sitl.dynamics import Quad
 from sitl.fw.physics import AIRFRAME
 

@@ -3,10 +3,10 @@ import math
 import numpy as np
 import pytest
 
-from mavform.control import LQRController, Reference, design_gains
-from mavform.model import QuadParams
+from mavform.core.model import QuadParams
+from mavform.core.rotations import quat_from_euler
+from mavform.flight.control import LQRController, Reference, design_gains
 from sitl.api import VisionMeasurement
-from mavform.rotations import quat_from_euler
 from sitl.dynamics import Quad
 from sitl.estimator import Estimator
 from sitl.params import ParamStore

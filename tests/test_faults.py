@@ -27,11 +27,11 @@ from pathlib import Path
 
 import pytest
 
-from mavform.demo import DemoOptions, run_demo
-from mavform.faults import LinkImpairment, parse_fault, read_fleet_faults
-from mavform.flightlog import read_log
+from mavform.core.flightlog import read_log
 from mavform.link import vehicle_failsafe
-from mavform.plans import DEFAULT_GEOFENCE, Plan, Waypoint
+from mavform.sim.demo import DemoOptions, run_demo
+from mavform.sim.faults import LinkImpairment, parse_fault, read_fleet_faults
+from mavform.station.plans import DEFAULT_GEOFENCE, Plan, Waypoint
 
 NAN = math.nan
 FAULT_T = 10.0
@@ -399,7 +399,7 @@ def test_demo_cli_inject_prints_failsafes_and_refuses_bad_faults(tmp_path):
 def _flying_rig(params, fence=None):
     from test_world import Rig
 
-    from sitl.vehicle import VehicleConfig
+    from sitl.commander.vehicle import VehicleConfig
     from sitl.world import World, WorldConfig
 
     r = Rig(params={"MIS_TAKEOFF_ALT": 1.0, **params})
@@ -449,7 +449,7 @@ def test_geofence_box_and_warn_only():
     said = {vehicle_failsafe(t) for t in r.texts() if "Geofence" in t}
     assert said == {"warning"}, r.texts()
     with pytest.raises(ValueError, match="geofence"):
-        from sitl.vehicle import VehicleConfig
+        from sitl.commander.vehicle import VehicleConfig
 
         VehicleConfig(geofence=((1, 0), (0, 1), (0, 1)))
 

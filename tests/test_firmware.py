@@ -29,8 +29,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def scenario() -> list[tuple[str, str, str]]:
     from sitl.api import ActuatorSetpoint, PositionSetpoint, RateSetpoint, VisionMeasurement
+    from sitl.commander.vehicle import Vehicle, VehicleConfig, step_vehicles
     from sitl.fw.state import Fleet
-    from sitl.vehicle import Vehicle, VehicleConfig, step_vehicles
 
     fleet = Fleet(2)
     cfgs = [VehicleConfig(sysid=1, start=(0.0, 0.0, 0.0), params={"MFM_EXT_CTRL": 1},

@@ -1,11 +1,11 @@
-"""From a fleet to start points and station configurations (mavform.formation)."""
+"""From a fleet to start points and station configurations (mavform.station.formation)."""
 
 import math
 
 import pytest
 
-from mavform.formation import paper_fleet, start_positions, station_configs, v_fleet
-from mavform.plans import Fleet, Plan, VehicleSpec, Waypoint
+from mavform.station.formation import paper_fleet, start_positions, station_configs, v_fleet
+from mavform.station.plans import Fleet, Plan, VehicleSpec, Waypoint
 
 
 def _east_pair(frame: str) -> Fleet:

@@ -21,7 +21,7 @@ from broker import Broker
 from procs import Gcs, python, stop, wait_for
 from sitlproc import sitl
 
-from mavform.flightlog import read_events_csv, read_log, read_vehicle_csv
+from mavform.core.flightlog import read_events_csv, read_log, read_vehicle_csv
 
 COM_OF_LOSS_T = 1.0        # the simulator's default (PX4's)
 KEY = bytes(range(100, 132))

@@ -15,7 +15,7 @@ import pytest
 from broker import broker_fixture, free_port
 
 from mavform.bus import Kind, MqttBus
-from mavform.frames import MocapFrame, RigidBody
+from mavform.core.frames import MocapFrame, RigidBody
 from mavform.mocap import (
     AXES,
     FrameRecorder,
@@ -422,7 +422,7 @@ def test_simulated_source_in_real_time_is_on_the_clock():
 # ----------------------------------------------------------------------------------------
 
 # only this sub-command is registered, so these tests do not depend on the others
-RUN = ("import sys; import mavform.cli as c; c.COMMAND_MODULES = ('mavform.cmd_mocap',); "
+RUN = ("import sys; import mavform.cli as c; c.COMMAND_MODULES = ('mavform.cli.mocap',); "
        "sys.exit(c.main(sys.argv[1:]))")
 
 

@@ -3,10 +3,15 @@ import math
 import numpy as np
 import pytest
 
-from mavform.rotations import wrap_pi
-from mavform.model import (
-    QuadParams, dynamics, hover_trim, linearize, numerical_jacobians, rotation_zyx,
+from mavform.core.model import (
+    QuadParams,
+    dynamics,
+    hover_trim,
+    linearize,
+    numerical_jacobians,
+    rotation_zyx,
 )
+from mavform.core.rotations import wrap_pi
 
 P = QuadParams()
 

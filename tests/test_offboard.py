@@ -76,7 +76,7 @@ def test_takeoff_hover_then_ctrl_c_lands():
 
 @pytest.mark.timeout(120)
 def test_box_flight_visits_every_corner_and_lands():
-    from mavform.plans import BOX_CORNERS
+    from mavform.station.plans import BOX_CORNERS
 
     with sitl(1, speed=SPEED) as s:
         gcs = Gcs(s["gcs"])
@@ -128,7 +128,7 @@ def test_mocap_forward_gives_the_vehicle_its_position():
     from broker import Broker
 
     from mavform.bus import MqttBus
-    from mavform.frames import MocapFrame, RigidBody
+    from mavform.core.frames import MocapFrame, RigidBody
 
     pose = (0.5, -1.0, 0.0)     # where vehicle 0 really stands
     yaw = 0.3

@@ -1,4 +1,4 @@
-"""mavform.parallel: the same flight, bit for bit, on several processes; deterministic;
+"""mavform.sim.parallel: the same flight, bit for bit, on several processes; deterministic;
 the demo's accuracy targets still met."""
 
 from __future__ import annotations
@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mavform.cosim import CoSim
-from mavform.demo import DemoOptions, build, run_demo
-from mavform.model import QuadParams
-from mavform.parallel import (
+from mavform.core.model import QuadParams
+from mavform.sim.cosim import CoSim
+from mavform.sim.demo import DemoOptions, build, run_demo
+from mavform.sim.parallel import (
     ParallelCoSim,
     WorkerError,
     available_cpus,
@@ -213,7 +213,7 @@ def test_a_failing_worker_is_reported():
 def test_injected_faults_reach_the_airframe_rows_and_repeat():
     """Motor, gust and mass faults change the airframe mid-flight (its rows of the fleet
     arrays, which the compiled step reads); the same faults fly the same flight."""
-    from mavform.faults import FaultInjector, parse_faults
+    from mavform.sim.faults import FaultInjector, parse_faults
 
     inj = ["motor_weak:vehicle=2,motor=1,scale=0.85,at=8", "gust:vehicle=1,fx=1.5,at=9,for=2",
            "mass:vehicle=2,scale=0.9,at=10"]

@@ -15,9 +15,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mavform.frames import MocapFrame, RigidBody
-from mavform.rotations import wrap_pi
-from mavform.planning import (
+from mavform.core.frames import MocapFrame, RigidBody
+from mavform.core.rotations import wrap_pi
+from mavform.station.planning import (
     FollowerPlanner,
     Geofence,
     SeparationFilter,
@@ -27,7 +27,7 @@ from mavform.planning import (
     preflight_check,
     preflight_fleet,
 )
-from mavform.plans import (
+from mavform.station.plans import (
     CAPTURE_VOLUME,
     DEFAULT_GEOFENCE,
     Plan,

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from mavform.plans import (
+from mavform.station.plans import (
     BOX_CORNERS,
     CAPTURE_VOLUME,
     DEFAULT_GEOFENCE,

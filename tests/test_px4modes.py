@@ -2,7 +2,7 @@
 
 import pytest
 
-from mavform.px4modes import (
+from mavform.core.px4modes import (
     MODES,
     NAMES,
     AutoSub,
@@ -38,7 +38,7 @@ def test_hold_is_auto_loiter_and_sub_modes_count_only_under_auto_and_posctl():
 
 def test_the_simulator_shows_its_states_as_these_modes():
     from sitl import api, autopilot
-    from sitl.modes import BY_PX4_MODE, NAV
+    from sitl.commander.modes import BY_PX4_MODE, NAV
 
     assert api.MainMode is MainMode and api.AutoSub is AutoSub
     assert autopilot.custom_mode is custom_mode

@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from mavform.cosim import CoSim
-from mavform.demo import DemoOptions, build
-from mavform.parallel import ParallelCoSim, fork_supported, world_fingerprints
+from mavform.sim.cosim import CoSim
+from mavform.sim.demo import DemoOptions, build
+from mavform.sim.parallel import ParallelCoSim, fork_supported, world_fingerprints
 from sitl.sensors import MocapSystem
 from sitl.world import World, WorldConfig, tick_before
 

@@ -7,11 +7,10 @@ import subprocess
 import sys
 
 import pytest
-
 from broker import Broker
 from sitlproc import sitl
 
-from mavform.analysis import analyse_folder
+from mavform.analysis.metrics import analyse_folder
 
 
 def station(role, port, broker, log, *extra):

@@ -1,4 +1,4 @@
-"""The real-time loop (mavform.rt): absolute deadlines, skip policy, stop, statistics.
+"""The real-time loop (mavform.core.rt): absolute deadlines, skip policy, stop, statistics.
 
 Everything but one smoke test runs on simulated clocks, so no assertion here
 depends on how busy the machine is.
@@ -15,8 +15,8 @@ import time
 import numpy as np
 import pytest
 
-from mavform.clock import Clock, RealClock, SimClock
-from mavform.rt import LoopStats, RealTimeLoop
+from mavform.core.clock import Clock, RealClock, SimClock
+from mavform.core.rt import LoopStats, RealTimeLoop
 
 
 class ScriptedClock(Clock):

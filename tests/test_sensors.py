@@ -3,11 +3,10 @@ import math
 import numpy as np
 import pytest
 
-from mavform.model import QuadParams
+from mavform.core.model import QuadParams
+from mavform.core.rotations import quat_from_euler, quat_mul
 from sitl.api import VisionMeasurement
-from mavform.rotations import quat_from_euler
 from sitl.dynamics import Quad
-from mavform.rotations import quat_mul
 from sitl.sensors import Imu, MocapSystem, PositionSensor
 
 P = QuadParams()

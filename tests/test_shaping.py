@@ -3,9 +3,9 @@ import math
 import numpy as np
 import pytest
 
-from mavform.control import LQRController, design_gains
-from mavform.model import QuadParams
-from mavform.shaping import ReferenceShaper, ShapingLimits
+from mavform.core.model import QuadParams
+from mavform.flight.control import LQRController, design_gains
+from mavform.flight.shaping import ReferenceShaper, ShapingLimits
 from sitl.dynamics import Quad
 
 DT = 0.001

@@ -191,7 +191,7 @@ def test_key_files(tmp_path):
 
 
 def test_cosim_formation_flies_signed(tmp_path):
-    from mavform.demo import DemoOptions, run_demo
+    from mavform.sim.demo import DemoOptions, run_demo
 
     key = tmp_path / "k"
     key.write_bytes(KEY)

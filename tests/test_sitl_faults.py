@@ -23,7 +23,7 @@ from sitlproc import _free_block, sitl
 from test_sitl_pymavlink import Link, Stream
 from test_world import LAND, LOITER, OFFBOARD, Rig, vision_stream
 
-from mavform.model import QuadParams
+from mavform.core.model import QuadParams
 from sitl.autopilot import ned_to_geodetic
 from sitl.world import default_starts
 

@@ -4,14 +4,16 @@ import asyncio
 import math
 
 import pytest
-
 from sitlproc import sitl
 
 mavsdk = pytest.importorskip("mavsdk.asyncio")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
 from mavsdk.asyncio.plugins.offboard import (  # noqa: E402
-    OffboardAsync, OffboardError, PositionNedYaw, VelocityNedYaw,
+    OffboardAsync,
+    OffboardError,
+    PositionNedYaw,
+    VelocityNedYaw,
 )
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync  # noqa: E402
 
@@ -138,7 +140,12 @@ async def test_mavsdk_on_a_mocap_only_vehicle_needs_the_origin_to_arm_in_hold():
     health reports a home; no GPS is reported (``is_global_position_ok`` stays False)."""
     from mavsdk.asyncio.plugins.action import ActionError
     from mavsdk.asyncio.plugins.mocap import (
-        AngleBody, Covariance, MocapAsync, PositionBody, VisionPositionEstimate)
+        AngleBody,
+        Covariance,
+        MocapAsync,
+        PositionBody,
+        VisionPositionEstimate,
+    )
 
     with sitl(1, speed=1.0, vision="external") as s:
         sdk, system = await connect(s["api"])

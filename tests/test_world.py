@@ -13,7 +13,7 @@ import math
 import pytest
 from pymavlink.dialects.v20 import common as M
 
-from sitl.vehicle import VehicleConfig
+from sitl.commander.vehicle import VehicleConfig
 from sitl.world import HARD_IMPACT, World, WorldConfig, default_starts
 
 NAN = math.nan

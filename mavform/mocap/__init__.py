@@ -1,10 +1,10 @@
 """MOCAP sources: real systems (``motioncapture``), recorded logs and the simulator.
 
-All produce :class:`~mavform.frames.MocapFrame` in NED with capture times; see
+All produce :class:`~mavform.core.frames.MocapFrame` in NED with capture times; see
 :mod:`mavform.mocap.sources`. ``mavform mocap`` publishes them on a bus.
 """
 
-from .sources import (
+from mavform.mocap.sources import (
     AXES,
     BODY_AXES,
     MOTIONCAPTURE_SYSTEMS,

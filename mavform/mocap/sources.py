@@ -1,6 +1,6 @@
 """MOCAP sources: real systems, recorded logs and the simulator, all as NED frames.
 
-Every source yields :class:`~mavform.frames.MocapFrame` objects in the NED world
+Every source yields :class:`~mavform.core.frames.MocapFrame` objects in the NED world
 frame of the flight area with the capture time of each frame:
 
 - :class:`MotionCaptureSource`: OptiTrack, Vicon, Qualisys, VRPN, ... through the
@@ -47,8 +47,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from ..bus import Kind, PayloadError, decode, encode_frame, parse_payload
-from ..frames import MocapFrame, RigidBody
+from mavform.bus import Kind, PayloadError, decode, encode_frame, parse_payload
+from mavform.core.frames import MocapFrame, RigidBody
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,8 @@ import math
 
 import numpy as np
 
-from mavform import flight, rotations
+from mavform.core import rotations
+from mavform.flight import stages as flight
 
 JIT = ("predict", "state12", "reset", "corrected", "lookup", "prior3", "prior2",
        "update3", "update2", "reset_model", "_later", "log_correction", "_reject",

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from mavform import rotations
+from mavform.core import rotations
 
 JIT = ("forces", "deriv", "_axpy", "integrate", "contact")
 

@@ -16,9 +16,9 @@ import math
 
 import numpy as np
 
-from mavform import flight, rotations
-
-from . import estimate
+from mavform.core import rotations
+from mavform.flight import stages as flight
+from sitl.fw import estimate
 
 JIT = ("imu_sample", "sensor_capture", "sensor_tick", "sensor_release", "sensor_step")
 

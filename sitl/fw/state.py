@@ -3,7 +3,7 @@
 ``Fleet(n)`` allocates them; readers take views (``fleet.af["pos"]`` is the (n, 3)
 true position of every vehicle). The Python objects of a vehicle
 (:class:`sitl.dynamics.Quad`, :class:`sitl.sensors.Imu`, :class:`sitl.estimator.Estimator`,
-:class:`mavform.shaping.ReferenceShaper`, :class:`mavform.control.LQRController`)
+:class:`mavform.flight.shaping.ReferenceShaper`, :class:`mavform.flight.control.LQRController`)
 are views over their rows, so the compiled step and the commander share one state.
 """
 
@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from mavform import jit
-from mavform.flight import CTRL, SHAPER
-
-from . import estimate, physics, sense, step
-from .estimate import EST
-from .physics import AIRFRAME
-from .sense import IMU, SENSOR
-from .step import CMD, COMMANDER_EVERY
+from mavform.core import jit
+from mavform.flight.stages import CTRL, SHAPER
+from sitl.fw import estimate, physics, sense, step
+from sitl.fw.estimate import EST
+from sitl.fw.physics import AIRFRAME
+from sitl.fw.sense import IMU, SENSOR
+from sitl.fw.step import CMD, COMMANDER_EVERY
 
 #: Not compiled itself: :func:`warm_up` calls the stages' entry points.
 JIT = ()
@@ -30,7 +29,7 @@ class Fleet:
     """The record arrays of ``n`` vehicles and their random numbers."""
 
     def __init__(self, n: int, noise_width: int = NOISE_WIDTH):
-        from . import load
+        from sitl.fw import load
 
         load()
         self.n = int(n)
@@ -60,7 +59,7 @@ class Fleet:
     def refill(self, rows) -> None:
         """New random numbers for the rows that could not do a tick: drawn from each
         vehicle's own Generator, so the stream depends on nothing but its use."""
-        from .sense import DRAWS_PER_TICK
+        from sitl.fw.sense import DRAWS_PER_TICK
 
         width = self.noise.shape[1]
         ni = self.imu["ni"]

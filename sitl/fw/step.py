@@ -6,7 +6,7 @@ clock; IMU (:func:`sitl.fw.sense.imu_sample`); estimator prediction
 when it has one; control as the commander's control mode says (:data:`CONTROL`);
 motors, rigid body and floor (:func:`sitl.fw.physics.integrate`).
 
-Record :data:`CMD`: what the commander (Python, 100 Hz, :class:`sitl.vehicle.Vehicle`)
+Record :data:`CMD`: what the commander (Python, 100 Hz, :class:`sitl.commander.vehicle.Vehicle`)
 tells the step (armed, the control mode of the navigation state, the companion's
 setpoints and their times, landing parameters) and what the step reports back
 (motor commands, the control mode it flew, the reference).
@@ -16,13 +16,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from mavform import flight
-
-from . import estimate, physics, sense
+from mavform.flight import stages as flight
+from sitl.fw import estimate, physics, sense
 
 JIT = ("control", "tick", "fleet_run")
 
-#: The step's control modes (a navigation state's ``ctrl`` in :mod:`sitl.modes`):
+#: The step's control modes (a navigation state's ``ctrl`` in :mod:`sitl.commander.modes`):
 #: position control through the shaper; offboard (companion motors or rates while
 #: fresh, else position setpoints through the shaper); land (the shaper descends at
 #: MPC_LAND_SPEED at the place landing began); descend (no position: level, sink).

@@ -1,0 +1,1 @@
+"""From flight logs to metrics, the paper's figures and MCAP."""

@@ -1,0 +1,1 @@
+"""The flight code shared by the firmware step and the companion: shaper, LQR, mixer."""

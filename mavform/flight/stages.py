@@ -1,0 +1,460 @@
+"""The flight code, once: setpoint shaping, the paper's LQR (with integral action)
+and its motor mixer, as numba-compatible functions over one-row records.
+
+The simulator's firmware step (``sitl.fw.step``) runs these compiled at 1 kHz for
+every vehicle; the Python classes :class:`mavform.flight.shaping.ReferenceShaper`,
+:class:`mavform.flight.control.LQRController` and :class:`mavform.flight.control.Mixer` (ground
+stations, the companion computer, tests) are views over one row of the same
+records and call the same functions. Each function takes ``(array, row, ...)`` and
+changes only that row.
+
+Records
+-------
+:data:`SHAPER`: the shaper's state (``p v a yaw yaw_rate``), its target (``sp_*``),
+its limits (PX4's MPC_* parameters) and its output reference (``ref_*``).
+:data:`CTRL`: the gain matrix ``K`` (4 x 15; 12 columns without integral action),
+the integrator, the controller's output ``u`` (torques, thrust), the mixer's
+constants and dither residuals, and the motor commands ``mu``.
+
+Frames and units: NED, FRD body, SI, radians; motor commands are integers 0..200.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mavform.core import rotations
+
+JIT = ("fill", "copy1", "copy2", "limit_xy_z", "shaper_reset", "shaper_move_to", "shaper_wants_climb", "shaper_target",
+       "shaper_step", "approach", "ctrl_reset", "lqr_control", "integrate", "spin_squared",
+       "mixer_commands", "lqr_step", "rate_control")
+
+G = 9.81
+V3 = ("f8", 3)
+
+SHAPER = np.dtype([
+    ("t_last", "f8"), ("p", V3), ("v", V3), ("a", V3), ("yaw", "f8"), ("yaw_rate", "f8"),
+    ("sp_t", "f8"), ("has_sp_p", "i8"), ("sp_p", V3), ("sp_v", V3), ("sp_a", V3),
+    ("has_sp_yaw", "i8"), ("sp_yaw", "f8"), ("sp_yaw_rate", "f8"),
+    ("vel_xy", "f8"), ("vel_up", "f8"), ("vel_dn", "f8"), ("acc_xy", "f8"), ("acc_up", "f8"),
+    ("acc_dn", "f8"), ("tilt_max", "f8"), ("yaw_rate_max", "f8"), ("gain", "f8"),
+    ("period", "f8"),
+    ("ref_pos", V3), ("ref_vel", V3), ("ref_acc", V3), ("ref_yaw", "f8"), ("ref_yaw_rate", "f8"),
+], align=True)
+
+CTRL = np.dtype([
+    ("K", "f8", (4, 15)), ("has_int", "i8"), ("gate_axis", "i8"), ("gate_thr", "f8"),
+    ("int_limit", "f8"), ("tilt_comp", "i8"), ("dt", "f8"),
+    ("m", "f8"), ("g", "f8"), ("hover_thrust", "f8"), ("max_thrust", "f8"),
+    ("rate_gain", V3),
+    ("integ", V3), ("e_prev", V3), ("has_e_prev", "i8"), ("u", "f8", 4), ("saturated", "i8"),
+    ("Mi", "f8", (4, 4)), ("s_lo", "f8"), ("s_hi", "f8"), ("alpha", "f8"), ("beta", "f8"),
+    ("mu_lo", "i8"), ("mu_hi", "i8"), ("dither", "i8"), ("res", "f8", 4), ("mix_sat", "i8"),
+    ("mu", "i8", 4),
+], align=True)
+
+
+# ---------------------------------------------------------- array helpers
+# (element loops: numba compiles a slice assignment ``a[:] = b`` in seconds, these in
+# milliseconds, and they run as fast)
+def fill(a, v):
+    """Every element of the 1-D array ``a`` set to ``v``."""
+    for k in range(a.shape[0]):
+        a[k] = v
+
+
+def copy1(dst, src):
+    """``dst[k] = src[k]`` for every element of the 1-D ``dst``."""
+    for k in range(dst.shape[0]):
+        dst[k] = src[k]
+
+
+def copy2(dst, src):
+    """``dst[j, k] = src[j, k]`` for every element of the 2-D ``dst``."""
+    for j in range(dst.shape[0]):
+        for k in range(dst.shape[1]):
+            dst[j, k] = src[j, k]
+
+
+# ------------------------------------------------------------------------ shaping
+def approach(e, vmax, amax, k):
+    """Speed towards a target ``e`` away that stops on it: min(k e, sqrt(2 a e), vmax)."""
+    ae = abs(e)
+    v = k * ae
+    b = math.sqrt(2.0 * amax * ae)
+    if b < v:
+        v = b
+    if vmax < v:
+        v = vmax
+    return v if e >= 0.0 else -v
+
+
+def limit_xy_z(x, y, z, xy_max, up, down):
+    """A NED vector with its horizontal norm at most ``xy_max`` (scaled, direction
+    kept) and its z within ``[-up, down]``."""
+    n = math.sqrt(x * x + y * y)
+    if n > xy_max:
+        k = xy_max / n
+        x *= k
+        y *= k
+    if z > down:
+        z = down
+    elif z < -up:
+        z = -up
+    return x, y, z
+
+
+def shaper_reset(S, i, px, py, pz, vx, vy, vz, yaw):
+    """Start the reference at the vehicle (position, velocity, heading) and hold there."""
+    s = S[i]
+    s.t_last = math.nan
+    s.p[0], s.p[1], s.p[2] = px, py, pz
+    s.v[0], s.v[1], s.v[2] = vx, vy, vz
+    for k in range(3):
+        s.a[k] = 0.0
+        s.sp_p[k] = s.p[k]
+        s.sp_v[k] = 0.0
+        s.sp_a[k] = 0.0
+    s.has_sp_p = 1
+    s.yaw = yaw
+    s.yaw_rate = 0.0
+    s.has_sp_yaw = 1
+    s.sp_yaw = yaw
+    s.sp_yaw_rate = 0.0
+
+
+def shaper_move_to(S, i, px, py, pz, vx, vy, vz, yaw, has_yaw):
+    """Put the reference state at a position/velocity, keeping the target."""
+    s = S[i]
+    s.t_last = math.nan
+    s.p[0], s.p[1], s.p[2] = px, py, pz
+    s.v[0], s.v[1], s.v[2] = vx, vy, vz
+    s.a[0] = s.a[1] = s.a[2] = 0.0
+    if has_yaw:
+        s.yaw = yaw
+    s.yaw_rate = 0.0
+
+
+def shaper_wants_climb(S, i, z, margin):
+    """True when the target asks to rise above height ``z`` (NED, m)."""
+    s = S[i]
+    if s.has_sp_p:
+        return s.sp_p[2] < z - margin
+    return s.sp_v[2] < -0.05
+
+
+def shaper_target(S, i, t, px, py, pz, vx, vy, vz, ax, ay, az, yaw, yaw_rate):
+    """A new setpoint at ``t``: NaN position = velocity control; NaN velocity or
+    acceleration components = no feed-forward; NaN yaw = keep the heading (or follow
+    ``yaw_rate``, NaN = 0)."""
+    s = S[i]
+    s.sp_t = t
+    if px != px or py != py or pz != pz:
+        s.has_sp_p = 0
+    else:
+        s.has_sp_p = 1
+        s.sp_p[0], s.sp_p[1], s.sp_p[2] = px, py, pz
+    s.sp_v[0] = 0.0 if vx != vx else vx
+    s.sp_v[1] = 0.0 if vy != vy else vy
+    s.sp_v[2] = 0.0 if vz != vz else vz
+    s.sp_a[0] = 0.0 if ax != ax else ax
+    s.sp_a[1] = 0.0 if ay != ay else ay
+    s.sp_a[2] = 0.0 if az != az else az
+    if yaw != yaw:
+        s.has_sp_yaw = 0
+    else:
+        s.has_sp_yaw = 1
+        s.sp_yaw = yaw
+    s.sp_yaw_rate = 0.0 if yaw_rate != yaw_rate else yaw_rate
+
+
+def shaper_step(S, i, t, dt):
+    """Advance the reference to ``t`` by ``dt`` (s) into ``ref_*``: the setpoint
+    extrapolated with its own derivatives, approached through a velocity- and
+    acceleration-limited law (at most every ``period`` s; between, the reference
+    moves on with its own derivatives), yaw rate-limited the short way round."""
+    s = S[i]
+    last = s.t_last
+    if last == last and t - last < s.period - 1e-9:
+        h = t - last
+        hh = 0.5 * h * h
+        for k in range(3):
+            s.ref_pos[k] = s.p[k] + s.v[k] * h + s.a[k] * hh
+            s.ref_vel[k] = s.v[k] + s.a[k] * h
+        return
+    if last == last:
+        dt = t - last
+    s.t_last = t
+    h = t - dt - s.sp_t
+    if h < 0.0:
+        h = 0.0
+    elif h > 0.5:
+        h = 0.5          # don't extrapolate a stale setpoint far
+    tv0 = s.sp_v[0] + s.sp_a[0] * h
+    tv1 = s.sp_v[1] + s.sp_a[1] * h
+    tv2 = s.sp_v[2] + s.sp_a[2] * h
+    w0, w1, w2 = tv0, tv1, tv2
+    if s.has_sp_p:
+        hh = 0.5 * h * h
+        ex = s.sp_p[0] + s.sp_v[0] * h + s.sp_a[0] * hh - s.p[0]
+        ey = s.sp_p[1] + s.sp_v[1] * h + s.sp_a[1] * hh - s.p[1]
+        ez = s.sp_p[2] + s.sp_v[2] * h + s.sp_a[2] * hh - s.p[2]
+        exy = math.sqrt(ex * ex + ey * ey)
+        if exy > 1e-9:
+            k = approach(exy, s.vel_xy, s.acc_xy * 0.7, s.gain) / exy
+            w0 += ex * k
+            w1 += ey * k
+        if ez > 0.0:
+            w2 += approach(ez, s.vel_dn, s.acc_dn * 0.7, s.gain)
+        else:
+            w2 += approach(ez, s.vel_up, s.acc_up * 0.7, s.gain)
+    w0, w1, w2 = limit_xy_z(w0, w1, w2, s.vel_xy, s.vel_up, s.vel_dn)
+    kv = 8.0
+    amax = G * math.tan(s.tilt_max)
+    if s.acc_xy < amax:
+        amax = s.acc_xy
+    a0, a1, a2 = limit_xy_z(s.sp_a[0] + kv * (w0 - s.v[0]), s.sp_a[1] + kv * (w1 - s.v[1]),
+                            s.sp_a[2] + kv * (w2 - s.v[2]), amax, s.acc_up, s.acc_dn)
+    hd = 0.5 * dt * dt
+    s.p[0] += s.v[0] * dt + a0 * hd
+    s.p[1] += s.v[1] * dt + a1 * hd
+    s.p[2] += s.v[2] * dt + a2 * hd
+    s.v[0] += a0 * dt
+    s.v[1] += a1 * dt
+    s.v[2] += a2 * dt
+    s.a[0], s.a[1], s.a[2] = a0, a1, a2
+    ymax = s.yaw_rate_max
+    if s.has_sp_yaw:
+        e = rotations.wrap_pi(s.sp_yaw + s.sp_yaw_rate * h - s.yaw)
+        r = approach(e, ymax, 4.0 * ymax, 3.0)
+    else:
+        r = s.sp_yaw_rate
+        if r > ymax:
+            r = ymax
+        elif r < -ymax:
+            r = -ymax
+    s.yaw = rotations.wrap_pi(s.yaw + r * dt)
+    s.yaw_rate = r
+    for k in range(3):
+        s.ref_pos[k] = s.p[k]
+        s.ref_vel[k] = s.v[k]
+        s.ref_acc[k] = s.a[k]
+    s.ref_yaw = s.yaw
+    s.ref_yaw_rate = r
+
+
+# ---------------------------------------------------------------------- control
+def ctrl_reset(C, i):
+    """Clear the integrator and the dither residuals (arming, mode change)."""
+    c = C[i]
+    for k in range(3):
+        c.integ[k] = 0.0
+        c.e_prev[k] = 0.0
+    c.has_e_prev = 0
+    for k in range(4):
+        c.res[k] = 0.0
+        c.u[k] = 0.0
+    c.u[3] = c.hover_thrust
+    c.saturated = 0
+
+
+def integrate(C, i, ex, ey, ez):
+    """The paper's gated trapezoidal integrator: reset outside the gate, held while
+    the motors saturate (anti-windup), bounded by ``int_limit``."""
+    c = C[i]
+    ga = c.gate_axis
+    if ga < 0:
+        gate_err = math.sqrt(ex * ex + ey * ey + ez * ez)
+    elif ga == 0:
+        gate_err = abs(ex)
+    elif ga == 1:
+        gate_err = abs(ey)
+    else:
+        gate_err = abs(ez)
+    if gate_err >= c.gate_thr:
+        c.integ[0] = c.integ[1] = c.integ[2] = 0.0
+        c.e_prev[0], c.e_prev[1], c.e_prev[2] = ex, ey, ez
+        c.has_e_prev = 1
+        return
+    if c.has_e_prev:
+        p0, p1, p2 = c.e_prev[0], c.e_prev[1], c.e_prev[2]
+    else:
+        p0, p1, p2 = ex, ey, ez
+    c.e_prev[0], c.e_prev[1], c.e_prev[2] = ex, ey, ez
+    c.has_e_prev = 1
+    if c.saturated:
+        return
+    h = 0.5 * c.dt
+    lim = c.int_limit
+    for k, e, p in ((0, ex, p0), (1, ey, p1), (2, ez, p2)):
+        v = c.integ[k] + h * (e + p)
+        c.integ[k] = lim if v > lim else (-lim if v < -lim else v)
+
+
+def lqr_control(C, i, x, rp, rv, ra, ryaw, ryr):
+    """``u = u_e - K x_c`` into ``u`` (torques N m, thrust N): errors in the heading
+    frame, yaw error wrapped, attitude and thrust trim from the acceleration
+    feed-forward, thrust divided by the tilt. ``x`` is the 12-state estimate (Eq. 6)."""
+    c = C[i]
+    g = c.g
+    yaw = x[3]
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    ex, ey, ez = x[0] - rp[0], x[1] - rp[1], x[2] - rp[2]
+    evx, evy, evz = x[6] - rv[0], x[7] - rv[1], x[8] - rv[2]
+    hax, hay = cy * ra[0] + sy * ra[1], -sy * ra[0] + cy * ra[1]
+    gz = g - ra[2]
+    if gz < 0.2 * g:
+        gz = 0.2 * g          # never ask for a downward thrust
+    pitch_ff = math.atan2(-hax, gz)
+    roll_ff = math.atan2(hay, math.sqrt(hax * hax + gz * gz))
+    thrust_ff = c.m * math.sqrt(hax * hax + hay * hay + gz * gz)
+    xc = (cy * ex + sy * ey, -sy * ex + cy * ey, ez, rotations.wrap_pi(yaw - ryaw),
+          x[4] - pitch_ff, x[5] - roll_ff, cy * evx + sy * evy, -sy * evx + cy * evy, evz,
+          x[9], x[10], x[11] - ryr, 0.0, 0.0, 0.0)
+    n = 12
+    if c.has_int:
+        integrate(C, i, ex, ey, ez)
+        n = 15
+        ix, iy, iz = c.integ[0], c.integ[1], c.integ[2]
+        xc = xc[:12] + (cy * ix + sy * iy, -sy * ix + cy * iy, iz)
+    for r in range(4):
+        acc = 0.0
+        for j in range(n):
+            k = c.K[r, j]
+            if k != 0.0:
+                acc += k * xc[j]
+        c.u[r] = -acc
+    c.u[3] += thrust_ff
+    if c.tilt_comp:
+        ct = math.cos(x[4]) * math.cos(x[5])
+        if ct < 0.5:
+            ct = 0.5
+        c.u[3] /= ct
+
+
+def spin_squared(C, i, t1, t2, t3, T):
+    """Squared spin rates for (torques, thrust) after desaturation: roll/pitch torque
+    kept first (thrust moved, then the torque scaled), yaw second. Returns the four
+    values and sets ``mix_sat``."""
+    c = C[i]
+    M = c.Mi
+    lo, hi = c.s_lo, c.s_hi
+    rp0 = M[0, 0] * t1 + M[0, 1] * t2
+    rp1 = M[1, 0] * t1 + M[1, 1] * t2
+    rp2 = M[2, 0] * t1 + M[2, 1] * t2
+    rp3 = M[3, 0] * t1 + M[3, 1] * t2
+    sat = 0
+    b = M[0, 3] * T
+    if b < lo:
+        b, sat = lo, 1
+    elif b > hi:
+        b, sat = hi, 1
+    dmax = max(max(rp0, rp1), max(rp2, rp3))
+    dmin = min(min(rp0, rp1), min(rp2, rp3))
+    if dmax - dmin > hi - lo:
+        k = (hi - lo) / (dmax - dmin)
+        rp0, rp1, rp2, rp3 = k * rp0, k * rp1, k * rp2, k * rp3
+        dmax, dmin = dmax * k, dmin * k
+        sat = 1
+    if b + dmax > hi:
+        b, sat = hi - dmax, 1
+    elif b + dmin < lo:
+        b, sat = lo - dmin, 1
+    rp = (rp0, rp1, rp2, rp3)
+    ky = 1.0
+    for m in range(4):
+        s = b + rp[m]
+        y = M[m, 2] * t3
+        if y > 0.0 and s + y > hi:
+            ky = min(ky, (hi - s) / y)
+        elif y < 0.0 and s + y < lo:
+            ky = min(ky, (lo - s) / y)
+    if ky < 1.0:
+        sat = 1
+        ky = max(ky, 0.0)
+    c.mix_sat = sat
+    return (b + rp0 + ky * M[0, 2] * t3, b + rp1 + ky * M[1, 2] * t3,
+            b + rp2 + ky * M[2, 2] * t3, b + rp3 + ky * M[3, 2] * t3)
+
+
+def mixer_commands(C, i, t1, t2, t3, T):
+    """Integer motor commands in [mu_lo, mu_hi] for (torques, thrust) into ``mu``
+    (Eq. 12, 13), with first-order error diffusion of the rounding when ``dither``."""
+    c = C[i]
+    M = c.Mi
+    s0 = M[0, 0] * t1 + M[0, 1] * t2 + M[0, 2] * t3 + M[0, 3] * T
+    s1 = M[1, 0] * t1 + M[1, 1] * t2 + M[1, 2] * t3 + M[1, 3] * T
+    s2 = M[2, 0] * t1 + M[2, 1] * t2 + M[2, 2] * t3 + M[2, 3] * T
+    s3 = M[3, 0] * t1 + M[3, 1] * t2 + M[3, 2] * t3 + M[3, 3] * T
+    if c.s_lo <= min(min(s0, s1), min(s2, s3)) and max(max(s0, s1), max(s2, s3)) <= c.s_hi:
+        c.mix_sat = 0
+    else:
+        s0, s1, s2, s3 = spin_squared(C, i, t1, t2, t3, T)
+    lo, hi = c.mu_lo, c.mu_hi
+    for m, s in ((0, s0), (1, s1), (2, s2), (3, s3)):
+        want = (math.sqrt(s) - c.beta) / c.alpha if s > 0.0 else float(lo)
+        if c.dither:
+            want += c.res[m]
+        if not (want > lo - 0.5):          # below the range, or not a number
+            c.mu[m] = lo
+            c.res[m] = 0.0
+        elif want >= hi + 0.5:
+            c.mu[m] = hi
+            c.res[m] = 0.0
+        else:
+            mu = round(want)
+            if mu < lo:
+                mu = lo
+                c.res[m] = 0.0
+            elif mu > hi:
+                mu = hi
+                c.res[m] = 0.0
+            elif c.dither:
+                c.res[m] = want - mu
+            c.mu[m] = mu
+
+
+def lqr_step(C, i, x, rp, rv, ra, ryaw, ryr):
+    """One control step: LQR, then the mixer; motor commands in ``mu``."""
+    lqr_control(C, i, x, rp, rv, ra, ryaw, ryr)
+    c = C[i]
+    mixer_commands(C, i, c.u[0], c.u[1], c.u[2], c.u[3])
+    sat = c.mix_sat
+    for m in range(4):
+        if c.mu[m] <= c.mu_lo or c.mu[m] >= c.mu_hi:
+            sat = 1
+    c.saturated = sat
+
+
+def rate_control(C, i, x, wx, wy, wz, thrust):
+    """Body-rate setpoints (rad/s) and normalised thrust (0..1) flown by the LQR's own
+    rate gains; motor commands in ``mu``."""
+    c = C[i]
+    kr = c.rate_gain
+    th = thrust
+    if th < 0.0:
+        th = 0.0
+    elif th > 1.0:
+        th = 1.0
+    mixer_commands(C, i, -kr[0] * (x[9] - wx), -kr[1] * (x[10] - wy), -kr[2] * (x[11] - wz),
+                   th * c.max_thrust)
+
+
+def warm_up():
+    """Call every function once (compiled or loaded from the cache now)."""
+    sh, kc = np.zeros(1, SHAPER), np.zeros(1, CTRL)
+    shaper_reset(sh, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    shaper_move_to(sh, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, True)
+    shaper_target(sh, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    shaper_wants_climb(sh, 0, 0.0, 0.05)
+    shaper_step(sh, 0, 0.001, 0.001)
+    x = (0.0,) * 12
+    z = (0.0, 0.0, 0.0)
+    ctrl_reset(kc, 0)
+    lqr_control(kc, 0, x, z, z, z, 0.0, 0.0)
+    lqr_step(kc, 0, x, z, z, z, 0.0, 0.0)
+    mixer_commands(kc, 0, 0.0, 0.0, 0.0, 1.0)
+    spin_squared(kc, 0, 0.0, 0.0, 0.0, 1.0)
+    rate_control(kc, 0, x, 0.0, 0.0, 0.0, 0.5)
