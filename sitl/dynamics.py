@@ -44,7 +44,9 @@ class Quad(jit.Row):
     sigma (rotor spin rates, rad/s); thrust_scale (per-motor thrust factor, 1 =
     healthy); ext_force (extra NED force, N); wind (air velocity, NED m/s, for the
     drag); on_ground; impact_speed (downward speed at the last touchdown, m/s);
-    specific_force (what an accelerometer feels, body FRD, m/s^2; [0, 0, -g] at rest).
+    specific_force (what an accelerometer feels, body FRD, m/s^2; [0, 0, -g] at rest);
+    turbulence (the gust on top of the wind, NED m/s); volt_scale (the battery's
+    factor on commanded speeds). The other effects: :class:`sitl.disturbances.Effects`.
     """
 
     DTYPE = physics.AIRFRAME
@@ -58,6 +60,8 @@ class Quad(jit.Row):
     thrust_scale = field("thrust_scale")
     ext_force = field("ext_force")
     wind = field("wind")
+    turbulence = field("turb")
+    volt_scale = field("volt_scale")
     on_ground = field("on_ground", bool)
     impact_speed = field("impact_speed")
     motor_tau = field("motor_tau")
@@ -81,7 +85,10 @@ class Quad(jit.Row):
         r["pos"] = pos
         r["vel"] = r["omega"] = r["sigma"] = r["ext_force"] = r["wind"] = 0.0
         r["q"] = rotations.quat_from_euler(float(yaw), 0.0, 0.0)
-        r["thrust_scale"] = 1.0
+        r["thrust_scale"] = r["kf_scale"] = r["km_scale"] = r["tau_scale"] = r["ge"] = 1.0
+        r["volt_scale"] = 1.0
+        r["sig_noise"] = r["turb"] = r["com"] = 0.0
+        r["aero_on"] = r["ground_on"] = 0
         r["on_ground"] = pos[2] >= 0.0
         r["impact_speed"] = 0.0
         r["sf"] = (0.0, 0.0, -params.g)

@@ -6,7 +6,10 @@ Takeoff, Offboard position and velocity setpoints, integral action), a companion
 body rates and motor commands, their loss (the failsafe back to the on-board
 controller), Land, vision loss (dead reckoning, the fallback to Descend) and its
 return (re-acquisition, Land), a vision jump (gated, then reset), an airframe with
-drag, wind, an external force, a weak motor and IMU bias walks, and a crash. After each phase it
+every disturbance of :class:`sitl.disturbances.Effects` (rotor, parasitic and linear
+drag, wind and Dryden turbulence, ground effect, motor scatter and speed noise,
+battery sag, a centre-of-mass offset), an external force, a weak motor and IMU bias
+walks, and a crash. After each phase it
 takes a digest of every byte of the fleet arrays and the commanders' events; this
 process runs it compiled, a child process with ``MAVFORM_JIT=0``.
 """
@@ -30,11 +33,18 @@ ROOT = Path(__file__).resolve().parents[1]
 def scenario() -> list[tuple[str, str, str]]:
     from sitl.api import ActuatorSetpoint, PositionSetpoint, RateSetpoint, VisionMeasurement
     from sitl.commander.vehicle import Vehicle, VehicleConfig, step_vehicles
+    from sitl.disturbances import Effects, Turbulence
     from sitl.fw.state import Fleet
 
     fleet = Fleet(2)
+    world = Effects(rotor_drag=(1.2e-4, 2.3e-4), parasitic_drag=(5e-3, 5e-3, 1e-2),
+                    linear_drag=0.3, ground_effect=True, kf_scale=(1.02, 0.98, 1.01, 0.99),
+                    km_scale=(0.97, 1.0, 1.03, 1.0), tau_scale=(1.1, 0.9, 1.0, 1.05),
+                    speed_noise=2.0, battery_sag=True, com=(0.003, -0.002, 0.01),
+                    wind=(0.3, -0.1, 0.0),
+                    turbulence=Turbulence((0.3, 0.3, 0.2), (1.5, 1.5, 1.0), 1.0, 0.4))
     cfgs = [VehicleConfig(sysid=1, start=(0.0, 0.0, 0.0), params={"MFM_EXT_CTRL": 1},
-                          drag=0.3, imu={"bias_walk": (1e-3, 1e-2)}),
+                          effects=world, imu={"bias_walk": (1e-3, 1e-2)}),
             VehicleConfig(sysid=2, start=(2.0, 0.0, 0.0), yaw=0.5, vision="external",
                           params={"EKF2_NOAID_TOUT": 1000000})]
     vs = [Vehicle(c, rng=np.random.default_rng([7, i]), fleet=fleet, row=i)

@@ -23,6 +23,10 @@ def register(sub) -> None:
         ),
     )
     p.add_argument("--plan", default="box", help="leader plan: hover, box, or a plan file (TOML)")
+    p.add_argument("--profile", default="ideal", metavar="NAME|FILE",
+                   help="the world's disturbances: ideal (none), lab (an indoor MOCAP room: "
+                        "drag, room air, motor scatter, mass error, 1 mm MOCAP), outdoor, or a "
+                        "profile file (TOML; examples/profiles/)")
     p.add_argument("--fleet", metavar="FILE", help="fleet file (TOML): N vehicles and who follows whom")
     p.add_argument("--vehicles", type=int, default=2, metavar="N",
                    help="vehicles in a built-in V formation (2..5); 2 is the paper's pair")
@@ -80,7 +84,13 @@ def run(args) -> int:
             key = load_signing_key(args.signing_key)
         except ValueError as exc:
             raise CliError(f"--signing-key: {exc}", 2) from None
-    opts = DemoOptions(plan=args.plan, fleet=args.fleet, vehicles=args.vehicles,
+    from sitl.disturbances import ProfileError, load_profile
+
+    try:
+        profile = load_profile(args.profile)
+    except ProfileError as exc:
+        raise CliError(f"--profile: {exc}", 2) from None
+    opts = DemoOptions(plan=args.plan, profile=profile, fleet=args.fleet, vehicles=args.vehicles,
                        duration=args.duration, integral=args.integral, mass_error=args.mass_error,
                        seed=args.seed, out=args.out, plots=not args.no_plots,
                        inject=list(args.inject), deadman=not args.no_deadman, signing_key=key,
@@ -112,7 +122,8 @@ def run(args) -> int:
         print(json.dumps(s, default=float))
         return rc
     out = Console(file=sys.stdout)
-    t = Table(title=f"mavform demo: {s['vehicles']} vehicles, plan {args.fleet or args.plan}"
+    t = Table(title=f"mavform demo: {s['vehicles']} vehicles, plan {args.fleet or args.plan}, "
+                    f"world {profile.name}"
                     f"{', integral action' if args.integral else ''}"
                     f"{f', follower mass +{args.mass_error * 100:.0f} %' if args.mass_error else ''}")
     t.add_column("figure")

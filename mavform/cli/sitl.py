@@ -36,6 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="parameter override for every vehicle (repeatable), e.g. MFM_CTRL_INT=1")
     p.add_argument("--battery-mah", type=float, default=2200.0, metavar="MAH",
                    help="capacity of the simulated pack (the firmware is told BAT1_CAPACITY)")
+    p.add_argument("--profile", default="ideal", metavar="NAME|FILE",
+                   help="the world's disturbances: ideal (none), lab (an indoor MOCAP room), "
+                        "outdoor, or a profile file (TOML; examples/profiles/)")
     p.add_argument("--mass-error", type=float, default=0.0, metavar="FRAC",
                    help="real mass = model mass x (1 + FRAC), e.g. 0.1")
     p.add_argument("--start", action="append", default=[], metavar="X,Y",
@@ -104,6 +107,12 @@ def check_args(args) -> dict:
         raise CliError(f"--duration must be > 0 s, got {args.duration}", 2)
     if not -0.5 < args.mass_error < 1.0:
         raise CliError(f"--mass-error must be in (-0.5, 1), got {args.mass_error}", 2)
+    from sitl.disturbances import ProfileError, load_profile
+
+    try:
+        args.world = load_profile(getattr(args, "profile", None))
+    except ProfileError as exc:
+        raise CliError(f"--profile: {exc}", 2) from None
     if args.seed < 0:
         raise CliError(f"--seed must be >= 0, got {args.seed}", 2)
     if not 0 < args.battery_mah < math.inf:
@@ -175,18 +184,19 @@ def check_args(args) -> dict:
 def build_world(args):
     params = check_args(args)
     from mavform.core.model import QuadParams
-    from sitl.commander.vehicle import VehicleConfig
     from sitl.world import World, WorldConfig, default_starts
 
     model = QuadParams()
     true = model.with_(m=model.m * (1 + args.mass_error)) if args.mass_error else None
     starts = default_starts(args.vehicles)
     starts[: len(args.starts)] = args.starts
-    vcs = [VehicleConfig(sysid=i + 1, start=starts[i], vision=args.vision, params=dict(params),
-                         model=model, true_params=true, geofence=getattr(args, "fence", None),
-                         battery_mah=args.battery_mah)
+    kind = args.world
+    vcs = [kind.vehicle_config(args.seed, i + 1, start=starts[i], vision=args.vision,
+                               params=dict(params), model=model, true_params=true,
+                               geofence=getattr(args, "fence", None), battery_mah=args.battery_mah)
            for i in range(args.vehicles)]
-    world = World(WorldConfig(n=args.vehicles, seed=args.seed, vision=args.vision, vehicles=vcs))
+    world = World(WorldConfig(n=args.vehicles, seed=args.seed, vision=args.vision, vehicles=vcs,
+                              mocap=kind.mocap()))
     if getattr(args, "key", None) is not None:
         for ap in world.autopilots:
             ap.enable_signing(args.key)

@@ -27,6 +27,7 @@ from mavform.link import vehicle_failsafe
 from mavform.sim.cosim import CoSim
 from mavform.station.formation import start_positions, station_configs, v_fleet
 from mavform.station.plans import Plan, load_plan
+from sitl.disturbances import load_profile
 
 PAPER = {"hover": {"follower_std_m": 0.1723}, "box": {"follower_std_m": 0.5824}}
 
@@ -34,6 +35,7 @@ PAPER = {"hover": {"follower_std_m": 0.1723}, "box": {"follower_std_m": 0.5824}}
 @dataclass
 class DemoOptions:
     plan: str = "box"
+    profile: str | None = None                      # sitl.disturbances profile (None: ideal)
     fleet: str | None = None
     vehicles: int = 2
     duration: float | None = None
@@ -55,8 +57,7 @@ class DemoOptions:
 
 def build(opts: DemoOptions):
     """(fleet, world, station configs) for the options; raises ValueError on bad input."""
-    from sitl.commander.vehicle import VehicleConfig
-    from sitl.world import MocapConfig, World, WorldConfig
+    from sitl.world import World, WorldConfig
 
     fleet, _ = _fleet(opts)
     from mavform.station.planning import preflight_fleet
@@ -69,6 +70,7 @@ def build(opts: DemoOptions):
         raise ValueError(f"mass error must be in (-0.5, 1), got {opts.mass_error}")
     starts = start_positions(fleet)
     model = QuadParams()
+    world_kind = load_profile(opts.profile)
     params = dict(opts.params)
     if opts.integral:
         params["MFM_CTRL_INT"] = 1
@@ -83,16 +85,19 @@ def build(opts: DemoOptions):
             # 0.1 m outside the fleet's fence; no floor face (the estimate of a vehicle
             # descending on its IMU may read below the floor: that is no breach).
             fence = tuple((f.lo[i] - 0.1, f.hi[i] + (0.1 if i < 2 else 1.0)) for i in range(3))
-        vcs.append(VehicleConfig(sysid=v.system_id, start=starts[v.name], vision="external",
-                                 model=model, true_params=true, params=dict(params),
-                                 geofence=fence))
+        vcs.append(world_kind.vehicle_config(opts.seed, v.system_id, start=starts[v.name],
+                                             vision="external", model=model, true_params=true,
+                                             params=dict(params), geofence=fence))
     bodies = {v.system_id: v.body for v in fleet.vehicles}
     if sorted(bodies.values()) != list(range(1, len(bodies) + 1)) or \
             any(bodies[s] != s for s in bodies):
         raise ValueError("the simulator's MOCAP numbers rigid bodies by system id (body i = sysid i)")
+    mocap = world_kind.mocap()
+    if opts.mocap_dropout:
+        mocap.dropout = opts.mocap_dropout
     world = World(WorldConfig(n=len(vcs), seed=opts.seed, vision="external", vehicles=vcs,
-                              mocap=MocapConfig(dropout=opts.mocap_dropout), links=("api",)))
-    over = dict(opts.station)
+                              mocap=mocap, links=("api",)))
+    over = {**world_kind.station, **opts.station}
     if opts.deadman:
         over.setdefault("bus_timeout", opts.bus_timeout)
     return fleet, world, station_configs(fleet, **over)
@@ -173,6 +178,7 @@ def run_demo(opts: DemoOptions, progress: Callable[[float, float], None] | None 
     manifest = {
         "source": "sim", "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "fleet": fleet.name, "plan": plan_name, "seed": opts.seed,
+        "profile": load_profile(opts.profile).name,
         "faults": [str(s) for s in specs], "signing": key is not None,
         "integral": opts.integral, "mass_error": opts.mass_error,
         "mocap": {"rate_hz": world.cfg.mocap.rate_hz, "latency_s": world.cfg.mocap.latency,

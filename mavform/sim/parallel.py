@@ -84,6 +84,7 @@ import numpy as np
 from mavform.bus import InProcessBus
 from mavform.sim.cosim import CoSim, Trace
 from sitl.commander.vehicle import step_vehicles
+from sitl.fw.state import Fleet
 from sitl.world import NUMPY_PAIRS, pair_candidates, tick_before
 
 DONE_PHASES = ("done", "aborted")
@@ -106,8 +107,6 @@ _PROTO = pickle.HIGHEST_PROTOCOL
 
 #: The commander's state outside the fleet arrays, reported back from the shards.
 _VEHICLE_ATTRS = ("nav", "failsafe", "_bat_used_mah", "_bat_current", "home", "_took_off")
-#: The fleet arrays (each vehicle's rows are its whole firmware state).
-_FLEET_ARRAYS = ("af", "imu", "sensor", "est", "shaper", "ctrl", "cmd", "noise")
 _STATION_ATTRS = ("phase", "phase_t", "t", "events", "desired", "setpoint", "failsafe",
                   "frames_seen", "vision_sent", "setpoints_sent", "last_latency", "armed", "mode",
                   "armable", "statustext", "own", "tel_pos", "tel_vel", "hb_t")
@@ -118,8 +117,7 @@ def vehicle_fingerprint(v, ap=None) -> tuple:
     fleet arrays: airframe, IMU, sensor, estimator, shaper, controller, step record;
     the commander's state; MAVLink counters): equal fingerprints = the same flight."""
     f, i = v.fleet, v.row
-    rows = b"".join(a[i].tobytes() for a in (f.af, f.imu, f.sensor, f.est, f.shaper, f.ctrl,
-                                              f.cmd, f.noise))
+    rows = b"".join(getattr(f, a)[i].tobytes() for a in Fleet.ARRAYS)
     fp = (rows, v.nav, v.failsafe, v._bat_used_mah, v.home)
     if ap is not None:
         fp = fp + (sorted(ap.tx.items()), sorted(ap.rx.items()), ap.bad_frames, ap.refusals)
@@ -758,7 +756,7 @@ class _ShardCoSim(CoSim):
         veh = {}
         for i, v in zip(sw.local, sw._lv):
             d = {a: getattr(v, a) for a in _VEHICLE_ATTRS if hasattr(v, a)}
-            d["rows"] = {a: getattr(v.fleet, a)[v.row].copy() for a in _FLEET_ARRAYS}
+            d["rows"] = {a: getattr(v.fleet, a)[v.row].copy() for a in Fleet.ARRAYS}
             veh[i] = d
         sta = {}
         for g, gs in zip(self.gidx, self.stations):

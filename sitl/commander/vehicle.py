@@ -47,6 +47,7 @@ from sitl.api import (
 )
 from sitl.commander.failsafes import FAILSAFES, VERBS
 from sitl.commander.modes import BOOT_STATE, BY_PX4_MODE, FALLBACK_CHAIN, NAV
+from sitl.disturbances import Effects
 from sitl.dynamics import Quad
 from sitl.estimator import Estimator
 from sitl.fw import step as fstep
@@ -57,6 +58,13 @@ from sitl.sensors import Imu, PositionSensor
 
 COMMANDER_EVERY = fstep.COMMANDER_EVERY   # the commander runs after every 10th tick (100 Hz)
 BATTERY_CELLS = 4
+IDLE_CURRENT, HOVER_CURRENT = 0.4, 10.4      # A
+
+
+def _pack_volts(soc: float, current: float) -> float:
+    """The pack's voltage at charge ``soc`` (0..1) and ``current`` (A): a linear cell
+    curve 3.5..4.2 V and 4 mOhm of internal resistance per cell."""
+    return BATTERY_CELLS * max(3.5 + 0.7 * soc - 0.004 * current, 3.0)
 
 
 @dataclass
@@ -83,8 +91,12 @@ class VehicleConfig:
         Plain and integral gain sets; default designed from ``model``.
     params : dict
         Parameter overrides (PX4 names), e.g. {"MFM_CTRL_INT": 1}.
-    motor_tau, drag : float
-        Motor time constant (s) and linear drag (N s/m) of the airframe.
+    motor_tau : float
+        Motor time constant (s) of the airframe.
+    effects : sitl.disturbances.Effects or None
+        The real world's disturbances of this airframe (drag, wind and turbulence,
+        ground effect, motor scatter and noise, battery sag, centre-of-mass offset);
+        None: the ideal world (a :class:`sitl.disturbances.Profile` draws them).
     battery_mah : float
         The pack's capacity (mAh); BAT1_CAPACITY is only what the firmware is told.
     sensor_rate_hz, sensor_latency : float
@@ -107,7 +119,7 @@ class VehicleConfig:
     gains_integral: GainSet | None = None
     params: dict = field(default_factory=dict)
     motor_tau: float = 0.02
-    drag: float = 0.0
+    effects: Effects | None = None
     battery_mah: float = 2200.0
     sensor_rate_hz: float = 50.0
     sensor_latency: float = 0.010
@@ -160,8 +172,10 @@ class Vehicle:
         self.params = ParamStore({"MAV_SYS_ID": self.sysid, **airframe, **cfg.params})
         self.model = cfg.model
         truth = cfg.true_params or cfg.model
-        self.quad = Quad(truth, motor_tau=cfg.motor_tau, drag=cfg.drag, position=cfg.start,
+        self.quad = Quad(truth, motor_tau=cfg.motor_tau, position=cfg.start,
                          yaw=cfg.yaw, array=f.af, row=i)
+        self.effects = cfg.effects or Effects()
+        self.effects.apply(f, i, self.dt)
         self._thrust = jit.cell(f.af, "thrust", i)       # the rotors' total thrust (N)
         self.imu = Imu(self.rng, **cfg.imu, array=f.imu, row=i, noise=f.noise)
         self.est = Estimator(noaid_timeout=self.params["EKF2_NOAID_TOUT"] * 1e-6,
@@ -733,9 +747,7 @@ class Vehicle:
 
     @property
     def battery_voltage(self) -> float:
-        soc = self.battery_remaining
-        cell = 3.5 + 0.7 * soc - 0.004 * self._bat_current  # internal resistance sag
-        return BATTERY_CELLS * max(cell, 3.0)
+        return _pack_volts(self.battery_remaining, self._bat_current)
 
     def set_battery(self, remaining: float) -> None:
         """Set the remaining charge (fraction 0..1) at once: a fault hook (a cell failing,
@@ -747,10 +759,14 @@ class Vehicle:
         if self.armed:
             # Electrical current ~ proportional to thrust^1.5 (momentum theory), 10 A at hover.
             ratio = max(self._thrust[0] / self.model.hover_thrust, 0.0)
-            self._bat_current = 0.4 + 10.0 * ratio**1.5
+            self._bat_current = IDLE_CURRENT + (HOVER_CURRENT - IDLE_CURRENT) * ratio**1.5
         else:
-            self._bat_current = 0.4
+            self._bat_current = IDLE_CURRENT
         self._bat_used_mah += self._bat_current * dt / 3.6
+        if self.effects.battery_sag:
+            # A fixed command spins the motors in proportion to the pack's voltage; the
+            # motor map (alpha, beta) holds at a full pack in hover.
+            self.quad.volt_scale = self.battery_voltage / _pack_volts(1.0, HOVER_CURRENT)
 
     # ------------------------------------------------------------ commander
     def _commander(self) -> None:

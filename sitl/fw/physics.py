@@ -1,12 +1,38 @@
 """The airframe: motors with a first-order lag (integrated exactly), Eq. 4's forces
-with per-motor thrust factors, rigid-body dynamics by fixed-step RK4 on a unit
-quaternion, linear drag against the wind, an external force, and the floor.
+with per-motor thrust and torque factors and ground effect, rotor and parasitic drag
+against the air, rigid-body dynamics by fixed-step RK4 on a unit quaternion, an
+external force, and the floor.
 
 Record :data:`AIRFRAME` (one row per vehicle): true state (``pos q vel omega
 sigma``), what an accelerometer feels (``sf``), the rotors' total thrust (``thrust``,
-N, at the end of the step), ground contact, disturbances
-(``ext_force wind thrust_scale``) and the true parameters. NED world, FRD body,
-quaternion body to NED (w, x, y, z), SI units.
+N, at the end of the step), ground contact, disturbances (``ext_force``, steady
+``wind`` and the turbulence ``turb`` of :mod:`sitl.fw.disturb`, ``thrust_scale``,
+rotor speed noise ``sig_noise``, the battery's ``volt_scale``) and the true
+parameters, with the per-vehicle scatter of a real airframe (``kf_scale km_scale
+tau_scale com``). NED world, FRD body, quaternion body to NED (w, x, y, z), SI units.
+
+Rotors of the paper's "+" frame (Eq. 4): 1 front (+x), 2 back, 3 right (+y), 4 left;
+1 and 2 spin the other way from 3 and 4.
+
+The effects, each off at zero (the ``ideal`` world):
+
+* **Rotor drag (H-force)**, per rotor, ``H_i = -sigma_i diag(k_d, k_d, k_z) v_i`` with
+  ``v_i`` the air-relative velocity of rotor ``i`` in the body frame (body velocity
+  plus ``omega x r_i``); its moment ``r_i x H_i`` about the centre of mass (RotorPy's
+  multirotor model, Folk et al. 2023; k_d = 1.2e-4, k_z = 2.3e-4 kg/rad give about
+  0.23 / 0.45 N s/m at this airframe's hover speed).
+* **Parasitic drag** ``F = -|v| diag(c_x, c_y, c_z) v`` on the body's air-relative
+  velocity (RotorPy; ~1e-2 N/(m/s)^2 for a 0.7 kg frame).
+* **Linear drag** ``-D (v - w)`` (``drag``, N s/m): the lumped model of earlier
+  versions, kept for the closed-form tests.
+* **Ground effect** per rotor, ``T/T_inf = 1 / (1 - (R / 4h)^2)`` (Cheeseman and
+  Bennett 1955) with ``h`` the rotor's height over the floor (``gear_h`` when
+  landed), capped at ``h = R/2`` (4/3) where the formula stops being a model.
+* **Motor scatter**: ``kf_scale`` and ``km_scale`` per motor on k_F and k_M,
+  ``tau_scale`` per motor on the time constant.
+* **Battery**: the commanded speeds scale with ``volt_scale`` (pack voltage over the
+  voltage the motor map was measured at; set by the commander at 100 Hz).
+* **Centre-of-mass offset** ``com`` (body, m): the rotors' forces act about it.
 """
 
 from __future__ import annotations
@@ -17,35 +43,107 @@ import numpy as np
 
 from mavform.core import rotations
 
-JIT = ("forces", "deriv", "_axpy", "integrate", "contact")
+JIT = ("forces", "aero", "ground_factor", "deriv", "_axpy", "integrate", "contact")
 
 V3 = ("f8", 3)
 AIRFRAME = np.dtype([
     ("pos", V3), ("q", "f8", 4), ("vel", V3), ("omega", V3), ("sigma", "f8", 4),
     ("sf", V3), ("thrust", "f8"), ("on_ground", "i8"), ("impact_speed", "f8"),
-    ("ext_force", V3), ("wind", V3), ("thrust_scale", "f8", 4),
+    ("ext_force", V3), ("wind", V3), ("turb", V3), ("thrust_scale", "f8", 4),
+    ("sig_noise", "f8", 4), ("volt_scale", "f8"),
     ("m", "f8"), ("J", V3), ("kF", "f8"), ("kM", "f8"), ("l", "f8"), ("g", "f8"),
     ("alpha", "f8"), ("beta", "f8"), ("motor_tau", "f8"), ("drag", "f8"),
-    ("lag_dt", "f8"), ("lag", "f8"), ("lag_half", "f8"),
+    ("kf_scale", "f8", 4), ("km_scale", "f8", 4), ("tau_scale", "f8", 4), ("com", V3),
+    ("aero_on", "i8"), ("k_d", "f8"), ("k_z", "f8"), ("c_d", V3),
+    ("ground_on", "i8"), ("rotor_r", "f8"), ("gear_h", "f8"), ("ge", "f8", 4),
+    ("lag_dt", "f8"), ("lag", "f8", 4), ("lag_half", "f8", 4),
 ], align=True)
+
+#: Rotor hub positions (body FRD, in arm lengths), rotors 1..4.
+ROTOR_X = (1.0, -1.0, 0.0, 0.0)
+ROTOR_Y = (0.0, 0.0, 1.0, -1.0)
+#: Ground effect's cap: the factor at h = R/2.
+GE_MAX = 1.0 / (1.0 - 0.25)
 
 
 def forces(A, i, s0, s1, s2, s3):
-    """(tau1, tau2, tau3, thrust) from spin rates (rad/s), Eq. 4 with thrust_scale."""
+    """(tau1, tau2, tau3, thrust) from spin rates (rad/s): Eq. 4 with each motor's
+    thrust factors (``thrust_scale kf_scale ge``), torque factor (``km_scale``), and
+    the thrust's moment about an offset centre of mass."""
     a = A[i]
-    ts = a.thrust_scale
+    ts, kf, ge, km = a.thrust_scale, a.kf_scale, a.ge, a.km_scale
     q0, q1, q2, q3 = s0 * s0, s1 * s1, s2 * s2, s3 * s3
-    f1, f2, f3, f4 = ts[0] * q0, ts[1] * q1, ts[2] * q2, ts[3] * q3
+    f1 = ts[0] * kf[0] * ge[0] * q0
+    f2 = ts[1] * kf[1] * ge[1] * q1
+    f3 = ts[2] * kf[2] * ge[2] * q2
+    f4 = ts[3] * kf[3] * ge[3] * q3
     kfl = a.kF * a.l
-    return (kfl * (f4 - f3), kfl * (f1 - f2), a.kM * (q2 + q3 - q0 - q1),
-            a.kF * (f1 + f2 + f3 + f4))
+    thrust = a.kF * (f1 + f2 + f3 + f4)
+    return (kfl * (f4 - f3) + thrust * a.com[1], kfl * (f1 - f2) - thrust * a.com[0],
+            a.kM * (km[2] * q2 + km[3] * q3 - km[0] * q0 - km[1] * q1), thrust)
 
 
-def deriv(A, i, y, u, fx, fy, fz, cd):
-    """d/dt of (q0 q1 q2 q3 vx vy vz wx wy wz) under (tau1, tau2, tau3, thrust) ``u``."""
+def aero(A, i, y, s0, s1, s2, s3, ax, ay, az):
+    """Rotor drag and parasitic drag, body frame: ``(Fx, Fy, Fz, Mx, My, Mz)`` (N, N m)
+    on the state ``y`` (see :func:`deriv`) with rotor speeds ``s0..s3`` in the air
+    moving at ``(ax, ay, az)`` (NED, m/s)."""
+    a = A[i]
+    q = (y[0], y[1], y[2], y[3])
+    vb = rotations.rotate_inv(q, (y[4] - ax, y[5] - ay, y[6] - az))
+    wx, wy, wz = y[7], y[8], y[9]
+    sp = math.sqrt(vb[0] * vb[0] + vb[1] * vb[1] + vb[2] * vb[2])
+    fx = -sp * a.c_d[0] * vb[0]
+    fy = -sp * a.c_d[1] * vb[1]
+    fz = -sp * a.c_d[2] * vb[2]
+    mx = my = mz = 0.0
+    kd, kz, sg = a.k_d, a.k_z, (s0, s1, s2, s3)
+    for r in range(4):
+        rx = ROTOR_X[r] * a.l - a.com[0]
+        ry = ROTOR_Y[r] * a.l - a.com[1]
+        rz = -a.com[2]
+        hx = -sg[r] * kd * (vb[0] + wy * rz - wz * ry)
+        hy = -sg[r] * kd * (vb[1] + wz * rx - wx * rz)
+        hz = -sg[r] * kz * (vb[2] + wx * ry - wy * rx)
+        fx += hx
+        fy += hy
+        fz += hz
+        mx += ry * hz - rz * hy
+        my += rz * hx - rx * hz
+        mz += rx * hy - ry * hx
+    return fx, fy, fz, mx, my, mz
+
+
+def ground_factor(A, i):
+    """Each rotor's ground-effect thrust factor into ``ge`` (1 without ground effect)."""
+    a = A[i]
+    if not a.ground_on:
+        for r in range(4):
+            a.ge[r] = 1.0
+        return
+    q = (a.q[0], a.q[1], a.q[2], a.q[3])
+    for r in range(4):
+        p = rotations.rotate(q, (ROTOR_X[r] * a.l - a.com[0], ROTOR_Y[r] * a.l - a.com[1],
+                                 -a.com[2]))
+        h = a.gear_h - a.pos[2] - p[2]
+        x = a.rotor_r / (4.0 * h) if h > 0.5 * a.rotor_r else 0.5
+        a.ge[r] = 1.0 / (1.0 - x * x)
+
+
+def deriv(A, i, y, u, sg, fx, fy, fz, cd, air):
+    """d/dt of (q0 q1 q2 q3 vx vy vz wx wy wz) under (tau1, tau2, tau3, thrust) ``u``
+    of the rotor speeds ``sg``, the NED acceleration ``(fx, fy, fz)`` of gravity and
+    the constant forces, linear drag ``cd`` (1/s) and, when the airframe has it, the
+    aerodynamic drag (:func:`aero`) in the air moving at ``air``."""
     a = A[i]
     q0, q1, q2, q3, vx, vy, vz, wx, wy, wz = y
     J1, J2, J3 = a.J[0], a.J[1], a.J[2]
+    m0, m1, m2 = u[0], u[1], u[2]
+    if a.aero_on:
+        d = aero(A, i, y, sg[0], sg[1], sg[2], sg[3], air[0], air[1], air[2])
+        im = 1.0 / a.m
+        g = rotations.rotate((q0, q1, q2, q3), (d[0] * im, d[1] * im, d[2] * im))
+        fx, fy, fz = fx + g[0], fy + g[1], fz + g[2]
+        m0, m1, m2 = m0 + d[3], m1 + d[4], m2 + d[5]
     k = -2.0 * u[3] / a.m
     return (0.5 * (-q1 * wx - q2 * wy - q3 * wz),
             0.5 * (q0 * wx + q2 * wz - q3 * wy),
@@ -54,9 +152,9 @@ def deriv(A, i, y, u, fx, fy, fz, cd):
             k * (q1 * q3 + q0 * q2) + fx - cd * vx,
             k * (q2 * q3 - q0 * q1) + fy - cd * vy,
             k * (0.5 - q1 * q1 - q2 * q2) + fz - cd * vz,
-            u[0] / J1 - (J3 - J2) / J1 * wy * wz,
-            u[1] / J2 - (J1 - J3) / J2 * wz * wx,
-            u[2] / J3 - (J2 - J1) / J3 * wx * wy)
+            m0 / J1 - (J3 - J2) / J1 * wy * wz,
+            m1 / J2 - (J1 - J3) / J2 * wz * wx,
+            m2 / J3 - (J2 - J1) / J3 * wx * wy)
 
 
 def _axpy(y, h, d):
@@ -66,40 +164,50 @@ def _axpy(y, h, d):
 
 
 def integrate(A, i, c0, c1, c2, c3, dt):
-    """Advance the airframe by ``dt`` (s) with commanded spin rates (rad/s): the motor
-    lag exact at the RK4 stages, RK4 on attitude, velocity and rates, the position by
-    Simpson's rule on the stage velocities; then the floor (:func:`contact`) or the
-    accelerometer's specific force."""
+    """Advance the airframe by ``dt`` (s) with commanded spin rates (rad/s, scaled by
+    the battery's ``volt_scale``, plus the rotor speed noise ``sig_noise``): each
+    motor's lag exact at the RK4 stages, RK4 on attitude, velocity and rates, the
+    position by Simpson's rule on the stage velocities; then the floor
+    (:func:`contact`) or the accelerometer's specific force."""
     a = A[i]
     if a.lag_dt != dt:
         a.lag_dt = dt
-        a.lag = math.exp(-dt / a.motor_tau)
-        a.lag_half = math.exp(-0.5 * dt / a.motor_tau)
+        for r in range(4):
+            tau = a.motor_tau * a.tau_scale[r]
+            a.lag[r] = math.exp(-dt / tau)
+            a.lag_half[r] = math.exp(-0.5 * dt / tau)
+    vs, sn = a.volt_scale, a.sig_noise
+    c0, c1 = max(c0 * vs + sn[0], 0.0), max(c1 * vs + sn[1], 0.0)
+    c2, c3 = max(c2 * vs + sn[2], 0.0), max(c3 * vs + sn[3], 0.0)
+    ground_factor(A, i)
     sg = a.sigma
     lag, lh = a.lag, a.lag_half
-    u0 = forces(A, i, sg[0], sg[1], sg[2], sg[3])
-    uh = forces(A, i, c0 + (sg[0] - c0) * lh, c1 + (sg[1] - c1) * lh,
-                c2 + (sg[2] - c2) * lh, c3 + (sg[3] - c3) * lh)
-    e0, e1, e2, e3 = (c0 + (sg[0] - c0) * lag, c1 + (sg[1] - c1) * lag,
-                      c2 + (sg[2] - c2) * lag, c3 + (sg[3] - c3) * lag)
-    u1 = forces(A, i, e0, e1, e2, e3)
-    sg[0], sg[1], sg[2], sg[3] = e0, e1, e2, e3
+    s0 = (sg[0], sg[1], sg[2], sg[3])
+    sh = (c0 + (sg[0] - c0) * lh[0], c1 + (sg[1] - c1) * lh[1],
+          c2 + (sg[2] - c2) * lh[2], c3 + (sg[3] - c3) * lh[3])
+    s1 = (c0 + (sg[0] - c0) * lag[0], c1 + (sg[1] - c1) * lag[1],
+          c2 + (sg[2] - c2) * lag[2], c3 + (sg[3] - c3) * lag[3])
+    u0 = forces(A, i, s0[0], s0[1], s0[2], s0[3])
+    uh = forces(A, i, sh[0], sh[1], sh[2], sh[3])
+    u1 = forces(A, i, s1[0], s1[1], s1[2], s1[3])
+    sg[0], sg[1], sg[2], sg[3] = s1
     a.thrust = u1[3]
     im = 1.0 / a.m
-    fx = (a.ext_force[0] + a.drag * a.wind[0]) * im
-    fy = (a.ext_force[1] + a.drag * a.wind[1]) * im
-    fz = (a.ext_force[2] + a.drag * a.wind[2]) * im + a.g
+    air = (a.wind[0] + a.turb[0], a.wind[1] + a.turb[1], a.wind[2] + a.turb[2])
+    fx = (a.ext_force[0] + a.drag * air[0]) * im
+    fy = (a.ext_force[1] + a.drag * air[1]) * im
+    fz = (a.ext_force[2] + a.drag * air[2]) * im + a.g
     cd = a.drag * im
     y = (a.q[0], a.q[1], a.q[2], a.q[3], a.vel[0], a.vel[1], a.vel[2],
          a.omega[0], a.omega[1], a.omega[2])
     h2 = 0.5 * dt
-    k1 = deriv(A, i, y, u0, fx, fy, fz, cd)
+    k1 = deriv(A, i, y, u0, s0, fx, fy, fz, cd, air)
     y2 = _axpy(y, h2, k1)
-    k2 = deriv(A, i, y2, uh, fx, fy, fz, cd)
+    k2 = deriv(A, i, y2, uh, sh, fx, fy, fz, cd, air)
     y3 = _axpy(y, h2, k2)
-    k3 = deriv(A, i, y3, uh, fx, fy, fz, cd)
+    k3 = deriv(A, i, y3, uh, sh, fx, fy, fz, cd, air)
     y4 = _axpy(y, dt, k3)
-    k4 = deriv(A, i, y4, u1, fx, fy, fz, cd)
+    k4 = deriv(A, i, y4, u1, s1, fx, fy, fz, cd, air)
     h6 = dt / 6.0
     v0x, v0y, v0z = y[4], y[5], y[6]
     for k in range(3):
@@ -119,7 +227,13 @@ def integrate(A, i, c0, c1, c2, c3, dt):
     a.on_ground = 0
     f = rotations.rotate_inv(qn, (fx - cd * a.vel[0], fy - cd * a.vel[1],
                                   fz - a.g - cd * a.vel[2]))
-    a.sf[0], a.sf[1], a.sf[2] = f[0], f[1], f[2] - u1[3] * im
+    sx, sy, sz = f[0], f[1], f[2] - u1[3] * im
+    if a.aero_on:
+        yn = (qn[0], qn[1], qn[2], qn[3], a.vel[0], a.vel[1], a.vel[2],
+              a.omega[0], a.omega[1], a.omega[2])
+        d = aero(A, i, yn, s1[0], s1[1], s1[2], s1[3], air[0], air[1], air[2])
+        sx, sy, sz = sx + d[0] * im, sy + d[1] * im, sz + d[2] * im
+    a.sf[0], a.sf[1], a.sf[2] = sx, sy, sz
 
 
 def contact(A, i, dt, vx, vy, vz):

@@ -18,12 +18,13 @@ import numpy as np
 
 from mavform.core import rotations
 from mavform.flight import stages as flight
-from sitl.fw import estimate
+from sitl.fw import disturb, estimate
 
 JIT = ("imu_sample", "sensor_capture", "sensor_tick", "sensor_release", "sensor_step")
 
-#: Most normal numbers one tick draws (IMU 6 + walk 6 + sensor 7).
-DRAWS_PER_TICK = 19
+#: Most normal numbers one tick draws (IMU 6 + walk 6 + sensor 7 + the disturbances'
+#: :data:`sitl.fw.disturb.DRAWS`).
+DRAWS_PER_TICK = 19 + disturb.DRAWS
 PEND = 8                  # captured samples awaiting release
 T_EPS = 1e-9
 

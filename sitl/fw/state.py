@@ -13,7 +13,7 @@ import numpy as np
 
 from mavform.core import jit
 from mavform.flight.stages import CTRL, SHAPER
-from sitl.fw import estimate, physics, sense, step
+from sitl.fw import disturb, estimate, physics, sense, step
 from sitl.fw.estimate import EST
 from sitl.fw.physics import AIRFRAME
 from sitl.fw.sense import IMU, SENSOR
@@ -28,6 +28,9 @@ NOISE_WIDTH = 60000
 class Fleet:
     """The record arrays of ``n`` vehicles and their random numbers."""
 
+    #: Every array (a vehicle's rows of them are its whole firmware state).
+    ARRAYS = ("af", "imu", "sensor", "est", "shaper", "ctrl", "cmd", "turb", "noise")
+
     def __init__(self, n: int, noise_width: int = NOISE_WIDTH):
         from sitl.fw import load
 
@@ -40,6 +43,7 @@ class Fleet:
         self.shaper = np.zeros(n, SHAPER)
         self.ctrl = np.zeros(n, CTRL)
         self.cmd = np.zeros(n, CMD)
+        self.turb = np.zeros(n, disturb.TURB)
         self.noise = np.zeros((n, noise_width))
         self.imu["ni"] = noise_width          # empty: filled before the first tick
         self.rngs: list = [None] * n
@@ -53,7 +57,7 @@ class Fleet:
         if self._args is None or self._args[-1] is not jit.compiled():
             a = jit.arg
             self._args = (a(self.af), a(self.imu), a(self.sensor), a(self.est), a(self.shaper),
-                          a(self.ctrl), a(self.cmd), self.noise, jit.compiled())
+                          a(self.ctrl), a(self.cmd), a(self.turb), self.noise, jit.compiled())
         return self._args[:-1]
 
     def refill(self, rows) -> None:
@@ -100,3 +104,5 @@ def warm_up():
     sense.sensor_release(a(f.sensor), 0, 0.0)
     physics.integrate(a(f.af), 0, 0.0, 0.0, 0.0, 0.0, 0.001)
     physics.forces(a(f.af), 0, 0.0, 0.0, 0.0, 0.0)
+    disturb.turbulence(a(f.turb), a(f.af), a(f.imu), f.noise, 0)
+    disturb.motor_noise(a(f.turb), a(f.af), a(f.imu), f.noise, 0, 0)

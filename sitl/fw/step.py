@@ -4,6 +4,7 @@ One tick of vehicle ``i`` (``Vehicle.step`` before this was a Python method):
 clock; IMU (:func:`sitl.fw.sense.imu_sample`); estimator prediction
 (:func:`sitl.fw.estimate.predict`); the on-board position sensor and its fusion
 when it has one; control as the commander's control mode says (:data:`CONTROL`);
+the air's turbulence and the rotors' speed noise (:mod:`sitl.fw.disturb`);
 motors, rigid body and floor (:func:`sitl.fw.physics.integrate`).
 
 Record :data:`CMD`: what the commander (Python, 100 Hz, :class:`sitl.commander.vehicle.Vehicle`)
@@ -17,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from mavform.flight import stages as flight
-from sitl.fw import estimate, physics, sense
+from sitl.fw import disturb, estimate, physics, sense
 
 JIT = ("control", "tick", "fleet_run")
 
@@ -106,7 +107,7 @@ def control(C, SH, K, E, i):
     flight.copy1(c.mu, K[i].mu)
 
 
-def tick(A, I, S, E, SH, K, C, NZ, i):
+def tick(A, I, S, E, SH, K, C, T, NZ, i):
     """One 1 ms tick of vehicle ``i``."""
     c = C[i]
     c.t += c.dt
@@ -124,6 +125,8 @@ def tick(A, I, S, E, SH, K, C, NZ, i):
         flight.fill(c.mu, 0)
     else:
         control(C, SH, K, E, i)
+    disturb.turbulence(T, A, I, NZ, i)
+    disturb.motor_noise(T, A, I, NZ, i, c.armed)
     if c.armed:
         k = K[i]
         physics.integrate(A, i, k.alpha * c.mu[0] + k.beta, k.alpha * c.mu[1] + k.beta,
@@ -132,7 +135,7 @@ def tick(A, I, S, E, SH, K, C, NZ, i):
         physics.integrate(A, i, 0.0, 0.0, 0.0, 0.0, c.dt)
 
 
-def fleet_run(A, I, S, E, SH, K, C, NZ, rows, k):
+def fleet_run(A, I, S, E, SH, K, C, T, NZ, rows, k):
     """Advance the vehicles ``rows`` by up to ``k`` ticks. Stops after a commander tick
     (every :data:`COMMANDER_EVERY`th; the rows share the phase) and before a tick for
     which a row lacks random numbers. Returns ``(ticks done, 1 if a row needs more
@@ -144,7 +147,7 @@ def fleet_run(A, I, S, E, SH, K, C, NZ, rows, k):
             if I[rows[r]].ni + need > width:
                 return done, 1
         for r in range(rows.shape[0]):
-            tick(A, I, S, E, SH, K, C, NZ, rows[r])
+            tick(A, I, S, E, SH, K, C, T, NZ, rows[r])
         if C[rows[0]].tick % COMMANDER_EVERY == 0:
             return done + 1, 0
     return k, 0

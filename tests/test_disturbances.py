@@ -1,0 +1,279 @@
+"""The real world's disturbances against closed forms: steady-tilt terminal velocity,
+ground effect, the Dryden spectra, the wind and mass offsets of the paper's LQR, the
+motors' scatter and the battery; and the profiles that set them."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mavform.core import jit
+from mavform.core.model import IVX, QuadParams, linearize
+from mavform.flight.control import LQRController, Reference, design_gains
+from sitl.closedloop import fly
+from sitl.disturbances import (
+    PROFILE_DIR,
+    Effects,
+    Profile,
+    ProfileError,
+    Turbulence,
+    dryden_filter,
+    load_profile,
+    parse_profile,
+)
+from sitl.dynamics import Quad
+from sitl.fw import disturb, physics
+from sitl.fw.state import Fleet
+
+P = QuadParams()
+HOVER = (0.5, 0.5, -1.0)
+K_D, K_Z = 1.2e-4, 2.3e-4
+
+
+def airframe(effects: Effects, params: QuadParams = P, dt: float = 0.001) -> tuple:
+    """(fleet, quad) of one vehicle with ``effects``."""
+    f = Fleet(1)
+    q = Quad(params, array=f.af, row=0)
+    effects.apply(f, 0, dt)
+    return f, q
+
+
+# ------------------------------------------------------------------ ground effect
+@pytest.mark.parametrize("z_over_r", [0.5, 1.0, 2.0])
+def test_ground_effect_is_cheeseman_bennett(z_over_r):
+    R = 0.1
+    f, q = airframe(Effects(ground_effect=True, rotor_radius=R, gear_height=0.0))
+    q.set_hover((0.0, 0.0, -z_over_r * R))
+    jit.call(physics.ground_factor, q._arg, 0)
+    want = 1.0 / (1.0 - (1.0 / (4.0 * z_over_r)) ** 2)
+    assert f.af["ge"][0] == pytest.approx([want] * 4, rel=1e-12)
+    s = P.hover_sigma
+    assert q.forces([s] * 4)[3] == pytest.approx(want * P.hover_thrust, rel=1e-12)
+
+
+def test_ground_effect_fades_with_height_and_is_capped_on_the_floor():
+    f, q = airframe(Effects(ground_effect=True))
+    q.set_hover((0.0, 0.0, -2.0))
+    jit.call(physics.ground_factor, q._arg, 0)
+    assert f.af["ge"][0] == pytest.approx([1.0] * 4, abs=2e-4)
+    q.set_state([0.0] * 12)                           # landed: rotors at gear_height
+    jit.call(physics.ground_factor, q._arg, 0)
+    assert np.all(f.af["ge"][0] <= physics.GE_MAX + 1e-12)
+
+
+# --------------------------------------------------------- steady-tilt terminal speed
+@pytest.mark.parametrize("kind", ["linear", "rotor"])
+def test_terminal_velocity_at_a_steady_tilt(kind):
+    """Held at a 5 deg pitch with the weight carried (a damper on the vertical speed
+    only), the vehicle reaches v = m g tan(theta) / D: D the linear drag, or for
+    rotor drag 4 sigma (k_d cos^2 + k_z sin^2) of the tilted rotors."""
+    th = math.radians(5.0)
+    eff = Effects(linear_drag=0.3) if kind == "linear" else Effects(rotor_drag=(K_D, K_Z))
+    f, q = airframe(eff)
+    s = math.sqrt(P.m * P.g / math.cos(th) / (4.0 * P.kF))
+    q.set_state([0.0, 0.0, -5.0, 0.0, th, 0.0] + [0.0] * 6)
+    q.sigma = [s] * 4
+    q.on_ground = False
+    D = 0.3 if kind == "linear" else 4.0 * s * (K_D * math.cos(th) ** 2 + K_Z * math.sin(th) ** 2)
+    for _ in range(25000):
+        q.ext_force = [0.0, 0.0, -50.0 * P.m * q.vel[2]]
+        q.step([s] * 4)
+    v = -q.vel[0]
+    assert v == pytest.approx(P.m * P.g * math.tan(th) / D, rel=2e-3)
+    assert abs(q.euler[1] - th) < 1e-9                 # the drag's moments cancel
+
+
+# ------------------------------------------------------------------------ Dryden
+def _dryden_series(turb: Turbulence, dt: float, n: int, seed: int = 3) -> np.ndarray:
+    f, q = airframe(Effects(turbulence=turb), dt=dt)
+    rng = np.random.default_rng(seed)
+    out = np.empty((n, 3))
+    args = (jit.arg(f.turb), q._arg, jit.arg(f.imu), f.noise, 0)
+    width = f.noise.shape[1]
+    for k in range(n):
+        if f.imu["ni"][0] + disturb.DRAWS > width:
+            f.noise[0] = rng.standard_normal(width)
+            f.imu["ni"][0] = 0
+        jit.call(disturb.turbulence, *args)
+        out[k] = f.af["turb"][0]
+    return out
+
+
+def dryden_psd(w, sigma, L, V, lateral):
+    """One-sided spectrum (per rad/s) of MIL-F-8785C's Dryden model."""
+    x = L * w / V
+    if lateral:
+        return sigma**2 * L / (math.pi * V) * (1 + 3 * x**2) / (1 + x**2) ** 2
+    return sigma**2 * 2 * L / (math.pi * V) / (1 + x**2)
+
+
+@pytest.mark.parametrize("lateral", [False, True])
+def test_dryden_filter_variance_is_sigma_squared_at_any_step(lateral):
+    from scipy.linalg import solve_discrete_lyapunov
+
+    for dt in (0.001, 0.01, 0.1):
+        phi, chol, h = dryden_filter(0.3, 1.5, 0.5, dt, lateral)
+        X = solve_discrete_lyapunov(phi, chol @ chol.T)       # the stationary covariance
+        assert h @ X @ h == pytest.approx(0.09, rel=1e-6), dt
+
+
+def test_dryden_spectrum_matches_the_analytic_one():
+    from scipy.signal import welch
+
+    sigma, scale, V, dt = (0.3, 0.25, 0.15), (1.5, 1.5, 1.0), 0.5, 0.02
+    g = _dryden_series(Turbulence(sigma, scale, V, 0.0), dt, 200000)
+    for k in range(3):
+        assert g[:, k].std() == pytest.approx(sigma[k], rel=0.06)
+        fr, pxx = welch(g[:, k], fs=1 / dt, nperseg=4096)
+        band = (fr > 0.02) & (fr < 2.0)
+        want = 2 * math.pi * dryden_psd(2 * math.pi * fr[band], sigma[k], scale[k], V, k > 0)
+        ratio = pxx[band] / want
+        # Welch's estimate scatters by ~1/sqrt(97 segments) per bin: compare octaves.
+        edges = np.geomspace(0.02, 2.0, 8)
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            sel = (fr[band] >= lo) & (fr[band] < hi)
+            assert np.mean(ratio[sel]) == pytest.approx(1.0, abs=0.15), (k, lo)
+
+
+def test_turbulence_axes_follow_the_mean_wind():
+    # u only, heading 90 deg: the gust blows along NED y.
+    g = _dryden_series(Turbulence((0.3, 0.0, 0.0), (1.5, 1.5, 1.5), 1.0, math.pi / 2), 0.01,
+                       5000)
+    assert np.abs(g[:, 0]).max() < 1e-12 and g[:, 1].std() > 0.1
+
+
+# ----------------------------------------------------- offsets of the paper's LQR
+def _steady_offset(force_ned):
+    """Where the linearised closed loop settles under a constant force (N, NED)."""
+    K = design_gains(P).K
+    A, B = linearize(P)
+    d = np.zeros(12)
+    d[IVX:IVX + 3] = np.asarray(force_ned) / P.m
+    return np.linalg.solve(A - B @ K, -d)[:3]
+
+
+def test_wind_offset_is_drag_times_wind_over_the_stiffness():
+    """0.5 m/s of wind through rotor drag (4 sigma_h k_d = 0.23 N s/m) pushes the hover
+    downwind by D w / Kp: measured against the linear closed loop's prediction."""
+    w = 0.5
+    f, q = airframe(Effects(rotor_drag=(K_D, K_Z), wind=(w, 0.0, 0.0)))
+    q.set_hover(HOVER)
+    D = 4.0 * P.hover_sigma * K_D
+    want = _steady_offset((D * w, 0.0, 0.0))[0]
+    assert want == pytest.approx(0.041, abs=0.002)             # the issue's figure
+    r = fly(LQRController(design_gains(P), params=P), q, Reference(pos=HOVER), 25.0,
+            record_every=10)
+    got = r["x"][r["t"] > 20.0, 0].mean() - HOVER[0]
+    assert got == pytest.approx(want, rel=0.02)
+
+
+def test_mass_offset_is_dm_g_over_kpz():
+    heavy = P.with_(m=P.m * 1.05)
+    f, q = airframe(Effects(), params=heavy)
+    q.set_hover(HOVER)
+    K = design_gains(P).K
+    want = 0.05 * P.m * P.g / abs(K[3, 2])
+    assert _steady_offset((0.0, 0.0, 0.05 * P.m * P.g))[2] == pytest.approx(want, rel=1e-9)
+    r = fly(LQRController(design_gains(P), params=P), q, Reference(pos=HOVER), 15.0,
+            record_every=10)
+    got = r["x"][r["t"] > 10.0, 2].mean() - HOVER[2]
+    assert got == pytest.approx(want, rel=0.02)
+
+
+# ------------------------------------------------------------- motors and battery
+def test_motor_scatter_and_com_offset_in_eq4():
+    eff = Effects(kf_scale=(1.03, 0.97, 1.0, 1.0), km_scale=(1.0, 1.0, 1.1, 1.0),
+                  com=(0.004, -0.002, 0.0))
+    f, q = airframe(eff)
+    s = P.hover_sigma
+    t1, t2, t3, T = q.forces([s] * 4)
+    f0 = P.kF * s * s
+    assert T == pytest.approx(4 * f0, rel=1e-12)
+    assert t2 == pytest.approx(P.l * f0 * 0.06 - T * 0.004, rel=1e-9)       # front - back
+    assert t1 == pytest.approx(T * -0.002, rel=1e-9)
+    assert t3 == pytest.approx(P.kM * s * s * 0.1, rel=1e-9)
+
+
+def test_motor_time_constants_scatter():
+    f, q = airframe(Effects(tau_scale=(0.5, 1.0, 2.0, 1.0)))
+    q.step([400.0] * 4, 0.02)
+    tau = 0.02 * np.array([0.5, 1.0, 2.0, 1.0])
+    assert q.sigma.tolist() == pytest.approx((400.0 * (1 - np.exp(-0.02 / tau))).tolist(),
+                                             rel=1e-12)
+
+
+def test_battery_sag_lowers_the_speed_of_a_fixed_command():
+    from sitl.commander.vehicle import Vehicle, VehicleConfig
+
+    v = Vehicle(VehicleConfig(effects=Effects(battery_sag=True)))
+    v._battery(0.01)
+    assert v.quad.volt_scale == pytest.approx(v.battery_voltage / (4 * (4.2 - 0.004 * 10.4)))
+    v.set_battery(0.2)
+    v._battery(0.01)
+    assert v.quad.volt_scale < 0.9
+    v.quad.step([300.0] * 4, 1.0)                     # 50 motor time constants
+    assert v.quad.sigma[0] == pytest.approx(300.0 * v.quad.volt_scale, rel=1e-9)
+    w = Vehicle(VehicleConfig())
+    w.set_battery(0.2)
+    w._battery(0.01)
+    assert w.quad.volt_scale == 1.0                   # the ideal world has no sag
+
+
+# -------------------------------------------------------------------- profiles
+def test_builtin_profiles_load_and_draw_per_vehicle():
+    names = sorted(p.stem for p in PROFILE_DIR.glob("*.toml"))
+    assert {"ideal", "lab", "outdoor"} <= set(names)
+    for n in names:
+        load_profile(n)
+    ideal = load_profile("ideal")
+    eff, true = ideal.draw(0, 1)
+    assert eff == Effects() and true == P
+    lab = load_profile("lab")
+    a1, t1 = lab.draw(0, 1)
+    a2, _ = lab.draw(0, 2)
+    b1, u1 = lab.draw(0, 1)
+    assert a1 == b1 and t1 == u1 and a1 != a2
+    assert all(abs(x - 1) <= 0.03 for x in a1.kf_scale)
+    assert abs(t1.m / P.m - 1) <= 0.05
+    assert a1.turbulence.sigma == (0.3, 0.3, 0.15)
+    out, _ = load_profile("outdoor").draw(0, 1)
+    assert math.hypot(*out.wind[:2]) == pytest.approx(4.29, abs=0.01)  # W20 5 m/s at 10 ft
+    assert out.turbulence.sigma[0] > out.turbulence.sigma[2] > 0
+
+
+def test_low_altitude_turbulence_is_mil_f_8785c():
+    mean, t = Turbulence.low_altitude(5.0, 2.0)
+    h = 10.0                                           # ft: the model's floor
+    k = 0.177 + 0.000823 * h
+    assert t.sigma[2] == pytest.approx(0.5)
+    assert t.sigma[0] == pytest.approx(0.5 / k**0.4)
+    assert t.scale[0] == pytest.approx(h / k**1.2 * 0.3048)
+    assert t.scale[2] == pytest.approx(h * 0.3048)
+    assert mean == pytest.approx(5.0 * math.log(h / 0.15) / math.log(20 / 0.15))
+
+
+@pytest.mark.parametrize("text, msg", [
+    ("[airframe]\nrotor_drag = [1e-4]\n", "airframe.rotor_drag: expected a list of 2 numbers"),
+    ("[airframe]\nlinear_drag = -1\n", "airframe.linear_drag: must be >= 0"),
+    ("[wind]\ngust = 3\n", "unknown key wind.gust"),
+    ("[weather]\nrain = 1\n", "unknown section [weather]"),
+    ("[motors]\nbattery_sag = 1\n", "motors.battery_sag: expected true or false"),
+    ("[mocap]\ndropout = 1.0\n", "mocap.dropout must be < 1"),
+    ("[wind]\nspeed = 0\n", "must be > 0"),
+    ("[airframe\n", "not TOML"),
+])
+def test_bad_profiles_are_refused_in_one_line(tmp_path, text, msg):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(ProfileError) as e:
+        load_profile(p)
+    assert msg in str(e.value) and str(p) in str(e.value) and "\n" not in str(e.value)
+
+
+def test_unknown_profile_name_lists_the_known_ones():
+    with pytest.raises(ProfileError, match="no profile 'nope' .*lab"):
+        load_profile("nope")
+    assert load_profile(None) == Profile()
+    assert parse_profile({"name": "x"}).name == "x"
