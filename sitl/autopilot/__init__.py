@@ -505,21 +505,7 @@ class Autopilot:
         self._upload = None            # a mission upload in progress (sitl.mission.Upload)
         self._mission_seen = None      # (current, reached, total) last reported
 
-        # parameters
-        self._pnames: list[str] = list(self.params.names)
-        self._pindex = {n: i for i, n in enumerate(self._pnames)}
-        self._pset_origin: tuple[_Link, str] | None = None
-        wm = weakref.WeakMethod(self._on_param_change)
-
-        def _param_changed(name, value, wm=wm):
-            ap = wm()
-            if ap is not None:
-                ap(name, value)
-
-        try:
-            self.params.on_change(_param_changed)
-        except Exception:  # a vehicle without change callbacks still works
-            pass
+        self._init_parameters()
 
         # commands: (src, comp, cmd) -> (key bytes, result, t, epoch, refusal state)
         self._dedupe: dict[tuple, tuple] = {}
@@ -1547,15 +1533,7 @@ class Autopilot:
             self._ack(L, cmd, self._cmd_set_message_interval(L, p), src, comp)
             return
         if cmd == CMD_GET_MESSAGE_INTERVAL:
-            mid = _i(p[0], -1, -1, 0xFFFFFF)
-            e = L.sched.get(mid)
-            if mid in self._builders or mid in L.defaults:
-                interval = -1 if e is None else round(e[1] * 1e6)
-            else:
-                interval = 0
-            self._ack(L, cmd, Result.ACCEPTED, src, comp)
-            if 0 <= mid <= 0xFFFF:
-                self._emit(L, _M.MAVLink_message_interval_message(mid, interval))
+            self._cmd_get_message_interval(L, p, src, comp, cmd)
             return
 
         if cmd not in _VEHICLE_COMMANDS:
@@ -1765,7 +1743,36 @@ class Autopilot:
             self._set_interval(L, mid, 0.0 if hz <= 0 else 1.0 / hz)
         return Result.ACCEPTED
 
+    def _cmd_get_message_interval(self, L, p, src, comp, cmd) -> None:
+        """ACK, then MESSAGE_INTERVAL: the stream's interval (us), -1 if off, 0 if unknown."""
+        mid = _i(p[0], -1, -1, 0xFFFFFF)
+        e = L.sched.get(mid)
+        if mid in self._builders or mid in L.defaults:
+            interval = -1 if e is None else round(e[1] * 1e6)
+        else:
+            interval = 0
+        self._ack(L, cmd, Result.ACCEPTED, src, comp)
+        if 0 <= mid <= 0xFFFF:
+            self._emit(L, _M.MAVLink_message_interval_message(mid, interval))
+
     # -- parameters
+
+    def _init_parameters(self) -> None:
+        """The parameter list's order and index, and the broadcast of changes."""
+        self._pnames: list[str] = list(self.params.names)
+        self._pindex = {n: i for i, n in enumerate(self._pnames)}
+        self._pset_origin: tuple[_Link, str] | None = None
+        wm = weakref.WeakMethod(self._on_param_change)
+
+        def _param_changed(name, value, wm=wm):
+            ap = wm()
+            if ap is not None:
+                ap(name, value)
+
+        try:
+            self.params.on_change(_param_changed)
+        except Exception:  # a vehicle without change callbacks still works
+            pass
 
     def _param_value_msg(self, name: str):
         d = self.params.definition(name)
