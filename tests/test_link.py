@@ -6,7 +6,7 @@ from mavform.link import vehicle_failsafe
 
 
 @pytest.mark.parametrize("text, kind", [
-    # PX4 and the simulator (sitl/commander/vehicle.py, sitl/autopilot.py): a failsafe acted.
+    # PX4 and the simulator (sitl/commander/vehicle.py, sitl/autopilot/): a failsafe acted.
     ("Failsafe activated: no offboard signal", "acted"),
     ("Failsafe activated: External control lost, on-board controller holds", "acted"),
     ("Failsafe activated: no local position, switching to Descend", "acted"),
