@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -217,27 +217,20 @@ class Profile:
                                J2=model.J2 * (1 + dj), J3=model.J3 * (1 + dj))
         return eff, true
 
-    def vehicle_config(self, seed: int, sysid: int, **kw):
-        """A :class:`sitl.commander.vehicle.VehicleConfig` for vehicle ``sysid`` in this
-        world: its drawn :class:`Effects` and true airframe (drawn about
-        ``true_params`` when one is given, e.g. a deliberate mass error), the profile's
-        parameters and IMU settings under the caller's (``params``, ``imu``)."""
-        from sitl.commander.vehicle import VehicleConfig
-
+    def vehicle(self, seed: int, sysid: int, **kw) -> dict:
+        """The :class:`sitl.commander.vehicle.VehicleConfig` keywords of vehicle ``sysid``
+        in this world: ``kw`` with its drawn :class:`Effects` and true airframe (drawn
+        about ``true_params`` when one is given, e.g. a deliberate mass error), the
+        profile's parameters and IMU settings under the caller's (``params``, ``imu``)."""
         model = kw.get("model") or QuadParams()
-        eff, true = self.draw(seed, sysid, kw.pop("true_params", None) or model)
-        kw["params"] = {**self.params, **kw.get("params", {})}
-        kw["imu"] = {**self.imu(), **kw.get("imu", {})}
-        return VehicleConfig(sysid=sysid, effects=eff, true_params=None if true == model else true,
-                             **kw)
+        eff, true = self.draw(seed, sysid, kw.get("true_params") or model)
+        return {**kw, "sysid": sysid, "effects": eff, "true_params": None if true == model
+                else true, "params": {**self.params, **kw.get("params", {})},
+                "imu": {**self.imu(), **kw.get("imu", {})}}
 
-    def mocap(self, base=None):
-        """The profile's MOCAP settings over ``base`` (a :class:`sitl.world.MocapConfig`)."""
-        from sitl.world import MocapConfig
-
-        base = base or MocapConfig()
-        return replace(base, **{f.name: self.get("mocap", f.name) for f in fields(base)
-                                if f.name in SCHEMA["mocap"]})
+    def mocap(self) -> dict:
+        """The :class:`sitl.world.MocapConfig` keywords of this world."""
+        return {k: self.get("mocap", k) for k in SCHEMA["mocap"]}
 
     def imu(self) -> dict:
         """Keyword overrides for :class:`sitl.sensors.Imu`."""

@@ -277,3 +277,42 @@ def test_unknown_profile_name_lists_the_known_ones():
         load_profile("nope")
     assert load_profile(None) == Profile()
     assert parse_profile({"name": "x"}).name == "x"
+
+
+def test_cli_refuses_a_bad_profile_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    for cmd in (["demo"], ["sitl", "--duration", "1"]):
+        r = subprocess.run([sys.executable, "-m", "mavform", *cmd, "--profile", "nope"],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2, r.stderr
+        assert "--profile: no profile 'nope'" in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_sitl_world_of_a_profile_has_its_effects():
+    import argparse
+
+    from mavform.cli import sitl as cli_sitl
+
+    p = argparse.ArgumentParser()
+    cli_sitl.add_arguments(p)
+    w = cli_sitl.build_world(p.parse_args(["--vehicles", "2", "--profile", "lab"]))
+    af = w.fleet.af
+    assert af["aero_on"].tolist() == [1, 1] and af["ground_on"].tolist() == [1, 1]
+    assert not np.array_equal(af["kf_scale"][0], af["kf_scale"][1])
+    assert w.fleet.turb["on"].tolist() == [1, 1]
+    assert w.cfg.mocap.pos_noise == 0.001
+    assert all(v.params["MFM_CTRL_INT"] == 1 for v in w.vehicles)
+
+
+def test_demo_in_the_lab_profile(tmp_path):
+    import json
+
+    from mavform.sim.demo import DemoOptions, run_demo
+
+    s = run_demo(DemoOptions(plan="hover", profile="lab", duration=25.0, out=str(tmp_path),
+                             plots=False, workers=1))
+    assert json.loads((tmp_path / "manifest.json").read_text())["profile"] == "lab"
+    assert s["collisions"] == 0
+    assert 0.001 < s["follower_rms_m"] < 0.05

@@ -184,19 +184,21 @@ def check_args(args) -> dict:
 def build_world(args):
     params = check_args(args)
     from mavform.core.model import QuadParams
-    from sitl.world import World, WorldConfig, default_starts
+    from sitl.commander.vehicle import VehicleConfig
+    from sitl.world import MocapConfig, World, WorldConfig, default_starts
 
     model = QuadParams()
     true = model.with_(m=model.m * (1 + args.mass_error)) if args.mass_error else None
     starts = default_starts(args.vehicles)
     starts[: len(args.starts)] = args.starts
     kind = args.world
-    vcs = [kind.vehicle_config(args.seed, i + 1, start=starts[i], vision=args.vision,
-                               params=dict(params), model=model, true_params=true,
-                               geofence=getattr(args, "fence", None), battery_mah=args.battery_mah)
+    vcs = [VehicleConfig(**kind.vehicle(args.seed, i + 1, start=starts[i], vision=args.vision,
+                                        params=dict(params), model=model, true_params=true,
+                                        geofence=getattr(args, "fence", None),
+                                        battery_mah=args.battery_mah))
            for i in range(args.vehicles)]
     world = World(WorldConfig(n=args.vehicles, seed=args.seed, vision=args.vision, vehicles=vcs,
-                              mocap=kind.mocap()))
+                              mocap=MocapConfig(**kind.mocap())))
     if getattr(args, "key", None) is not None:
         for ap in world.autopilots:
             ap.enable_signing(args.key)

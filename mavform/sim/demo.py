@@ -57,7 +57,8 @@ class DemoOptions:
 
 def build(opts: DemoOptions):
     """(fleet, world, station configs) for the options; raises ValueError on bad input."""
-    from sitl.world import World, WorldConfig
+    from sitl.commander.vehicle import VehicleConfig
+    from sitl.world import MocapConfig, World, WorldConfig
 
     fleet, _ = _fleet(opts)
     from mavform.station.planning import preflight_fleet
@@ -85,14 +86,14 @@ def build(opts: DemoOptions):
             # 0.1 m outside the fleet's fence; no floor face (the estimate of a vehicle
             # descending on its IMU may read below the floor: that is no breach).
             fence = tuple((f.lo[i] - 0.1, f.hi[i] + (0.1 if i < 2 else 1.0)) for i in range(3))
-        vcs.append(world_kind.vehicle_config(opts.seed, v.system_id, start=starts[v.name],
-                                             vision="external", model=model, true_params=true,
-                                             params=dict(params), geofence=fence))
+        vcs.append(VehicleConfig(**world_kind.vehicle(
+            opts.seed, v.system_id, start=starts[v.name], vision="external", model=model,
+            true_params=true, params=dict(params), geofence=fence)))
     bodies = {v.system_id: v.body for v in fleet.vehicles}
     if sorted(bodies.values()) != list(range(1, len(bodies) + 1)) or \
             any(bodies[s] != s for s in bodies):
         raise ValueError("the simulator's MOCAP numbers rigid bodies by system id (body i = sysid i)")
-    mocap = world_kind.mocap()
+    mocap = MocapConfig(**world_kind.mocap())
     if opts.mocap_dropout:
         mocap.dropout = opts.mocap_dropout
     world = World(WorldConfig(n=len(vcs), seed=opts.seed, vision="external", vehicles=vcs,
