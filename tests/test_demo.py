@@ -133,3 +133,23 @@ def test_the_pair_flies_from_boot_as_stock_px4_rules_demand(tmp_path):
         ev = (tmp_path / f"{name}-events.csv").read_text()
         assert ev.index("global origin sent") < ev.index("preflight -> arming")
         assert "-> mission" in ev and "landing -> done" in ev
+
+
+def test_many_seeds_report_a_median_and_a_band(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "mavform", "demo", "--plan", "hover", "--profile",
+                        "lab", "--seeds", "3", "--duration", "15", "--no-plots", "--json",
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert [s["out"] for s in d["seeds"]] == [str(tmp_path / f"seed-{k}") for k in range(3)]
+    rms = sorted(s["follower_rms_m"] for s in d["seeds"])
+    assert len(set(rms)) == 3                           # each seed its own world
+    b = d["summary"]["follower_rms_m"]
+    assert b["median"] == rms[1] and rms[0] <= b["p5"] <= b["median"] <= b["p95"] <= rms[2]
+    assert d["summary"]["profile"] == "lab" and d["summary"]["collisions"] == 0
+    assert json.loads((tmp_path / "results.json").read_text())["summary"] == d["summary"]
+    for k in range(3):
+        assert (tmp_path / f"seed-{k}" / "manifest.json").exists()
+    r = subprocess.run([sys.executable, "-m", "mavform", "demo", "--seeds", "0"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--seeds must be >= 1" in r.stderr

@@ -36,6 +36,9 @@ def register(sub) -> None:
     p.add_argument("--mass-error", type=float, default=0.0, metavar="FRAC",
                    help="followers' real mass = model x (1 + FRAC), e.g. 0.1 (the paper's z offset)")
     p.add_argument("--seed", type=int, default=0, help="seed of every noise source")
+    p.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="fly N seeds (--seed, --seed + 1, ...) and report the median and the "
+                        "5-95 %% band of each figure; each seed's log in OUT/seed-K/")
     p.add_argument("--out", default="mavform-demo", metavar="DIR",
                    help="folder for the flight log, figures and results.json")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
@@ -57,6 +60,38 @@ def _fmt(v, unit="m"):
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "-"
     return f"{v:.3f} {unit}" if unit == "m" else f"{v:.2f} {unit}"
+
+
+def _seeds_report(res: dict, args, profile) -> int:
+    """Print a multi-seed demo's table (or its JSON); the exit code."""
+    from rich.console import Console
+    from rich.table import Table
+
+    s = res["summary"]
+    rc = 0 if s["collisions"] == 0 and not s["station_errors"] else 1
+    if args.json:
+        print(json.dumps(res, default=float))
+        return rc
+    t = Table(title=f"mavform demo: plan {args.fleet or args.plan}, world {profile.name}, "
+                    f"{s['seeds']} seeds from {s['first_seed']}")
+    for col in ("figure", "median", "5 %", "95 %"):
+        t.add_column(col, justify="left" if col == "figure" else "right")
+    for key, label in (("follower_rms_m", "follower RMS error vs leader + offset"),
+                       ("follower_std_m", "follower error standard deviation"),
+                       ("follower_p95_m", "follower p95 error"),
+                       ("z_mean_error_m", "follower mean z error"),
+                       ("lag_s", "follower lag behind the leader"),
+                       ("leader_rms_m", "leader RMS error vs its plan"),
+                       ("min_separation_m", "minimum separation")):
+        b = s[key]
+        unit = "s" if key.endswith("_s") else "m"
+        t.add_row(label, *(("-",) * 3 if b is None else
+                           (_fmt(b["median"], unit), _fmt(b["p5"], unit), _fmt(b["p95"], unit))))
+    t.add_row("collisions (all seeds)", str(s["collisions"]), "", "")
+    out = Console(file=sys.stdout)
+    out.print(t)
+    out.print(f"each seed's flight log in {s['out']}/seed-K/, the table in {s['out']}/results.json")
+    return rc
 
 
 def run(args) -> int:
@@ -97,6 +132,8 @@ def run(args) -> int:
                        workers=args.workers)
     if args.workers is not None and args.workers < 1:
         raise CliError(f"--workers must be >= 1, got {args.workers}", 2)
+    if args.seeds < 1:
+        raise CliError(f"--seeds must be >= 1, got {args.seeds}", 2)
     err = Console(stderr=True)
     from mavform.core import jit
     from sitl import fw
@@ -108,13 +145,20 @@ def run(args) -> int:
             fw.load()
     with Progress(TextColumn("[bold]flying[/]"), BarColumn(), TextColumn("{task.description}"),
                   TimeElapsedColumn(), console=err, transient=True, disable=args.json) as prog:
-        task = prog.add_task("", total=1.0)
+        task = prog.add_task("", total=float(args.seeds))
 
-        def progress(t, limit):
-            prog.update(task, completed=min(t / limit, 1.0), description=f"sim {t:5.1f} s")
+        def progress(k, t, limit):
+            seed = f"seed {args.seed + k} ({k + 1}/{args.seeds}), " if args.seeds > 1 else ""
+            prog.update(task, completed=k + min(t / limit, 1.0),
+                        description=f"{seed}sim {t:5.1f} s")
 
         try:
-            s = run_demo(opts, progress=progress)
+            if args.seeds > 1:
+                from mavform.sim.demo import run_seeds
+
+                return _seeds_report(run_seeds(opts, args.seeds, progress=progress), args,
+                                     profile)
+            s = run_demo(opts, progress=lambda t, lim: progress(0, t, lim))
         except OSError as exc:
             raise CliError(f"{exc.filename or args.out}: {exc.strerror}") from None
     rc = 0 if s["collisions"] == 0 and not s["station_errors"] else 1

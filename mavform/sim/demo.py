@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from mavform.analysis.metrics import analyse_folder
 from mavform.core.flightlog import VehicleLogWriter, write_manifest
 from mavform.core.model import QuadParams
@@ -244,6 +246,46 @@ def run_demo(opts: DemoOptions, progress: Callable[[float, float], None] | None 
                                                   "per_vehicle": res.per_vehicle}, indent=2,
                                                  default=float) + "\n")
     return summary
+
+
+#: The figures a multi-seed demo reports as a median and a 5-95 % band.
+SEED_FIGURES = ("follower_rms_m", "follower_std_m", "follower_p95_m", "z_mean_error_m", "lag_s",
+                "leader_rms_m", "min_separation_m")
+
+
+def run_seeds(opts: DemoOptions, seeds: int,
+              progress: Callable[[int, float, float], None] | None = None) -> dict:
+    """Fly the demo for ``seeds`` seeds (``opts.seed``, ``opts.seed + 1``, ...), each in
+    its own sub-folder of ``opts.out`` (figures for the first only). Returns
+    ``{"seeds": [summary per seed], "summary": {figure: {median, p5, p95}, collisions,
+    ...}}``, also written to ``opts.out/results.json``. ``progress(k, t, limit)``."""
+    from dataclasses import replace
+
+    if seeds < 1:
+        raise ValueError(f"seeds must be >= 1, got {seeds}")
+    out = Path(opts.out)
+    runs = []
+    for k in range(seeds):
+        o = replace(opts, seed=opts.seed + k, out=str(out / f"seed-{opts.seed + k}"),
+                    plots=opts.plots and k == 0)
+        runs.append(run_demo(o, progress=(lambda t, lim, k=k: progress(k, t, lim))
+                             if progress else None))
+    summary = {}
+    for key in SEED_FIGURES:
+        v = np.array([r[key] for r in runs if r.get(key) is not None], float)
+        v = v[np.isfinite(v)]
+        summary[key] = ({"median": float(np.median(v)), "p5": float(np.percentile(v, 5)),
+                         "p95": float(np.percentile(v, 95))} if v.size else None)
+    summary.update({"seeds": seeds, "first_seed": opts.seed,
+                    "collisions": sum(r["collisions"] for r in runs),
+                    "all_landed": all(r["all_landed"] for r in runs),
+                    "station_errors": {r["out"]: r["station_errors"] for r in runs
+                                       if r["station_errors"]},
+                    "profile": load_profile(opts.profile).name, "out": str(out)})
+    res = {"seeds": runs, "summary": summary}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(res, indent=2, default=float) + "\n")
+    return res
 
 
 def failsafe_events(sim) -> list[dict]:
