@@ -166,6 +166,22 @@ SCHEMA = {
 }
 
 
+#: The effects of an error budget: a name and the (section, key) pairs it switches on.
+EFFECTS = {
+    "drag": [("airframe", k) for k in ("rotor_drag", "parasitic_drag", "linear_drag")],
+    "ground effect": [("airframe", k) for k in ("ground_effect", "rotor_radius", "gear_height")],
+    # The air acts on the airframe only through its drag: the wind comes with it.
+    "wind and turbulence": [("wind", k) for k in SCHEMA["wind"]] + [
+        ("airframe", k) for k in ("rotor_drag", "parasitic_drag", "linear_drag")],
+    "motor scatter": [("motors", k) for k in ("kf_scatter", "km_scatter", "tau_scatter")],
+    "motor noise": [("motors", "speed_noise")],
+    "battery sag": [("motors", "battery_sag")],
+    "model mismatch": [("mismatch", k) for k in SCHEMA["mismatch"]],
+    "MOCAP": [("mocap", k) for k in SCHEMA["mocap"]],
+    "IMU bias walk": [("imu", "bias_walk")],
+}
+
+
 @dataclass
 class Profile:
     """A kind of world: the sections of :data:`SCHEMA`, as ``{section: {key: value}}``,
@@ -177,6 +193,21 @@ class Profile:
     values: dict = field(default_factory=dict)
     params: dict = field(default_factory=dict)
     station: dict = field(default_factory=dict)
+
+    def only(self, effect: str | None) -> "Profile":
+        """This profile with one effect of :data:`EFFECTS` (None: none) and everything
+        else ideal; its parameters and station settings (the controller) kept."""
+        keys = EFFECTS[effect] if effect is not None else []
+        vals: dict = {}
+        for sec, key in keys:
+            if key in self.values.get(sec, {}):
+                vals.setdefault(sec, {})[key] = self.values[sec][key]
+        return Profile(f"{self.name}: {effect or 'none'}", self.description, vals,
+                       dict(self.params), dict(self.station))
+
+    def has(self, effect: str) -> bool:
+        """True when this profile sets any key of ``effect`` (:data:`EFFECTS`)."""
+        return any(key in self.values.get(sec, {}) for sec, key in EFFECTS[effect])
 
     def get(self, section: str, key: str):
         return self.values.get(section, {}).get(key, SCHEMA[section][key][0])

@@ -153,3 +153,21 @@ def test_many_seeds_report_a_median_and_a_band(tmp_path):
     r = subprocess.run([sys.executable, "-m", "mavform", "demo", "--seeds", "0"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--seeds must be >= 1" in r.stderr
+
+
+def test_error_budget_switches_one_effect_on_at_a_time(tmp_path):
+    from mavform.sim.demo import run_budget
+    from sitl.disturbances import EFFECTS, load_profile
+
+    res = run_budget(DemoOptions(plan="hover", profile="lab", duration=12.0, out=str(tmp_path),
+                                 workers=1), seeds=1)
+    names = [r["effect"] for r in res["rows"]]
+    lab = load_profile("lab")
+    assert names == ["none", *[e for e in EFFECTS if lab.has(e)], "all"]
+    assert "wind and turbulence" in names and "drag" in names
+    rms = {r["effect"]: r["follower_rms_m"]["median"] for r in res["rows"]}
+    assert rms["wind and turbulence"] > rms["none"]          # the room's air moves it
+    assert (tmp_path / "error-budget.png").stat().st_size > 10000
+    assert json.loads((tmp_path / "budget.json").read_text())["rows"][0]["effect"] == "none"
+    only = lab.only("drag")
+    assert set(only.values) == {"airframe"} and only.params == lab.params

@@ -338,5 +338,32 @@ def _separation(sink: _Sink, flights, t0: list[float], min_separation: float | N
     sink.save(fig, "separation.png")
 
 
+def error_budget_figure(rows: Sequence[dict], path, title: str = "error budget",
+                        dpi: int = DPI) -> Path:
+    """Bars of the follower's RMS error with each effect alone (``rows`` from
+    :func:`mavform.sim.demo.run_budget`: median and, over seeds, the 5-95 % band)."""
+    plt = _plt()
+    names = [r["effect"] for r in rows]
+    med = np.array([r["follower_rms_m"]["median"] for r in rows]) * 100.0
+    lo = med - np.array([r["follower_rms_m"]["p5"] for r in rows]) * 100.0
+    hi = np.array([r["follower_rms_m"]["p95"] for r in rows]) * 100.0 - med
+    fig, ax = plt.subplots(figsize=(7.5, 0.45 * len(rows) + 1.5))
+    colors = ["0.6" if n in ("none", "all") else "tab:blue" for n in names]
+    y = np.arange(len(rows))[::-1]
+    ax.barh(y, med, xerr=np.vstack([lo, hi]), color=colors, capsize=3)
+    for yy, m, h in zip(y, med, hi):
+        ax.text(m + h, yy, f"  {m:.2f}", va="center", fontsize=8)
+    ax.set_xlim(0, float(np.max(med + hi)) * 1.15)
+    ax.set_yticks(y, names)
+    ax.set_xlabel("follower RMS error vs leader + offset (cm)")
+    ax.set_title(title)
+    ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def fmt_m(v: float) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"

@@ -27,6 +27,9 @@ def register(sub) -> None:
                    help="the world's disturbances: ideal (none), lab (an indoor MOCAP room: "
                         "drag, room air, motor scatter, mass error, 1 mm MOCAP), outdoor, or a "
                         "profile file (TOML; examples/profiles/)")
+    p.add_argument("--budget", action="store_true",
+                   help="the error budget of --profile: the flight with no effect, each effect "
+                        "alone and all, over --seeds seeds; a table and OUT/error-budget.png")
     p.add_argument("--fleet", metavar="FILE", help="fleet file (TOML): N vehicles and who follows whom")
     p.add_argument("--vehicles", type=int, default=2, metavar="N",
                    help="vehicles in a built-in V formation (2..5); 2 is the paper's pair")
@@ -60,6 +63,29 @@ def _fmt(v, unit="m"):
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "-"
     return f"{v:.3f} {unit}" if unit == "m" else f"{v:.2f} {unit}"
+
+
+def _budget_report(res: dict, args) -> int:
+    """Print an error budget's table (or its JSON); the exit code."""
+    from rich.console import Console
+    from rich.table import Table
+
+    rc = 0 if all(r["collisions"] == 0 for r in res["rows"]) else 1
+    if args.json:
+        print(json.dumps(res, default=float))
+        return rc
+    t = Table(title=f"error budget of the {res['profile']} world: plan {args.fleet or args.plan}, "
+                    f"{res['seeds']} seed(s)")
+    for col in ("effect alone", "follower RMS", "5-95 %", "p95 error", "mean z error"):
+        t.add_column(col, justify="left" if col == "effect alone" else "right")
+    for r in res["rows"]:
+        b = r["follower_rms_m"]
+        t.add_row(r["effect"], _fmt(b["median"]), f"{b['p5']:.3f}-{b['p95']:.3f} m",
+                  _fmt(r["follower_p95_m"]["median"]), _fmt(r["z_mean_error_m"]["median"]))
+    Console(file=sys.stdout).print(t)
+    if res.get("figure"):
+        Console(file=sys.stdout).print(f"figure: {res['figure']}")
+    return rc
 
 
 def _seeds_report(res: dict, args, profile) -> int:
@@ -145,7 +171,7 @@ def run(args) -> int:
             fw.load()
     with Progress(TextColumn("[bold]flying[/]"), BarColumn(), TextColumn("{task.description}"),
                   TimeElapsedColumn(), console=err, transient=True, disable=args.json) as prog:
-        task = prog.add_task("", total=float(args.seeds))
+        task = prog.add_task("", total=None if args.budget else float(args.seeds))
 
         def progress(k, t, limit):
             seed = f"seed {args.seed + k} ({k + 1}/{args.seeds}), " if args.seeds > 1 else ""
@@ -153,6 +179,15 @@ def run(args) -> int:
                         description=f"{seed}sim {t:5.1f} s")
 
         try:
+            if args.budget:
+                from mavform.sim.demo import run_budget
+
+                def budget_progress(effect, k, t, limit):
+                    prog.update(task, completed=k + min(t / limit, 1.0),
+                                description=f"{effect}: seed {args.seed + k}, sim {t:5.1f} s")
+
+                return _budget_report(run_budget(opts, args.seeds, progress=budget_progress),
+                                      args)
             if args.seeds > 1:
                 from mavform.sim.demo import run_seeds
 

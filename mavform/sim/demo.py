@@ -288,6 +288,41 @@ def run_seeds(opts: DemoOptions, seeds: int,
     return res
 
 
+def run_budget(opts: DemoOptions, seeds: int = 1,
+               progress: Callable[[str, int, float, float], None] | None = None) -> dict:
+    """The error budget of ``opts.profile``: the demo flown with no effect, with each
+    effect of the profile alone (:data:`sitl.disturbances.EFFECTS`) and with all, over
+    ``seeds`` seeds each; the controller (the profile's parameters) is the same in
+    every run. Writes ``error-budget.png`` and ``budget.json`` into ``opts.out``;
+    returns ``{"rows": [{"effect", "follower_rms_m": band, ...}], "profile"}``."""
+    from dataclasses import replace
+
+    from sitl.disturbances import EFFECTS
+
+    full = load_profile(opts.profile)
+    cases = [("none", full.only(None))]
+    cases += [(e, full.only(e)) for e in EFFECTS if full.has(e)]
+    cases.append(("all", full))
+    out = Path(opts.out)
+    rows = []
+    for k, (name, prof) in enumerate(cases):
+        o = replace(opts, profile=prof, out=str(out / f"{k:02d}-{name.replace(' ', '-')}"),
+                    plots=False)
+        r = run_seeds(o, seeds, progress=(lambda j, t, lim, name=name: progress(name, j, t, lim))
+                      if progress else None)["summary"]
+        rows.append({"effect": name, **{key: r[key] for key in SEED_FIGURES},
+                     "collisions": r["collisions"]})
+    res = {"profile": full.name, "seeds": seeds, "rows": rows}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "budget.json").write_text(json.dumps(res, indent=2, default=float) + "\n")
+    if opts.plots:
+        from mavform.analysis.plots import error_budget_figure
+
+        res["figure"] = str(error_budget_figure(rows, out / "error-budget.png",
+                                                title=f"error budget: {full.name}"))
+    return res
+
+
 def failsafe_events(sim) -> list[dict]:
     """Every failsafe of the flight, in time order: the stations' (cause and action)
     and the vehicles' own (their STATUSTEXT, :func:`~mavform.link.vehicle_failsafe`:
