@@ -224,7 +224,7 @@ def test_battery_sag_lowers_the_speed_of_a_fixed_command():
 # -------------------------------------------------------------------- profiles
 def test_builtin_profiles_load_and_draw_per_vehicle():
     names = sorted(p.stem for p in PROFILE_DIR.glob("*.toml"))
-    assert {"ideal", "lab", "outdoor"} <= set(names)
+    assert {"ideal", "lab", "outdoor", "paper"} <= set(names)
     for n in names:
         load_profile(n)
     ideal = load_profile("ideal")
@@ -316,3 +316,12 @@ def test_demo_in_the_lab_profile(tmp_path):
     assert json.loads((tmp_path / "manifest.json").read_text())["profile"] == "lab"
     assert s["collisions"] == 0
     assert 0.001 < s["follower_rms_m"] < 0.05
+
+
+def test_demo_in_the_paper_profile_chases_with_a_lag(tmp_path):
+    from mavform.sim.demo import DemoOptions, run_demo
+
+    s = run_demo(DemoOptions(plan="box", profile="paper", duration=40.0, out=str(tmp_path),
+                             plots=False, workers=1))
+    assert s["lag_s"] > 0.4                    # no feed-forward: the follower trails
+    assert s["follower_rms_m"] > 0.1 and s["collisions"] == 0

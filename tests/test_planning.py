@@ -632,3 +632,29 @@ def test_v5_flies_the_box_in_formation():
     assert "leader_lost" not in flags
     assert all(veh[v.name].p == pytest.approx([v.offset[0], v.offset[1], -1.0], abs=0.02)
                for v in fleet.vehicles if not v.is_leader)
+
+
+def test_the_papers_follower_takes_the_last_sample_as_it_comes():
+    """raw=True: no filter, no gate, no prediction, no feed-forward (the paper's planner)."""
+    f = FollowerPlanner(offset=(-1.0, 0.0, 0.0), raw=True, rejoin_speed=100.0, latency=0.1)
+    for k in range(10):
+        f.update_leader(0.02 * k, (0.01 * k, 0.0, -1.0), 0.0)
+    sp = f.step(0.2)
+    sp = f.step(0.22)
+    assert sp.pos == pytest.approx((0.09 - 1.0, 0.0, -1.0))
+    assert sp.vel == (0.0, 0.0, 0.0) and sp.acc == (0.0, 0.0, 0.0)
+    assert f.update_leader(0.22, (0.5, 0.0, -1.0))              # a 0.41 m jump: taken
+    assert f.step(0.24).pos == pytest.approx((-0.5, 0.0, -1.0))
+    assert not f.update_leader(0.22, (0.6, 0.0, -1.0))          # not newer: ignored
+    g = FollowerPlanner(offset=(-1.0, 0.0, 0.0))
+    for k in range(10):
+        g.update_leader(0.02 * k, (0.01 * k, 0.0, -1.0), 0.0)
+    assert not g.update_leader(0.22, (0.5, 0.0, -1.0))          # the filter gates it
+
+
+def test_station_follower_mode_is_checked():
+    from mavform.station.groundstation import StationConfig
+
+    assert StationConfig(role="follower", follower_mode="paper").follower_mode == "paper"
+    with pytest.raises(ValueError, match="follower_mode must be one of filtered, paper"):
+        StationConfig(role="follower", follower_mode="raw")

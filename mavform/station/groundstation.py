@@ -63,6 +63,7 @@ PHASES = ("connect", "preflight", "arming", "takeoff", "mission", "hold", "landi
 FLYING = ("takeoff", "mission", "hold")
 _ARMING_FLYING = ("arming",) + FLYING
 _ZERO3 = (0.0, 0.0, 0.0)
+FOLLOWER_MODES = ("filtered", "paper")
 _ACTION_TEXT = {"hold": "holding", "land": "landing", "log": "logged", "kill": "motors off"}
 
 
@@ -127,6 +128,10 @@ class StationConfig:
         (default); "default": leave every stream at the vehicle's own rate.
     pos_sigma, att_sigma : float
         MOCAP accuracy stated in the vision covariance (m, rad).
+    follower_mode : str
+        "filtered" (default: the leader through a Kalman filter, its velocity and
+        acceleration fed forward, shaped); "paper": the paper's follower, the leader's
+        last sample + offset with no filter, feed-forward or shaping.
     max_link_rtt : float
         MAVLink round trip (s, the least of the last three TIMESYNC exchanges, one
         every 0.5 s) above which the station lands: PX4 dates vision by its arrival, so half of it goes uncorrected
@@ -168,6 +173,7 @@ class StationConfig:
     pos_sigma: float = 0.001
     att_sigma: float = 0.005
     integral: bool | None = None
+    follower_mode: str = "filtered"
     max_link_rtt: float = 0.15
     vision_rate: float = 50.0
     origin: tuple = ml.DEFAULT_ORIGIN
@@ -193,6 +199,9 @@ class StationConfig:
             raise ValueError(f"takeoff_height must be > 0.2 m, got {self.takeoff_height!r}")
         if self.streams not in ("station", "default"):
             raise ValueError(f"streams must be 'station' or 'default', got {self.streams!r}")
+        if self.follower_mode not in FOLLOWER_MODES:
+            raise ValueError(f"follower_mode must be one of {', '.join(FOLLOWER_MODES)}, "
+                             f"got {self.follower_mode!r}")
         if self.on_other_lost not in ("hold", "ignore"):
             raise ValueError(f"on_other_lost must be 'hold' or 'ignore', got {self.on_other_lost!r}")
         for name in ("max_link_rtt", "vision_rate", "mocap_timeout", "mocap_land_after",
@@ -299,7 +308,8 @@ class GroundStation:
         if cfg.role == "follower":
             self.planner = planning.FollowerPlanner(offset=cfg.offset,
                                                     offset_frame=cfg.offset_frame,
-                                                    timeout=cfg.other_timeout)
+                                                    timeout=cfg.other_timeout,
+                                                    raw=cfg.follower_mode == "paper")
         self._planning = planning
         self._mission_t0 = None
         self._start = None
@@ -916,8 +926,12 @@ class GroundStation:
                 self._failsafe("leader_lost", "leader lost in MOCAP", "hold")
             return
         self.desired = sp.pos
-        self.shaper.set_target(t, sp.pos, sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
-        self._fly_shaped(t)
+        if cfg.follower_mode == "paper":
+            # The paper's planner: the leader's last sample + offset, as it comes.
+            self._send_setpoint(sp.pos, None, None, sp.yaw, filtered=True)
+        else:
+            self.shaper.set_target(t, sp.pos, sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
+            self._fly_shaped(t)
         self._watch_leader(t)
 
     def _watch_leader(self, t: float) -> None:

@@ -499,6 +499,9 @@ class FollowerPlanner:
         frame (x forward, y right, z down) with ``offset_frame="heading"``.
     offset_frame : {"world", "heading"}
     feedforward, accel_feedforward : bool
+    raw : bool
+        The paper's follower: every sample taken as it comes (no filter, no gate, no
+        prediction, no feed-forward): the setpoint is the last leader sample + offset.
     latency : float
         Extra prediction horizon (s), >= 0.
     timeout : float
@@ -527,7 +530,7 @@ class FollowerPlanner:
     """
 
     def __init__(self, offset: Sequence[float] = (-1.0, 0.0, 0.0), offset_frame: str = "world",
-                 *, feedforward: bool = True, accel_feedforward: bool = True,
+                 *, feedforward: bool = True, accel_feedforward: bool = True, raw: bool = False,
                  latency: float = 0.0, timeout: float = 0.5, yaw: float | None = None,
                  meas_sigma: float = 0.002, jerk_psd: float = 5.0, gate: float = 0.05,
                  gate_sigma: float = 5.0, max_rejects: int = 3, rejoin_speed: float = 0.5,
@@ -537,7 +540,8 @@ class FollowerPlanner:
         if offset_frame not in OFFSET_FRAMES:
             raise ValueError(f"offset_frame must be 'world' or 'heading', got {offset_frame!r}")
         self.offset_frame = offset_frame
-        self.feedforward = bool(feedforward)
+        self.raw = bool(raw)
+        self.feedforward = bool(feedforward) and not self.raw
         self.accel_feedforward = bool(accel_feedforward)
         self.latency = _check_pos(latency, "latency", "s", strict=False)
         self.timeout = _check_pos(timeout, "timeout", "s")
@@ -581,6 +585,13 @@ class FollowerPlanner:
         if z is None or not math.isfinite(t):
             return False
         kf = self._kf
+        if self.raw:
+            if kf.X is not None and t <= kf.t:
+                return False
+            kf.init(t, z)                      # the last sample, standing still
+            self.accepted += 1
+            self._update_yaw(t, yaw, reset=True)
+            return True
         if kf.X is None or t - kf.t > self.timeout:
             kf.init(t, z)
             self._rejected.clear()
