@@ -4,28 +4,6 @@ All produce :class:`~mavform.core.frames.MocapFrame` in NED with capture times; 
 :mod:`mavform.mocap.sources`. ``mavform mocap`` publishes them on a bus.
 """
 
-from mavform.mocap.sources import (
-    AXES,
-    BODY_AXES,
-    MOTIONCAPTURE_SYSTEMS,
-    FrameRecorder,
-    MocapSource,
-    MocapSourceError,
-    MotionCaptureSource,
-    ReplayFormatError,
-    ReplaySource,
-    SimulatedSource,
-    axes_matrix,
-    body_axes_matrix,
-    body_correction,
-    filter_bodies,
-    read_frame_log,
-    to_ned,
-)
-
-__all__ = [
-    "AXES", "BODY_AXES", "MOTIONCAPTURE_SYSTEMS", "FrameRecorder", "MocapSource", "MocapSourceError",
-    "MotionCaptureSource", "ReplayFormatError", "ReplaySource", "SimulatedSource",
-    "axes_matrix", "body_axes_matrix", "body_correction", "filter_bodies", "read_frame_log",
-    "to_ned",
-]
+# The public names are those of ``sources.__all__``, listed there once.
+from mavform.mocap.sources import *  # noqa: F403
+from mavform.mocap.sources import __all__  # noqa: F401
