@@ -103,7 +103,8 @@ async def abort(why: str) -> None:
 
 
 def parse_args(argv=None):
-    from mavform.cli.companion import _ints, _vec
+    from mavform.cli import ints
+    from mavform.cli.companion import _vec
 
     p = common.script_parser(__doc__, "MAVLink URL, used by MAVSDK and then by the companion")
     p.add_argument("--output", choices=("motors", "rates"), default="rates",
@@ -116,7 +117,7 @@ def parse_args(argv=None):
                    help="seconds of companion control before landing")
     p.add_argument("--gains", metavar="FILE", help="gain file (default: the paper's)")
     p.add_argument("--integral", action="store_true", help="LQR with integral action")
-    p.add_argument("--cpu", type=_ints, metavar="N", help="pin the 1 kHz loop to these CPUs")
+    p.add_argument("--cpu", type=ints, metavar="N", help="pin the 1 kHz loop to these CPUs")
     p.add_argument("--fifo", type=int, metavar="PRIO", help="SCHED_FIFO priority of the loop")
     p.add_argument("--timeout", type=float, default=10.0, metavar="S")
     p.add_argument("--quiet", action="store_true")

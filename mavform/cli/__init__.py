@@ -42,6 +42,14 @@ def floats(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
 
 
+def ints(text: str) -> list[int]:
+    """argparse type: comma-separated integers."""
+    try:
+        return [int(v) for v in text.split(",") if v.strip() != ""]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
 def add_command(sub, name: str, *, func, help: str, description: str, aliases=(),
                 **defaults) -> argparse.ArgumentParser:
     """The parser of sub-command ``name``: ``help`` is its line in ``mavform --help``,

@@ -42,7 +42,7 @@ import time
 from array import array
 from dataclasses import dataclass, field
 
-from mavform.cli import CliError, add_command, floats
+from mavform.cli import CliError, add_command, floats, ints
 
 #: MAVLink ids used here.
 _HEARTBEAT, _ATTITUDE, _LOCAL_POSITION_NED, _PARAM_VALUE = 0, 30, 32, 22
@@ -99,7 +99,7 @@ class CompanionConfig:
     shaping: bool = True
     trim_streams: bool = True            # stop the streams we do not use on our link
     busy_wait_us: float = 300.0
-    cpus: tuple | None = None
+    cpus: list | None = None
     fifo: int | None = None
     settle_tol: float = 0.05
     bus: str | None = None               # mqtt://... : reference and fleet commands
@@ -981,14 +981,6 @@ def _vec(n_min: int, n_max: int):
     return parse
 
 
-def _ints(text: str) -> tuple:
-    try:
-        return tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected comma-separated integers, got {text!r}") from None
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", default="udpin://0.0.0.0:14540", metavar="URL",
                    help="MAVLink URL of the autopilot: udpin://HOST:PORT, udpout://HOST:PORT, "
@@ -1057,7 +1049,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="track the raw target (no velocity/acceleration-limited reference)")
     p.add_argument("--busy-wait", dest="busy_wait_us", type=float, default=300.0, metavar="US",
                    help="busy-wait tail before each deadline (us)")
-    p.add_argument("--cpu", dest="cpus", type=_ints, metavar="N[,N]",
+    p.add_argument("--cpu", dest="cpus", type=ints, metavar="N[,N]",
                    help="pin the control loop to these CPUs")
     p.add_argument("--fifo", type=int, metavar="PRIO",
                    help="SCHED_FIFO priority of the loop (needs root or CAP_SYS_NICE)")

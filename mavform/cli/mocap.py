@@ -23,14 +23,7 @@ import logging
 import math
 import time
 
-from mavform.cli import CliError, add_command
-
-
-def _ints(text: str) -> list[int]:
-    try:
-        return [int(v) for v in text.split(",") if v.strip() != ""]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+from mavform.cli import CliError, add_command, ints
 
 
 def _body_map(text: str) -> dict[str, int]:
@@ -64,7 +57,7 @@ def register(sub) -> None:
     p.add_argument("--bus", default="mqtt://127.0.0.1:1883", metavar="URL",
                    help="mqtt://HOST:PORT, or inproc for a dry run (nothing leaves the process)")
     p.add_argument("--fleet", default="default", help="fleet name (second level of the MQTT topics)")
-    p.add_argument("--bodies", type=_ints, metavar="ID,ID", help="publish only these body ids")
+    p.add_argument("--bodies", type=ints, metavar="ID,ID", help="publish only these body ids")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--speed", type=float, default=1.0, help="replay speed factor")
     p.add_argument("--loop", action="store_true", help="replay: start again at the end")
