@@ -1,9 +1,12 @@
 """The ``mavform`` command line: one sub-command per job.
 
 Each sub-command lives in its own module that provides ``register(subparsers)``,
-which makes its parser with :func:`add_command` (giving the ``func`` that runs it). Errors the user can fix (bad flags, bad
-files, unreachable peers) are raised as :class:`CliError` or ``ValueError`` and
-printed as one line, with a non-zero exit and no traceback.
+which makes its parser with :func:`add_command` (giving the ``func`` that runs it).
+Options several sub-commands share are declared here once (``add_seed``,
+``add_duration``, ``add_inject``, ``add_signing_key``), each with the check of its
+value (``check_duration``, ``parse_faults``, ``signing_key``). Errors the user can
+fix (bad flags, bad files, unreachable peers) are raised as :class:`CliError` or
+``ValueError`` and printed as one line, with a non-zero exit and no traceback.
 """
 
 from __future__ import annotations
@@ -48,6 +51,66 @@ def ints(text: str) -> list[int]:
         return [int(v) for v in text.split(",") if v.strip() != ""]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+# -- Options several sub-commands share: the flag, its type, metavar and default once,
+# -- here; the help a command passes says what the option does there.
+
+
+def add_seed(p: argparse.ArgumentParser) -> None:
+    """``--seed N``: the simulator's noise."""
+    p.add_argument("--seed", type=int, default=0, help="seed of every noise source")
+
+
+def add_duration(p: argparse.ArgumentParser, help: str) -> None:
+    """``--duration S``, none by default; :func:`check_duration` refuses S <= 0."""
+    p.add_argument("--duration", type=float, metavar="S", help=help)
+
+
+def check_duration(seconds: float | None) -> None:
+    if seconds is not None and not seconds > 0:
+        raise CliError(f"--duration must be > 0 s, got {seconds}", 2)
+
+
+def add_inject(p: argparse.ArgumentParser, help: str) -> None:
+    """``--inject KIND:KEY=VALUE,...`` (repeatable); :func:`parse_faults` reads them."""
+    p.add_argument("--inject", action="append", default=[], metavar="KIND:KEY=VALUE,...",
+                   help=help)
+
+
+def parse_faults(texts) -> list:
+    """The ``--inject`` faults as :class:`mavform.sim.faults.FaultSpec`; a bad one is a
+    CliError (exit 2)."""
+    from mavform.sim.faults import parse_fault
+
+    faults = []
+    for text in texts or ():
+        try:
+            faults.append(parse_fault(text))
+        except ValueError as exc:
+            raise CliError(f"--inject: {exc}", 2) from None
+    return faults
+
+
+def add_signing_key(p: argparse.ArgumentParser, what: str) -> None:
+    """``--signing-key FILE``: MAVLink 2 signing; ``what`` ends the help's first clause
+    (what the command signs and refuses); :func:`signing_key` loads the key."""
+    p.add_argument("--signing-key", metavar="FILE",
+                   help=f"MAVLink 2 signing with this 32-byte key{what} (make one: "
+                        "head -c 32 /dev/urandom > FILE, or python -m mavform.link --new-key FILE)")
+
+
+def signing_key(path: str | None) -> bytes | None:
+    """The key in the ``--signing-key`` file, None without one; an unreadable or
+    malformed file is a CliError (exit 2)."""
+    if not path:
+        return None
+    from mavform.link import load_signing_key
+
+    try:
+        return load_signing_key(path)
+    except ValueError as exc:
+        raise CliError(f"--signing-key: {exc}", 2) from None
 
 
 def add_command(sub, name: str, *, func, help: str, description: str, aliases=(),

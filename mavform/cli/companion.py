@@ -42,6 +42,7 @@ import time
 from array import array
 from dataclasses import dataclass, field
 
+from mavform import cli
 from mavform.cli import CliError, add_command, floats, ints
 
 #: MAVLink ids used here.
@@ -985,16 +986,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", default="udpin://0.0.0.0:14540", metavar="URL",
                    help="MAVLink URL of the autopilot: udpin://HOST:PORT, udpout://HOST:PORT, "
                         "serial:///dev/ttyS1:921600")
-    p.add_argument("--signing-key", metavar="FILE",
-                   help="sign every message with this MAVLink 2 key (32-byte file; make one "
-                        "with python -m mavform.link --new-key FILE)")
+    cli.add_signing_key(p, ": every message sent is signed, unsigned or wrongly signed autopilot "
+                           "messages are refused")
     p.add_argument("--output", choices=("motors", "rates"), default="motors",
                    help="motors: SET_ACTUATOR_CONTROL_TARGET (mu/200; the simulator, PX4 <= 1.13); "
                         "rates: SET_ATTITUDE_TARGET body rates + thrust (stock PX4 >= 1.14)")
     p.add_argument("--gains", metavar="FILE", help="gain file (mavform gains --out); default the "
                                                     "paper's design")
     p.add_argument("--integral", action="store_true", help="LQR with integral action (15 states)")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of control")
+    cli.add_duration(p, "stop after S seconds of control")
     p.add_argument("--hold", type=_vec(3, 4), metavar="X,Y,Z[,YAW]",
                    help="fly to and hold this point (NED m, yaw deg) instead of following the "
                         "POSITION_TARGET_LOCAL_NED the autopilot echoes")

@@ -7,7 +7,8 @@ import json
 import math
 import sys
 
-from mavform.cli import add_command
+from mavform import cli
+from mavform.cli import CliError, add_command
 
 
 def register(sub) -> None:
@@ -26,21 +27,17 @@ def register(sub) -> None:
     p.add_argument("--fleet", metavar="FILE", help="fleet file (TOML): N vehicles and who follows whom")
     p.add_argument("--vehicles", type=int, default=2, metavar="N",
                    help="vehicles in a built-in V formation (2..5); 2 is the paper's pair")
-    p.add_argument("--duration", type=float, metavar="S",
-                   help="stop after S simulated seconds (default: when every vehicle has landed)")
+    cli.add_duration(p, "stop after S simulated seconds (default: when every vehicle has landed)")
     p.add_argument("--integral", action="store_true", help="on-board LQR with integral action")
     p.add_argument("--mass-error", type=float, default=0.0, metavar="FRAC",
                    help="followers' real mass = model x (1 + FRAC), e.g. 0.1 (the paper's z offset)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every noise source")
+    cli.add_seed(p)
     p.add_argument("--out", default="mavform-demo", metavar="DIR",
                    help="folder for the flight log, figures and results.json")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
-    p.add_argument("--inject", action="append", default=[], metavar="KIND:KEY=VALUE,...",
-                   help="inject a fault (repeatable), e.g. mocap_drop:body=2,at=20,for=1.5 or "
-                        "station_kill:station=follower,at=20; kinds and keys: docs/safety.md")
-    p.add_argument("--signing-key", metavar="FILE",
-                   help="MAVLink 2 signing with this 32-byte key on every link "
-                        "(make one: head -c 32 /dev/urandom > FILE)")
+    cli.add_inject(p, "inject a fault (repeatable), e.g. mocap_drop:body=2,at=20,for=1.5 or "
+                      "station_kill:station=follower,at=20; kinds and keys: docs/safety.md")
+    cli.add_signing_key(p, " on every link")
     p.add_argument("--no-deadman", action="store_true",
                    help="no fleet-commander heartbeat (the stations' dead-man timer)")
     p.add_argument("--workers", type=int, metavar="N",
@@ -60,26 +57,11 @@ def run(args) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
-    from mavform.cli import CliError
     from mavform.sim.demo import DemoOptions, run_demo
 
-    if args.duration is not None and not args.duration > 0:
-        raise CliError(f"--duration must be > 0 s, got {args.duration}", 2)
-    from mavform.sim.faults import parse_fault
-
-    for text in args.inject:
-        try:
-            parse_fault(text)
-        except ValueError as exc:
-            raise CliError(f"--inject: {exc}", 2) from None
-    key = None
-    if args.signing_key:
-        from mavform.link import load_signing_key
-
-        try:
-            key = load_signing_key(args.signing_key)
-        except ValueError as exc:
-            raise CliError(f"--signing-key: {exc}", 2) from None
+    cli.check_duration(args.duration)
+    cli.parse_faults(args.inject)            # refused here; run_demo parses them again
+    key = cli.signing_key(args.signing_key)
     opts = DemoOptions(plan=args.plan, fleet=args.fleet, vehicles=args.vehicles,
                        duration=args.duration, integral=args.integral, mass_error=args.mass_error,
                        seed=args.seed, out=args.out, plots=not args.no_plots,

@@ -23,6 +23,7 @@ import logging
 import math
 import time
 
+from mavform import cli
 from mavform.cli import CliError, add_command, ints
 
 
@@ -58,7 +59,7 @@ def register(sub) -> None:
                    help="mqtt://HOST:PORT, or inproc for a dry run (nothing leaves the process)")
     p.add_argument("--fleet", default="default", help="fleet name (second level of the MQTT topics)")
     p.add_argument("--bodies", type=ints, metavar="ID,ID", help="publish only these body ids")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    cli.add_duration(p, "stop after S seconds")
     p.add_argument("--speed", type=float, default=1.0, help="replay speed factor")
     p.add_argument("--loop", action="store_true", help="replay: start again at the end")
     p.add_argument("--axes", default="z-up", choices=["z-up", "y-up", "enu", "ned"],

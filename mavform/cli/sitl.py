@@ -10,6 +10,7 @@ import signal
 import sys
 import time
 
+from mavform import cli
 from mavform.cli import CliError, add_command
 
 
@@ -18,8 +19,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="number of vehicles (system ids 1..N)")
     p.add_argument("--speed", type=float, default=1.0, metavar="F",
                    help="run F times faster than real time (as PX4_SIM_SPEED_FACTOR)")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S simulated seconds")
-    p.add_argument("--seed", type=int, default=0, help="seed of every noise source")
+    cli.add_duration(p, "stop after S simulated seconds")
+    cli.add_seed(p)
     p.add_argument("--vision", choices=("internal", "external"), default="internal",
                    help="position source: the vehicle's own sensor (fly with no ground station), "
                         "or only the VISION_POSITION_ESTIMATE/ODOMETRY it receives (MOCAP-only PX4)")
@@ -45,14 +46,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="publish the simulated MOCAP (rigid body i = vehicle sysid i, 50 Hz, "
                         "capture times in UNIX seconds) onto this bus, e.g. mqtt://127.0.0.1:1883")
     p.add_argument("--fleet-name", default="default", help="bus namespace (topic prefix)")
-    p.add_argument("--inject", action="append", default=[], metavar="KIND:KEY=VALUE,...",
-                   help="inject a vehicle-side fault at a simulated time (repeatable): mocap_*, "
-                        "link_loss/delay/cut, motor_weak, gust, mass, battery; e.g. "
-                        "link_cut:vehicle=2,at=30,for=3 (docs/safety.md)")
-    p.add_argument("--signing-key", metavar="FILE",
-                   help="MAVLink 2 signing with this 32-byte key: every frame sent is signed, "
-                        "unsigned or wrongly signed commands and setpoints are refused "
-                        "(make one: head -c 32 /dev/urandom > FILE)")
+    cli.add_inject(p, "inject a vehicle-side fault at a simulated time (repeatable): mocap_*, "
+                      "link_loss/delay/cut, motor_weak, gust, mass, battery; e.g. "
+                      "link_cut:vehicle=2,at=30,for=3 (docs/safety.md)")
+    cli.add_signing_key(p, ": every frame sent is signed, unsigned or wrongly signed commands "
+                           "and setpoints are refused")
     p.add_argument("--geofence", metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
                    help="a geofence box (NED m) for every vehicle; a breach triggers GF_ACTION "
                         "(GF_MAX_HOR_DIST / GF_MAX_VER_DIST work too, with --param)")
@@ -100,8 +98,7 @@ def check_args(args) -> dict:
         raise CliError(f"--vehicles must be in 1..250, got {args.vehicles}", 2)
     if not 0 < args.speed < math.inf:
         raise CliError(f"--speed must be a finite number > 0, got {args.speed}", 2)
-    if args.duration is not None and not args.duration > 0:
-        raise CliError(f"--duration must be > 0 s, got {args.duration}", 2)
+    cli.check_duration(args.duration)
     if not -0.5 < args.mass_error < 1.0:
         raise CliError(f"--mass-error must be in (-0.5, 1), got {args.mass_error}", 2)
     if args.seed < 0:
@@ -142,22 +139,8 @@ def check_args(args) -> dict:
     if len(starts) > n:
         raise CliError(f"{len(starts)} --start positions for {n} vehicle(s)", 2)
     args.starts = starts
-    from mavform.sim.faults import parse_fault
-
-    args.faults = []
-    for text in getattr(args, "inject", []) or []:
-        try:
-            args.faults.append(parse_fault(text))
-        except ValueError as exc:
-            raise CliError(f"--inject: {exc}", 2) from None
-    args.key = None
-    if getattr(args, "signing_key", None):
-        from mavform.link import load_signing_key
-
-        try:
-            args.key = load_signing_key(args.signing_key)
-        except ValueError as exc:
-            raise CliError(f"--signing-key: {exc}", 2) from None
+    args.faults = cli.parse_faults(getattr(args, "inject", None))
+    args.key = cli.signing_key(getattr(args, "signing_key", None))
     args.fence = None
     if getattr(args, "geofence", None):
         try:

@@ -24,6 +24,7 @@ import signal
 import time
 from pathlib import Path
 
+from mavform import cli
 from mavform.cli import CliError, add_command, floats
 
 
@@ -49,12 +50,11 @@ def add_common(p: argparse.ArgumentParser, role: str) -> None:
     p.add_argument("--log", default="mavform-logs", metavar="DIR", help="flight-log folder")
     p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
                    help="give up when the vehicle or MOCAP is not heard within S seconds")
-    p.add_argument("--duration", type=float, metavar="S", help="land after S seconds at the latest")
+    cli.add_duration(p, "land after S seconds at the latest")
     p.add_argument("--pos-sigma", type=float, default=0.001, metavar="M",
                    help="MOCAP position accuracy stated in the vision covariance")
-    p.add_argument("--signing-key", metavar="FILE",
-                   help="MAVLink 2 signing with this 32-byte key (the vehicle's); unsigned or "
-                        "wrongly signed vehicle messages are refused")
+    cli.add_signing_key(p, " (the vehicle's); unsigned or wrongly signed vehicle messages are "
+                           "refused")
     p.add_argument("--deadman", type=float, metavar="S",
                    help="hold, then land, when the fleet commander's heartbeat (once heard) is "
                         "silent for S seconds")
@@ -179,12 +179,7 @@ def _open_link(args):
     ``--signing-key`` if given."""
     from mavform import link as ml
 
-    key = None
-    if args.signing_key:
-        try:
-            key = ml.load_signing_key(args.signing_key)
-        except ValueError as exc:
-            raise CliError(f"--signing-key: {exc}", 2) from None
+    key = cli.signing_key(args.signing_key)
     try:
         conn = ml.open_link(args.connect)
     except ValueError as exc:
