@@ -40,7 +40,7 @@ import struct
 import sys
 import time
 from array import array
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 from mavform import cli
 from mavform.cli import CliError, add_command, floats, ints
@@ -983,12 +983,13 @@ def _vec(n_min: int, n_max: int):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--connect", default="udpin://0.0.0.0:14540", metavar="URL",
+    d = CompanionConfig()                # the defaults, declared once: in the config
+    p.add_argument("--connect", default=d.connect, metavar="URL",
                    help="MAVLink URL of the autopilot: udpin://HOST:PORT, udpout://HOST:PORT, "
                         "serial:///dev/ttyS1:921600")
     cli.add_signing_key(p, ": every message sent is signed, unsigned or wrongly signed autopilot "
                            "messages are refused")
-    p.add_argument("--output", choices=("motors", "rates"), default="motors",
+    p.add_argument("--output", choices=("motors", "rates"), default=d.output,
                    help="motors: SET_ACTUATOR_CONTROL_TARGET (mu/200; the simulator, PX4 <= 1.13); "
                         "rates: SET_ATTITUDE_TARGET body rates + thrust (stock PX4 >= 1.14)")
     p.add_argument("--gains", metavar="FILE", help="gain file (mavform gains --out); default the "
@@ -1005,37 +1006,37 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bus", metavar="URL",
                    help="mavform bus (mqtt://HOST:PORT): fleet commands (land_all, hold_all, "
                         "resume) and --follow/--publish")
-    p.add_argument("--fleet", default="default", help="bus fleet name (topic prefix)")
+    p.add_argument("--fleet", default=d.fleet, help="bus fleet name (topic prefix)")
     p.add_argument("--follow", metavar="NAME",
                    help="reference: this vehicle's state on the bus plus --offset (the "
                         "formation follower; works on stock PX4 with --output rates)")
-    p.add_argument("--offset", type=_vec(3, 3), default=(0.0, 0.0, 0.0), metavar="DX,DY,DZ",
+    p.add_argument("--offset", type=_vec(3, 3), default=d.offset, metavar="DX,DY,DZ",
                    help="--follow: offset from the followed vehicle (NED m)")
     p.add_argument("--publish", metavar="NAME",
                    help="publish this vehicle's state on the bus under NAME (20 Hz)")
     p.add_argument("--takeoff", action="store_true",
                    help="arm, take off to the --hold height (or --takeoff-alt), then OFFBOARD")
-    p.add_argument("--takeoff-alt", type=float, default=1.0, metavar="M",
+    p.add_argument("--takeoff-alt", type=float, default=d.takeoff_alt, metavar="M",
                    help="takeoff height above home without --hold (m)")
     p.add_argument("--offboard", action="store_true",
                    help="switch the vehicle to OFFBOARD (default: wait for the pilot/GCS to)")
-    p.add_argument("--on-exit", choices=("hold", "land", "none"), default="land",
+    p.add_argument("--on-exit", choices=("hold", "land", "none"), default=d.on_exit,
                    help="what the vehicle is told when the companion stops (land: and wait "
                         "for the disarm; hold needs a global position on a MOCAP-only PX4)")
     p.add_argument("--target-system", type=int, metavar="ID",
                    help="the autopilot's system id (default: the first one heard)")
-    p.add_argument("--connect-timeout", type=float, default=5.0, metavar="S")
-    p.add_argument("--stream-timeout", type=float, default=2.0, metavar="S",
+    p.add_argument("--connect-timeout", type=float, default=d.connect_timeout, metavar="S")
+    p.add_argument("--stream-timeout", type=float, default=d.stream_timeout, metavar="S",
                    help="wait this long for the state streams")
-    p.add_argument("--state-timeout", type=float, default=0.1, metavar="S",
+    p.add_argument("--state-timeout", type=float, default=d.state_timeout, metavar="S",
                    help="stop (and hold) when the state is older than this in flight")
-    p.add_argument("--state-rate", type=float, default=500.0, metavar="HZ",
+    p.add_argument("--state-rate", type=float, default=d.state_rate, metavar="HZ",
                    help="rate asked for ODOMETRY and HIGHRES_IMU (SET_MESSAGE_INTERVAL)")
-    p.add_argument("--rate", dest="rate_hz", type=float, default=1000.0, metavar="HZ",
+    p.add_argument("--rate", dest="rate_hz", type=float, default=d.rate_hz, metavar="HZ",
                    help="control loop rate")
     p.add_argument("--send-rate", type=float, metavar="HZ",
                    help="send commands at this rate (default: every control tick)")
-    p.add_argument("--predict", choices=("imu", "constant", "hold"), default="imu",
+    p.add_argument("--predict", choices=("imu", "constant", "hold"), default=d.predict,
                    help="state prediction between samples")
     p.add_argument("--hover-thrust", type=float, metavar="F",
                    help="rates: normalised hover thrust (default MPC_THR_HOVER if the "
@@ -1047,13 +1048,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "companion does not read, restore them at exit)")
     p.add_argument("--no-shaping", action="store_true",
                    help="track the raw target (no velocity/acceleration-limited reference)")
-    p.add_argument("--busy-wait", dest="busy_wait_us", type=float, default=300.0, metavar="US",
+    p.add_argument("--busy-wait", dest="busy_wait_us", type=float, default=d.busy_wait_us,
+                   metavar="US",
                    help="busy-wait tail before each deadline (us)")
     p.add_argument("--cpu", dest="cpus", type=ints, metavar="N[,N]",
                    help="pin the control loop to these CPUs")
     p.add_argument("--fifo", type=int, metavar="PRIO",
                    help="SCHED_FIFO priority of the loop (needs root or CAP_SYS_NICE)")
-    p.add_argument("--settle-tol", type=float, default=0.05, metavar="M",
+    p.add_argument("--settle-tol", type=float, default=d.settle_tol, metavar="M",
                    help="error band for the settling time in the summary")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument("--json", action="store_true",
@@ -1076,20 +1078,12 @@ def register(sub) -> None:
 
 
 def config_from_args(args) -> CompanionConfig:
-    return CompanionConfig(
-        connect=args.connect, output=args.output, gains=args.gains, integral=args.integral,
-        duration=args.duration, hold=args.hold, step=args.step, step_at=args.step_at,
-        takeoff=args.takeoff, offboard=args.offboard, takeoff_alt=args.takeoff_alt,
-        on_exit=args.on_exit, wait_landed=args.on_exit == "land", target_system=args.target_system,
-        connect_timeout=args.connect_timeout, stream_timeout=args.stream_timeout,
-        state_timeout=args.state_timeout, state_rate=args.state_rate, rate_hz=args.rate_hz,
-        send_rate=args.send_rate, predict=args.predict, hover_thrust=args.hover_thrust,
-        force_motors=args.force_motors, shaping=not args.no_shaping,
-        trim_streams=not args.keep_streams,
-        busy_wait_us=args.busy_wait_us, cpus=args.cpus, fifo=args.fifo,
-        settle_tol=args.settle_tol, bus=args.bus, fleet=args.fleet, follow=args.follow,
-        offset=args.offset, publish=args.publish, quiet=args.quiet,
-        signing_key=args.signing_key)
+    """The config of the parsed flags: each field from the flag of its name, and the three
+    a flag implies."""
+    flags = {f.name: getattr(args, f.name) for f in fields(CompanionConfig)
+             if hasattr(args, f.name)}
+    return CompanionConfig(**flags, wait_landed=args.on_exit == "land",
+                           shaping=not args.no_shaping, trim_streams=not args.keep_streams)
 
 
 def run(args) -> int:
