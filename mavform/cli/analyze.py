@@ -19,6 +19,16 @@ from pathlib import Path
 from mavform.cli import CliError, add_command
 
 
+def _add_logs(p, nargs: str, help: str) -> None:
+    """The LOG folders, how to read them, and --json: what analyze and export share."""
+    p.add_argument("logs", nargs=nargs, metavar="LOG", help=help)
+    p.add_argument("--join", action="store_true",
+                   help="the LOG folders are parts of ONE flight (one per ground station)")
+    p.add_argument("--allow-truncated", action="store_true",
+                   help="drop an incomplete last CSV row (a station killed mid-write)")
+    p.add_argument("--json", action="store_true", help="print only one JSON object on stdout")
+
+
 def register(sub) -> None:
     p = add_command(
         sub, "analyze", func=run_analyze,
@@ -32,12 +42,8 @@ def register(sub) -> None:
             "figures (squared-error histogram, error vs time, position vs desired) and the "
             "tracks and separation of every vehicle as PNG into --out. A follower's error is "
             "against its leader + offset, a leader's against its own desired point."))
-    p.add_argument("logs", nargs="*", metavar="LOG",
-                   help="flight-log folder(s); several = several flights, overlaid")
     p.add_argument("--compare", nargs=2, metavar=("A", "B"),
                    help="overlay two flights and print every number's difference B - A")
-    p.add_argument("--join", action="store_true",
-                   help="the LOG folders are parts of ONE flight (one per ground station)")
     p.add_argument("--out", default="mavform-analysis", metavar="DIR", help="folder for the PNGs")
     p.add_argument("--no-plots", action="store_true", help="numbers only, no figures")
     p.add_argument("--dpi", type=int, default=110, help="figure resolution (pixels per inch)")
@@ -46,9 +52,7 @@ def register(sub) -> None:
     p.add_argument("--settle", type=float, default=0.0, metavar="S",
                    help="ignore the first S seconds of the mission in the numbers")
     p.add_argument("--mcap", metavar="FILE", help="also export the flight to this MCAP file")
-    p.add_argument("--allow-truncated", action="store_true",
-                   help="drop an incomplete last CSV row (a station killed mid-write)")
-    p.add_argument("--json", action="store_true", help="print only one JSON object on stdout")
+    _add_logs(p, "*", "flight-log folder(s); several = several flights, overlaid")
 
     e = add_command(
         sub, "export", func=run_export,
@@ -58,14 +62,8 @@ def register(sub) -> None:
             "true pose, desired point, setpoint, error, status (phase, mode, latency) and "
             "events, Foxglove-ready (foxglove.PoseInFrame, foxglove.Log, /tf). Needs the "
             "optional mcap package (pip install mcap)."))
-    e.add_argument("logs", nargs="+", metavar="LOG",
-                   help="flight-log folder (several only with --join)")
     e.add_argument("-o", "--out", metavar="FILE", help="the .mcap file (default LOG/flight.mcap)")
-    e.add_argument("--join", action="store_true",
-                   help="the LOG folders are parts of ONE flight (one per ground station)")
-    e.add_argument("--allow-truncated", action="store_true",
-                   help="drop an incomplete last CSV row (a station killed mid-write)")
-    e.add_argument("--json", action="store_true", help="print only one JSON object on stdout")
+    _add_logs(e, "+", "flight-log folder (several only with --join)")
 
 
 # -- loading ---------------------------------------------------------------------------------
