@@ -27,8 +27,30 @@ from pathlib import Path
 from mavform import cli
 from mavform.cli import CliError, add_command, floats
 
+#: The two station commands: role (the command's name), its line in ``mavform --help``
+#: and its description.
+STATIONS = (
+    ("leader", "ground station of the leader: MOCAP -> vision, waypoint plan -> setpoints",
+     "Ground station of the leader drone (the paper's 'UAV' = body 1, 'obstacle' = body 2). "
+     "Forwards its rigid body from MOCAP to the vehicle as VISION_POSITION_ESTIMATE, arms, "
+     "takes off in OFFBOARD, flies the plan with shaped setpoints (position, velocity and "
+     "acceleration feed-forward), lands and disarms."),
+    ("follower", "ground station of a follower: leader's body + offset -> setpoints",
+     "Ground station of a follower drone (own body 2, leader body 1 by default): flies the "
+     "leader's filtered MOCAP track plus an offset (default 1 m behind), with the leader's "
+     "velocity fed forward, a separation filter and a geofence; lands when the leader lands "
+     "and holds its place if the leader is lost."),
+)
 
-def add_common(p: argparse.ArgumentParser, role: str) -> None:
+
+def register(sub) -> None:
+    for role, help, description in STATIONS:
+        p = add_command(sub, role, func=run, role=role, help=help, description=description)
+        add_arguments(p, role)
+
+
+def add_arguments(p: argparse.ArgumentParser, role: str) -> None:
+    """The options of the ``role`` station: most shared, defaults by role, then its own."""
     own, other = (1, 2) if role == "leader" else (2, 1)
     p.add_argument("--connect", default=f"udpin://127.0.0.1:{14540 if role == 'leader' else 14541}",
                    metavar="URL", help="MAVLink URL of the vehicle (udpin://HOST:PORT, "
@@ -64,34 +86,15 @@ def add_common(p: argparse.ArgumentParser, role: str) -> None:
     p.add_argument("--quiet", action="store_true",
                    help="no live status on the terminal (failsafes are still printed)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at exit")
-
-
-def register(sub) -> None:
-    lp = add_command(
-        sub, "leader", func=run, role="leader",
-        help="ground station of the leader: MOCAP -> vision, waypoint plan -> setpoints",
-        description=(
-            "Ground station of the leader drone (the paper's 'UAV' = body 1, 'obstacle' = body 2). "
-            "Forwards its rigid body from MOCAP to the vehicle as VISION_POSITION_ESTIMATE, arms, "
-            "takes off in OFFBOARD, flies the plan with shaped setpoints (position, velocity and "
-            "acceleration feed-forward), lands and disarms."))
-    add_common(lp, "leader")
-    lp.add_argument("--plan", default="box", help="hover, box or a plan file (TOML)")
-    fp = add_command(
-        sub, "follower", func=run, role="follower",
-        help="ground station of a follower: leader's body + offset -> setpoints",
-        description=(
-            "Ground station of a follower drone (own body 2, leader body 1 by default): flies the "
-            "leader's filtered MOCAP track plus an offset (default 1 m behind), with the leader's "
-            "velocity fed forward, a separation filter and a geofence; lands when the leader lands "
-            "and holds its place if the leader is lost."))
-    add_common(fp, "follower")
-    fp.add_argument("--offset", type=floats, default=[-1.0, 0.0, 0.0], metavar="X,Y,Z",
-                    help="desired = leader + offset (NED m)")
-    fp.add_argument("--offset-frame", choices=("world", "heading"), default="world",
-                    help="offset in the world frame or rotating with the leader's heading")
-    fp.add_argument("--leader-name", default="leader", help="the leader station's name on the bus")
-    fp.add_argument("--plan", help="the leader's plan, to check the offset path before flight")
+    if role == "leader":
+        p.add_argument("--plan", default="box", help="hover, box or a plan file (TOML)")
+        return
+    p.add_argument("--offset", type=floats, default=[-1.0, 0.0, 0.0], metavar="X,Y,Z",
+                   help="desired = leader + offset (NED m)")
+    p.add_argument("--offset-frame", choices=("world", "heading"), default="world",
+                   help="offset in the world frame or rotating with the leader's heading")
+    p.add_argument("--leader-name", default="leader", help="the leader station's name on the bus")
+    p.add_argument("--plan", help="the leader's plan, to check the offset path before flight")
 
 
 def _station_overrides(args) -> dict:
