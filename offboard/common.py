@@ -17,9 +17,10 @@ safety path in one place:
   (it has no global position; MAVSDK's ``health_all_ok`` would wait forever).
 * :func:`arm_and_takeoff` arms the way such a PX4 allows: a setpoint, OFFBOARD,
   arm, then a climb in OFFBOARD (never AUTO.TAKEOFF, never arming in Hold).
-* :func:`script_parser`, :func:`open_vehicle`, :func:`land_and_release` and
-  :func:`abort_vehicle` are the one-vehicle scripts' shared frame: the parser with
-  ``--connect``, connect + plugins + readiness, the landing at the end, the abort.
+* :func:`script_parser`, :func:`add_link_arguments`, :func:`open_vehicle`,
+  :func:`land_and_release` and :func:`abort_vehicle` are the one-vehicle scripts'
+  shared frame: the parser with ``--connect``, then ``--timeout`` and
+  ``--signing-key``, connect + plugins + readiness, the landing at the end, the abort.
 """
 
 from __future__ import annotations
@@ -50,6 +51,14 @@ def say(name: str, text: str) -> None:
 
 #: Signing relays started by :func:`connect`, by vehicle URL (see :func:`release_link`).
 RELAYS: dict = {}
+
+
+def add_link_arguments(p) -> None:
+    """What :func:`open_vehicle` (and :func:`connect`) read besides ``--connect``:
+    ``--timeout S`` and ``--signing-key FILE``."""
+    p.add_argument("--timeout", type=float, default=10.0, metavar="S",
+                   help="connection timeout (s); readiness waits 3x this")
+    add_signing_argument(p)
 
 
 def add_signing_argument(p) -> None:

@@ -119,10 +119,9 @@ def parse_args(argv=None):
     p.add_argument("--integral", action="store_true", help="LQR with integral action")
     p.add_argument("--cpu", type=ints, metavar="N", help="pin the 1 kHz loop to these CPUs")
     p.add_argument("--fifo", type=int, metavar="PRIO", help="SCHED_FIFO priority of the loop")
-    p.add_argument("--timeout", type=float, default=10.0, metavar="S")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--json", action="store_true", help="print the companion's summary on stdout")
-    common.add_signing_argument(p)
+    common.add_link_arguments(p)
     args = p.parse_args(argv)
     if not 0.3 <= args.altitude <= 10:
         p.error(f"--altitude must be in [0.3, 10] m, got {args.altitude}")

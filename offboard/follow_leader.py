@@ -219,11 +219,10 @@ def parse_args(argv=None):
     p.add_argument("--yaw", type=float, default=0.0, metavar="DEG", help="follower heading")
     p.add_argument("--min-separation", type=float, default=0.6, metavar="M")
     p.add_argument("--rate", type=float, default=20.0, metavar="HZ", help="setpoint rate")
-    p.add_argument("--timeout", type=float, default=10.0, metavar="S")
     p.add_argument("--sim-speed", type=float, default=1.0, metavar="F",
                    help="the simulator's --speed (plan and follower clocks run F x wall time)")
     p.add_argument("--json", action="store_true", help="print the follower's error summary")
-    common.add_signing_argument(p)
+    common.add_link_arguments(p)
     args = p.parse_args(argv)
     if args.leader == args.follower:
         p.error("--leader and --follower must be different connections")

@@ -63,11 +63,9 @@ def parse_args(argv=None):
     p.add_argument("--hover", type=float, default=10.0, metavar="S", help="hover time (s)")
     p.add_argument("--max-error", type=float, default=0.5, metavar="M",
                    help="land at once if the hover error exceeds this (m)")
-    p.add_argument("--timeout", type=float, default=10.0, metavar="S",
-                   help="connection timeout (s); readiness waits 3x this")
     p.add_argument("--sim-speed", type=float, default=1.0, metavar="F",
                    help="the simulator's --speed (the hover lasts --hover simulated seconds)")
-    common.add_signing_argument(p)
+    common.add_link_arguments(p)
     args = p.parse_args(argv)
     if not 0.2 <= args.altitude <= 10.0:
         p.error(f"--altitude must be in [0.2, 10] m, got {args.altitude}")
