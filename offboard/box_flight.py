@@ -109,15 +109,12 @@ def parse_args(argv=None):
     p.add_argument("--plan", default="box", metavar="NAME|FILE",
                    help="built-in plan (box, hover) or a plan file (TOML)")
     p.add_argument("--half", action="store_true", help="only the first four waypoints")
-    p.add_argument("--rate", type=float, default=20.0, metavar="HZ",
-                   help="setpoint rate (PX4 needs > 2 Hz; 20-50 Hz is usual)")
-    p.add_argument("--sim-speed", type=float, default=1.0, metavar="F",
-                   help="the simulator's --speed: the plan runs F times faster than wall time")
+    common.add_setpoint_rate(p)
+    common.add_sim_speed(p, "the plan runs F times faster than wall time")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     common.add_link_arguments(p)
     args = p.parse_args(argv)
-    if not 2.0 < args.rate <= 100.0:
-        p.error(f"--rate must be in (2, 100] Hz, got {args.rate}")
+    common.check_setpoint_rate(p, args)
     return args
 
 

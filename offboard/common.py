@@ -61,6 +61,23 @@ def add_link_arguments(p) -> None:
     add_signing_argument(p)
 
 
+def add_setpoint_rate(p) -> None:
+    """``--rate HZ``, the offboard setpoint stream; :func:`check_setpoint_rate` checks it."""
+    p.add_argument("--rate", type=float, default=20.0, metavar="HZ",
+                   help="setpoint rate (PX4 needs > 2 Hz; 20-50 Hz is usual)")
+
+
+def check_setpoint_rate(p, args) -> None:
+    if not 2.0 < args.rate <= 100.0:
+        p.error(f"--rate must be in (2, 100] Hz, got {args.rate}")
+
+
+def add_sim_speed(p, effect: str) -> None:
+    """``--sim-speed F`` for :class:`PlanClock`; ``effect`` says what it speeds up."""
+    p.add_argument("--sim-speed", type=float, default=1.0, metavar="F",
+                   help=f"the simulator's --speed ({effect})")
+
+
 def add_signing_argument(p) -> None:
     """The ``--signing-key FILE`` flag every script has."""
     p.add_argument("--signing-key", metavar="FILE",

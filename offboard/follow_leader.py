@@ -218,16 +218,14 @@ def parse_args(argv=None):
                    help="follower takeoff height (m)")
     p.add_argument("--yaw", type=float, default=0.0, metavar="DEG", help="follower heading")
     p.add_argument("--min-separation", type=float, default=0.6, metavar="M")
-    p.add_argument("--rate", type=float, default=20.0, metavar="HZ", help="setpoint rate")
-    p.add_argument("--sim-speed", type=float, default=1.0, metavar="F",
-                   help="the simulator's --speed (plan and follower clocks run F x wall time)")
+    common.add_setpoint_rate(p)
+    common.add_sim_speed(p, "plan and follower clocks run F x wall time")
     p.add_argument("--json", action="store_true", help="print the follower's error summary")
     common.add_link_arguments(p)
     args = p.parse_args(argv)
     if args.leader == args.follower:
         p.error("--leader and --follower must be different connections")
-    if not 2.0 < args.rate <= 100.0:
-        p.error(f"--rate must be in (2, 100] Hz, got {args.rate}")
+    common.check_setpoint_rate(p, args)
     STATE["leader_plan"] = args.leader_plan
     return args
 

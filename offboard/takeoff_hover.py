@@ -63,8 +63,7 @@ def parse_args(argv=None):
     p.add_argument("--hover", type=float, default=10.0, metavar="S", help="hover time (s)")
     p.add_argument("--max-error", type=float, default=0.5, metavar="M",
                    help="land at once if the hover error exceeds this (m)")
-    p.add_argument("--sim-speed", type=float, default=1.0, metavar="F",
-                   help="the simulator's --speed (the hover lasts --hover simulated seconds)")
+    common.add_sim_speed(p, "the hover lasts --hover simulated seconds")
     common.add_link_arguments(p)
     args = p.parse_args(argv)
     if not 0.2 <= args.altitude <= 10.0:
