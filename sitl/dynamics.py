@@ -1,11 +1,9 @@
-"""Rigid-body quadrotor dynamics at 1 kHz: the Python view of one airframe row.
+"""Rigid-body quadrotor dynamics at 1 kHz: :class:`Quad`, the Python view of one
+airframe row, which a test, a tool or a :class:`sitl.commander.vehicle.Vehicle` holds.
 
-The physics (fixed-step RK4 on a unit quaternion, exact first-order motor lag,
-Eq. 4's forces, drag, the floor z = 0) is :mod:`sitl.fw.physics`, written once and
-run compiled by the vehicle step; :class:`Quad` is the object a test, a tool or a
-:class:`sitl.commander.vehicle.Vehicle` holds to read and push one airframe. NED world, FRD
-body, quaternion body to NED ``(w, x, y, z)``; :attr:`Quad.state` is the 12-state of
-Eq. 6 with ZYX Euler angles.
+The physics (RK4 on a unit quaternion, exact first-order motor lag, Eq. 4's forces,
+drag, the floor z = 0) is :mod:`sitl.fw.physics`. NED world, FRD body, quaternion
+body to NED ``(w, x, y, z)``; :attr:`Quad.state` is Eq. 6's 12-state, ZYX Euler angles.
 """
 
 from __future__ import annotations
@@ -99,7 +97,6 @@ class Quad(jit.Row):
                                                             p.l, p.g)
         r["alpha"], r["beta"] = p.alpha, p.beta
 
-    # -- views ----------------------------------------------------------------
     @property
     def euler(self) -> tuple[float, float, float]:
         """(yaw, pitch, roll) in rad."""
@@ -126,11 +123,6 @@ class Quad(jit.Row):
         self.set_state([*position, yaw, 0, 0, 0, 0, 0, 0, 0, 0])
         self.sigma = self.params.hover_sigma
         self.on_ground = False
-
-    def forces(self, sigma: Sequence[float]) -> tuple[float, float, float, float]:
-        """(tau1, tau2, tau3, thrust) from spin rates (rad/s), Eq. 4 with thrust_scale."""
-        s = [float(v) for v in sigma]
-        return tuple(float(v) for v in jit.call(physics.forces, self._arg, self._i, *s))
 
     def step(self, sigma_cmd: Sequence[float], dt: float = 0.001) -> None:
         """Advance by ``dt`` (s) with commanded rotor spin rates (rad/s, 4)."""

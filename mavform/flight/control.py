@@ -45,38 +45,22 @@ GATE_AXES = {"x": 0, "y": 1, "z": 2, "norm": -1}
 
 def _diag_weights(name: str, values, n: int) -> np.ndarray:
     arr = np.asarray(values, dtype=float)
-    if arr.ndim == 2:
-        if arr.shape != (n, n):
-            raise ValueError(f"{name} must be {n}x{n}, got shape {arr.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"{name} must be finite")
-        if not np.allclose(arr, arr.T):
-            raise ValueError(f"{name} must be symmetric")
-        return arr
-    if arr.shape != (n,):
+    if arr.ndim == 2 and arr.shape != (n, n):
+        raise ValueError(f"{name} must be {n}x{n}, got shape {arr.shape}")
+    if arr.ndim != 2 and arr.shape != (n,):
         raise ValueError(f"{name} must have {n} diagonal weights, got {arr.size}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite, got {list(arr)}")
-    return np.diag(arr)
+        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+    if arr.ndim == 2 and not np.allclose(arr, arr.T):
+        raise ValueError(f"{name} must be symmetric")
+    return arr if arr.ndim == 2 else np.diag(arr)
 
 
 def design_lqr(A, B, Q, R) -> np.ndarray:
-    """Continuous-time LQR gain ``K`` (u = -K x) with python-control.
-
-    Parameters
-    ----------
-    A : array_like, shape (n, n)
-    B : array_like, shape (n, m)
-    Q : array_like, shape (n, n) or (n,) diagonal; positive semi-definite
-    R : array_like, shape (m, m) or (m,) diagonal; positive definite
-
-    Raises
-    ------
-    ValueError
-        Naming the offending field: wrong size, NaN, a Q that is not positive
-        semi-definite, an R that is not positive definite, or a pair (A, B) that
-        is not stabilisable.
-    """
+    """Continuous-time LQR gain ``K`` (u = -K x) with python-control: ``A`` (n, n),
+    ``B`` (n, m), ``Q`` (n, n) or its n diagonal weights (positive semi-definite),
+    ``R`` (m, m) or m diagonal weights (positive definite). ValueError naming the
+    offending field: wrong size, NaN, Q or R not definite, (A, B) not stabilisable."""
     A = np.asarray(A, dtype=float)
     B = np.asarray(B, dtype=float)
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
@@ -98,9 +82,8 @@ def design_lqr(A, B, Q, R) -> np.ndarray:
         if lam.real >= -1e-9:
             M = np.hstack([A - lam * np.eye(n), B])
             if np.linalg.matrix_rank(M, tol=1e-9) < n:
-                raise ValueError(
-                    f"(A, B) is not stabilisable: the mode at {lam:.3g} is uncontrollable"
-                )
+                raise ValueError(f"(A, B) is not stabilisable: the mode at {lam:.3g} is "
+                                 "uncontrollable")
     import control as ct  # python-control (and its scipy/matplotlib imports) only when designing
 
     try:
@@ -122,36 +105,23 @@ def integral_model(A, B):
 
 @dataclass
 class GainSet:
-    """A designed gain matrix with the weights and model it came from.
+    """A designed gain matrix with the weights and model it came from."""
 
-    Attributes
-    ----------
-    K : ndarray, shape (4, 12) or (4, 15)
-        SI units; columns in the order of :data:`mavform.core.model.STATE_NAMES`
-        followed, with integral action, by :data:`mavform.core.model.INTEGRAL_NAMES`.
-    Q, R : tuple of float
-        Diagonal weights used.
-    integral : bool
-    params : QuadParams
-        The model the gains were designed for.
-    name : str
-        Free label (e.g. the vehicle it was tuned for).
-    """
-
+    #: (4, 12), or (4, 15) with integral action; SI units, columns in the order of
+    #: :data:`mavform.core.model.STATE_NAMES` (then :data:`~mavform.core.model.INTEGRAL_NAMES`).
     K: np.ndarray
-    Q: tuple
+    Q: tuple                  # the diagonal weights used
     R: tuple
     integral: bool = False
-    params: QuadParams = field(default_factory=QuadParams)
-    name: str = "default"
+    params: QuadParams = field(default_factory=QuadParams)    # the model designed for
+    name: str = "default"     # a free label (e.g. the vehicle it was tuned for)
 
     def __post_init__(self) -> None:
         self.K = np.asarray(self.K, dtype=float)
         n = 15 if self.integral else 12
         if self.K.shape != (4, n):
-            raise ValueError(
-                f"K must be 4x{n} for integral={self.integral}, got shape {self.K.shape}"
-            )
+            raise ValueError(f"K must be 4x{n} for integral={self.integral}, "
+                             f"got shape {self.K.shape}")
         if not np.all(np.isfinite(self.K)):
             raise ValueError("K must be finite")
 
@@ -190,19 +160,11 @@ class GainSet:
             K = np.asarray(d["K"], dtype=float)
         except (TypeError, ValueError):
             raise ValueError(f"{source}: 'K' must be a matrix of numbers") from None
-        n = 15 if integral else 12
-        if K.shape != (4, n):
-            raise ValueError(f"{source}: 'K' must be 4x{n} (integral={integral}), got {K.shape}")
         params = QuadParams.from_dict(d["params"]) if "params" in d else QuadParams()
         try:
-            return cls(
-                K=K,
-                Q=tuple(float(q) for q in d.get("Q", ())),
-                R=tuple(float(r) for r in d.get("R", ())),
-                integral=integral,
-                params=params,
-                name=str(d.get("name", "default")),
-            )
+            return cls(K=K, Q=tuple(float(q) for q in d.get("Q", ())),
+                       R=tuple(float(r) for r in d.get("R", ())), integral=integral,
+                       params=params, name=str(d.get("name", "default")))
         except ValueError as exc:
             raise ValueError(f"{source}: {exc}") from None
 
@@ -221,36 +183,15 @@ class GainSet:
         return cls.from_dict(d, source=str(path))
 
 
-def design_gains(
-    params: QuadParams = QuadParams(),
-    q: Sequence[float] | None = None,
-    r: Sequence[float] | None = None,
-    integral: bool = False,
-    name: str = "default",
-) -> GainSet:
-    """Design the paper's LQR (or its 15-state integral variant) about hover.
-
-    Parameters
-    ----------
-    q : 12 (or 15 with ``integral``) diagonal weights; default the paper's Q,
-        extended by :data:`DEFAULT_Q_INTEGRAL` for the integral states.
-    r : 4 diagonal weights; default the paper's R.
-    """
-    n = 15 if integral else 12
-    if q is None:
-        q = PAPER_Q + (DEFAULT_Q_INTEGRAL if integral else ())
-    if r is None:
-        r = PAPER_R
-    q = tuple(float(v) for v in q)
-    r = tuple(float(v) for v in r)
-    if len(q) != n:
-        raise ValueError(f"Q must have {n} diagonal weights (integral={integral}), got {len(q)}")
-    if len(r) != 4:
-        raise ValueError(f"R must have 4 diagonal weights, got {len(r)}")
-    if any(v < 0 for v in q):
-        raise ValueError("Q must be positive semi-definite (no negative weights)")
-    if any(v <= 0 for v in r):
-        raise ValueError("R must be positive definite (all weights > 0)")
+def design_gains(params: QuadParams = QuadParams(), q: Sequence[float] | None = None,
+                 r: Sequence[float] | None = None, integral: bool = False,
+                 name: str = "default") -> GainSet:
+    """Design the paper's LQR (or its 15-state integral variant) about hover: ``q``, 12
+    (15 with ``integral``) diagonal weights, default the paper's Q (extended by
+    :data:`DEFAULT_Q_INTEGRAL`); ``r``, 4, default the paper's R."""
+    q = tuple(float(v) for v in (PAPER_Q + (DEFAULT_Q_INTEGRAL if integral else ())
+                                 if q is None else q))
+    r = tuple(float(v) for v in (PAPER_R if r is None else r))
     K = _design_cached(params, q, r, integral).copy()
     return GainSet(K=K, Q=q, R=r, integral=integral, params=params, name=name)
 
@@ -272,20 +213,17 @@ class Mixer(jit.Row):
     """Torques and thrust to integer motor commands, and back.
 
     ``u -> s = mix^-1 u`` (squared spin rates), ``sigma = sqrt(s)``,
-    ``mu = round((sigma - beta) / alpha)`` clamped to ``[mu_min, mu_max]`` (Eq. 12, 13).
-    When the request does not fit the motors, roll/pitch torque is kept first
-    (thrust is moved to make room, then the torque is scaled), yaw torque second:
-    the vehicle keeps its attitude authority while saturated.
+    ``mu = round((sigma - beta) / alpha)`` clamped to ``[mu_min, mu_max]`` (Eq. 12, 13);
+    saturated, roll/pitch torque is kept first, yaw second
+    (:func:`mavform.flight.stages.spin_squared`).
 
     One integer count of all four motors is ~0.11 N of thrust, which the paper's
     z gain (2.77 N/m) turns into a +-2 cm dead band in height. With ``dither``
     (default) the rounding residual of each motor is carried to the next step
     (first-order error diffusion): at 1 kHz, behind a 20 ms motor lag, the mean
     spin rate is then the requested one and the dead band vanishes. ``dither=False``
-    rounds each step on its own, as the paper did.
-
-    The arithmetic is :func:`mavform.flight.stages.mixer_commands`; this object is a view
-    over one :data:`mavform.flight.stages.CTRL` row (shared with its :class:`LQRController`).
+    rounds each step on its own, as the paper did. A view over one
+    :data:`mavform.flight.stages.CTRL` row (shared with its :class:`LQRController`).
     """
 
     DTYPE = flight.CTRL
@@ -304,10 +242,6 @@ class Mixer(jit.Row):
         r["res"] = 0.0
         r["mix_sat"] = 0
 
-    @property
-    def dither(self) -> bool:
-        return bool(self._a["dither"][self._i])
-
     def spin_squared(self, u: Sequence[float]) -> list[float]:
         """Squared spin rates ``s`` (rad^2/s^2) for ``u`` after desaturation."""
         return [float(v) for v in jit.call(flight.spin_squared, self._arg, self._i, *_floats(u, 4))]
@@ -316,10 +250,6 @@ class Mixer(jit.Row):
         """Integer motor commands ``mu`` in ``[mu_min, mu_max]`` for ``u``."""
         jit.call(flight.mixer_commands, self._arg, self._i, *_floats(u, 4))
         return self._a["mu"][self._i].tolist()
-
-    def reset(self) -> None:
-        """Forget the dither residuals."""
-        self._a["res"][self._i] = 0.0
 
     def sigma_of(self, mu: Sequence[float]) -> list[float]:
         """Inverse map for the simulator: motor command -> spin rate (rad/s)."""
@@ -341,18 +271,10 @@ def _floats(v, n: int) -> list[float]:
 
 @dataclass
 class IntegralConfig:
-    """The paper's gated trapezoidal integrator, made configurable.
-
-    Attributes
-    ----------
-    gate_axis : str
-        Which error opens the gate: "x", "y", "z" (the paper) or "norm" (3-D).
-    gate_threshold : float
-        The integrator runs while |error on gate_axis| < threshold (m), and is
-        reset to zero outside (the paper: 0.25 m on z).
-    limit : float
-        Bound on each integral state (m s), a second guard against wind-up.
-    """
+    """The paper's gated trapezoidal integrator, made configurable: it runs while the
+    error on ``gate_axis`` ("x", "y", "z" as the paper, or "norm": 3-D) is below
+    ``gate_threshold`` (m; the paper 0.25 m on z) and is reset to zero outside; each
+    integral state is bounded by ``limit`` (m s), a second guard against wind-up."""
 
     gate_axis: str = "z"
     gate_threshold: float = 0.25
@@ -383,12 +305,10 @@ class Reference:
 
     def check(self) -> None:
         """Raise ValueError naming the first non-finite field."""
-        for name in ("pos", "vel", "acc"):
-            if not all(math.isfinite(v) for v in getattr(self, name)):
-                raise ValueError(f"reference.{name} must be finite, got {getattr(self, name)}")
-        for name in ("yaw", "yaw_rate"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"reference.{name} must be finite, got {getattr(self, name)}")
+        for name in self.__slots__:
+            v = getattr(self, name)
+            if not all(math.isfinite(x) for x in (v if name in ("pos", "vel", "acc") else (v,))):
+                raise ValueError(f"reference.{name} must be finite, got {v}")
 
     def __repr__(self) -> str:
         return (f"Reference(pos={self.pos}, vel={self.vel}, acc={self.acc}, "
@@ -401,28 +321,13 @@ class LQRController(jit.Row):
     Errors are expressed in the heading frame (rotated by the current yaw), so
     the gains designed at yaw = 0 hold at any heading; the yaw error is wrapped
     to [-pi, pi). Acceleration feed-forward sets the attitude and thrust trim;
-    the thrust is divided by the tilt so height holds while the vehicle leans.
-    The arithmetic is :func:`mavform.flight.stages.lqr_step` (the same code the
-    simulator's firmware runs compiled); this object is a view over one
-    :data:`mavform.flight.stages.CTRL` row.
+    with ``tilt_compensation`` the thrust is divided by cos(roll) cos(pitch) so
+    height holds while the vehicle leans (:func:`mavform.flight.stages.lqr_control`).
 
-    Parameters
-    ----------
-    gains : GainSet
-        4x12, or 4x15 for integral action.
-    params : QuadParams, optional
-        The model the controller believes in (mass for the thrust trim, mixer
-        constants); default the gain set's.
-    dt : float
-        Step period (s), 0.001 for 1 kHz.
-    integral : IntegralConfig, optional
-        Gate and limit of the integrator (only with a 15-state gain set).
-    tilt_compensation : bool
-        Divide thrust by cos(roll) cos(pitch).
-    dither : bool
-        Error-diffusion rounding of the motor commands (see :class:`Mixer`).
-    array, row :
-        The control record array and row to live in (default: its own).
+    ``gains`` 4x12, or 4x15 with the integrator of ``integral``; ``params`` the model
+    the controller believes in (mass for the thrust trim, mixer; default the gain
+    set's); ``dt`` the step period (s); ``dither`` see :class:`Mixer`; ``array``,
+    ``row`` the :data:`mavform.flight.stages.CTRL` row to live in (default its own).
     """
 
     DTYPE = flight.CTRL
@@ -434,14 +339,11 @@ class LQRController(jit.Row):
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be > 0 s, got {dt!r}")
         self._bind(array, row)
-        self.gains = gains
         self.params = params or gains.params
         self.dt = float(dt)
         self.mixer = Mixer(self.params, dither=dither, array=self._a, row=self._i)
         self.integral_cfg = integral or IntegralConfig()
-        self.has_integral = gains.integral
-        self.tilt_compensation = tilt_compensation
-        self.configure(gains, self.integral_cfg)
+        self.configure(gains)
         self._mu = self._span("mu", 4)
         self._u = self._span("u", 4)
         p = self.params
@@ -455,7 +357,6 @@ class LQRController(jit.Row):
     def configure(self, gains: GainSet, integral: IntegralConfig | None = None) -> None:
         """Fly ``gains`` (and the integrator's gate) from the next step on."""
         self.gains = gains
-        self.has_integral = gains.integral
         if integral is not None:
             self.integral_cfg = integral
         r = self.record
@@ -508,11 +409,3 @@ class LQRController(jit.Row):
         """One control step: integer motor commands (4, in ``[mu_min, mu_max]``)."""
         jit.call(flight.lqr_step, *self._args(estimate, reference))
         return self._mu.tolist()
-
-    def rate_step(self, estimate: Sequence[float], rates, thrust: float) -> list[int]:
-        """Body-rate setpoints (rad/s) and normalised thrust (0..1) flown by the LQR's
-        own rate gains: motor commands."""
-        x = tuple(float(v) for v in estimate)
-        jit.call(flight.rate_control, self._arg, self._i, x, float(rates[0]), float(rates[1]),
-                            float(rates[2]), float(thrust))
-        return self._a["mu"][self._i].tolist()

@@ -1,26 +1,21 @@
 """Setpoint shaping: what PX4's position controller does to a setpoint.
 
-The on-board LQR tracks a reference (position, velocity, acceleration, yaw). A
-ground station streams setpoints at 50 Hz; they may jump (a 5 m step) or be a
-smooth trajectory with feed-forward. :class:`ReferenceShaper` turns either into
-a reference the vehicle can fly:
+:class:`ReferenceShaper` turns the setpoints a ground station streams (50 Hz; a 5 m
+step or a smooth trajectory with feed-forward) into a reference the LQR can fly:
 
 * between setpoints the setpoint is extrapolated with its own velocity and
   acceleration, so a 50 Hz trajectory becomes a continuous 1 kHz reference;
-* the reference follows the (extrapolated) setpoint through a velocity- and
-  acceleration-limited law (square-root approach, so it stops at the target
-  without overshoot), with the horizontal acceleration also bounded by the tilt
-  limit; a consistent setpoint (position, velocity and acceleration that agree)
-  is passed through unchanged, so feed-forward keeps its value;
+* the reference follows it through a velocity- and acceleration-limited law
+  (square-root approach: it stops at the target without overshoot; horizontal
+  acceleration also bounded by the tilt limit); a consistent setpoint (position,
+  velocity and acceleration that agree) passes unchanged, feed-forward kept;
 * yaw is rate-limited and goes the short way round.
 
-The law is :mod:`mavform.flight.stages`'s (written once, run compiled by the simulator's
-firmware). The simulator's vehicles use it as their position controller; ground stations
-use it to blend from where a vehicle is onto a moving target (the follower
-joining its formation slot) without a jump.
-
-Limits are PX4's parameters: MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/DN, MPC_ACC_HOR,
-MPC_ACC_UP_MAX/DOWN_MAX, MPC_TILTMAX_AIR, MPC_YAWRAUTO_MAX.
+The law is :mod:`mavform.flight.stages`'s (run compiled by the simulator's firmware,
+which uses it as its position controller); ground stations use it to blend from
+where a vehicle is onto a moving target without a jump. Limits are PX4's
+MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/DN, MPC_ACC_HOR, MPC_ACC_UP_MAX/DOWN_MAX,
+MPC_TILTMAX_AIR, MPC_YAWRAUTO_MAX.
 """
 
 from __future__ import annotations
@@ -33,9 +28,7 @@ from mavform.flight import stages as flight
 from mavform.flight.control import Reference
 
 _ZERO3 = (0.0, 0.0, 0.0)
-
-
-G = 9.81
+_NAN3 = (math.nan, math.nan, math.nan)
 
 
 @dataclass
@@ -63,14 +56,16 @@ class ShapingLimits:
         )
 
 
-class ReferenceShaper(jit.Row):
-    """Shapes setpoints into a flyable reference at the control rate.
+#: :class:`ShapingLimits` field -> :data:`mavform.flight.stages.SHAPER` field.
+_LIMITS = {"vel_xy": "vel_xy", "vel_up": "vel_up", "vel_down": "vel_dn", "acc_xy": "acc_xy",
+           "acc_up": "acc_up", "acc_down": "acc_dn", "tilt_max": "tilt_max",
+           "yaw_rate": "yaw_rate_max", "gain": "gain"}
 
-    Call :meth:`set_target` whenever a setpoint arrives (any field may be NaN =
-    not controlled) and :meth:`step` at every control step. The law is
-    :func:`mavform.flight.stages.shaper_step` (the code the simulator's firmware runs
-    compiled); this object is a view over one :data:`mavform.flight.stages.SHAPER` row.
-    """
+
+class ReferenceShaper(jit.Row):
+    """Shapes setpoints into a flyable reference at the control rate: call
+    :meth:`set_target` whenever a setpoint arrives and :meth:`step` at every control
+    step. A view over one :data:`mavform.flight.stages.SHAPER` row."""
 
     DTYPE = flight.SHAPER
     p = jit.field("p")
@@ -94,31 +89,18 @@ class ReferenceShaper(jit.Row):
     def limits(self) -> ShapingLimits:
         """The limits in force (a copy: assign a new one to change them)."""
         r = self.record
-        return ShapingLimits(float(r["vel_xy"]), float(r["vel_up"]), float(r["vel_dn"]),
-                             float(r["acc_xy"]), float(r["acc_up"]), float(r["acc_dn"]),
-                             float(r["tilt_max"]), float(r["yaw_rate_max"]), float(r["gain"]))
+        return ShapingLimits(**{k: float(r[f]) for k, f in _LIMITS.items()})
 
     @limits.setter
-    def limits(self, L: ShapingLimits) -> None:
+    def limits(self, lim: ShapingLimits) -> None:
         r = self.record
-        (r["vel_xy"], r["vel_up"], r["vel_dn"], r["acc_xy"], r["acc_up"], r["acc_dn"],
-         r["tilt_max"], r["yaw_rate_max"], r["gain"]) = (
-            L.vel_xy, L.vel_up, L.vel_down, L.acc_xy, L.acc_up, L.acc_down, L.tilt_max,
-            L.yaw_rate, L.gain)
+        for k, f in _LIMITS.items():
+            r[f] = getattr(lim, k)
         r["period"] = self.period
 
     def reset(self, pos, vel=(0.0, 0.0, 0.0), yaw: float = 0.0) -> None:
         """Start the reference at the vehicle's estimate and hold there."""
         jit.call(flight.shaper_reset, self._arg, self._i, *_f3(pos), *_f3(vel), float(yaw))
-
-    def move_to(self, pos, vel=(0.0, 0.0, 0.0), yaw: float | None = None) -> None:
-        """Put the reference state at ``pos``/``vel`` (e.g. the estimate), keeping the target."""
-        jit.call(flight.shaper_move_to, self._arg, self._i, *_f3(pos), *_f3(vel),
-                              0.0 if yaw is None else float(yaw), yaw is not None)
-
-    def wants_climb(self, z: float, margin: float = 0.05) -> bool:
-        """True when the target asks to rise above height ``z`` (NED, m)."""
-        return bool(jit.call(flight.shaper_wants_climb, self._arg, self._i, float(z), float(margin)))
 
     def hold(self, t: float, pos=None, yaw: float | None = None) -> None:
         """Target a fixed point (default: where the reference is now)."""
@@ -136,8 +118,8 @@ class ReferenceShaper(jit.Row):
         if any(math.isnan(v) for v in p):
             p = _NAN3
         jit.call(flight.shaper_target, self._arg, self._i, float(t), *p, *_f3(vel or _ZERO3),
-                             *_f3(acc or _ZERO3), math.nan if yaw is None else float(yaw),
-                             math.nan if yaw_rate is None else float(yaw_rate))
+                 *_f3(acc or _ZERO3), math.nan if yaw is None else float(yaw),
+                 math.nan if yaw_rate is None else float(yaw_rate))
 
     def step(self, t: float, dt: float) -> Reference:
         """Advance the reference to ``t`` by ``dt`` (s) and return it."""
@@ -147,9 +129,6 @@ class ReferenceShaper(jit.Row):
         ref.pos, ref.vel, ref.acc = (v[0], v[1], v[2]), (v[3], v[4], v[5]), (v[6], v[7], v[8])
         ref.yaw, ref.yaw_rate = v[9], v[10]
         return ref
-
-
-_NAN3 = (math.nan, math.nan, math.nan)
 
 
 def _f3(v) -> tuple[float, float, float]:
