@@ -1,22 +1,19 @@
 """Simulated sensors: a 1 kHz MEMS IMU, a motion-capture system and an on-board
 position source.
 
-* :class:`Imu` -- gyro and accelerometer of one vehicle (body FRD), white noise,
-  constant turn-on biases and an optional bias random walk.
+* :class:`Imu` -- gyro and accelerometer of one vehicle (body FRD): white noise,
+  turn-on biases, an optional bias random walk.
 * :class:`MocapSystem` -- an OptiTrack/Vicon stand-in for rigid bodies 1..N: frames
-  at a fixed rate, per-sample noise, a constant latency, a capture volume, random
-  dropouts, and fault hooks (freeze, drop, jump, swap) for the failsafe tests.
+  at a fixed rate, noise, a constant latency, a capture volume, random dropouts,
+  and fault hooks (freeze, drop, jump, swap) for the failsafe tests.
 * :class:`PositionSensor` -- the vehicle's own MOCAP-quality position source when no
   ground station feeds it (the role GPS plays in PX4 SITL).
 
 :class:`Imu` and :class:`PositionSensor` are views over their rows of the vehicle's
-state; their code is :mod:`sitl.fw.sense`, which the vehicle step runs compiled.
-
-Conventions: NED world frame, body FRD, SI units, radians inside (degrees only in
-``att_noise_deg``), quaternions body-to-NED ``(w, x, y, z)``. No I/O and no clocks:
-time ``t`` (s) is passed in by the simulation loop. All randomness comes from the
-:class:`numpy.random.Generator` given to the constructor, drawn in blocks, so a
-seeded run is repeatable sample for sample.
+state; their code is :mod:`sitl.fw.sense`. NED, body FRD, SI units, radians (degrees
+only in ``att_noise_deg``), quaternions body-to-NED ``(w, x, y, z)``; the time ``t``
+(s) is passed in. All randomness comes from the :class:`numpy.random.Generator` given
+to the constructor, so a seeded run is repeatable sample for sample.
 """
 
 from __future__ import annotations
@@ -45,61 +42,28 @@ PoseFn = Callable[[], tuple]
 
 
 class _Block:
-    """Random numbers drawn ``size`` at a time from a Generator, served as floats.
+    """Random numbers drawn ``size`` at a time from a Generator ("normal": standard
+    normal, "uniform": [0, 1)), served as Python floats from :attr:`buf`."""
 
-    ``kind`` is "normal" (standard normal) or "uniform" ([0, 1)). A refill keeps the
-    Generator's float64 array (``_arr``, which the compiled vehicle step reads) and
-    makes the list of floats (:attr:`buf`) only when Python code asks for it:
-    6000 float objects per vehicle and second otherwise made and dropped unread.
-    """
-
-    __slots__ = ("rng", "size", "kind", "_list", "_arr", "i")
+    __slots__ = ("rng", "size", "kind", "buf", "i")
 
     def __init__(self, rng: np.random.Generator, size: int = 3000, kind: str = "normal"):
-        self.rng = rng
-        self.size = int(size)
-        self.kind = kind
-        self._list: list[float] | None = []
-        self._arr: np.ndarray | None = None
-        self.i = 0
-
-    @property
-    def buf(self) -> list[float]:
-        """The current numbers as Python floats."""
-        b = self._list
-        if b is None:
-            b = self._list = self._arr.tolist()
-        return b
-
-    @buf.setter
-    def buf(self, values) -> None:
-        self._list = values
-        self._arr = None
-
-    def __len__(self) -> int:
-        b = self._list
-        return len(b) if b is not None else len(self._arr)
-
-    def refill(self) -> None:
-        if self.kind == "normal":
-            a = self.rng.standard_normal(self.size)
-        else:
-            a = self.rng.random(self.size)
-        self._arr = a
-        self._list = None
+        self.rng, self.size, self.kind = rng, int(size), kind
+        self.buf: list[float] = []
         self.i = 0
 
     def take(self, n: int) -> int:
         """Reserve ``n`` numbers; returns the start index into :attr:`buf`."""
         i = self.i
-        if i + n > len(self):
-            self.refill()
+        if i + n > len(self.buf):
+            draw = self.rng.standard_normal if self.kind == "normal" else self.rng.random
+            self.buf = draw(self.size).tolist()
             i = 0
         self.i = i + n
         return i
 
     def one(self) -> float:
-        i = self.take(1)
+        i = self.take(1)            # (may draw a new buf)
         return self.buf[i]
 
 
@@ -126,6 +90,26 @@ def _positive(name: str, v) -> float:
     return f
 
 
+def _probability(name: str, v) -> float:
+    f = _nonneg(name, v)
+    if f > 1.0:
+        raise ValueError(f"{name} must be a probability in [0, 1], got {v!r}")
+    return f
+
+
+def box3(name: str, box) -> tuple:
+    """``((xmin, xmax), (ymin, ymax), (zmin, zmax))`` as floats, each min < max."""
+    try:
+        b = tuple((float(lo), float(hi)) for lo, hi in box)
+    except (TypeError, ValueError):
+        b = ()
+    if len(b) != 3 or not all(math.isfinite(lo) and math.isfinite(hi) and lo < hi
+                              for lo, hi in b):
+        raise ValueError(f"{name} must be ((xmin, xmax), (ymin, ymax), (zmin, zmax)) "
+                         f"with finite min < max, got {box!r}")
+    return b
+
+
 def _vec3(name: str, v) -> tuple[float, float, float]:
     try:
         vals = tuple(float(x) for x in v)
@@ -138,49 +122,27 @@ def _vec3(name: str, v) -> tuple[float, float, float]:
 
 # ---------------------------------------------------------------------------- IMU
 class Imu(jit.Row):
-    """A 1 kHz MEMS gyro + accelerometer of one vehicle, body FRD.
-
+    """A 1 kHz MEMS gyro + accelerometer of one vehicle, body FRD:
     ``gyro = omega + b_g + n_g`` and ``accel = f + b_a + n_a``, with ``omega`` the
     true body rates (rad/s) and ``f`` the true specific force (m/s^2; ``[0, 0, -g]``
-    at rest, see :attr:`sitl.dynamics.Quad.specific_force`).
+    at rest, :attr:`sitl.dynamics.Quad.specific_force`).
 
-    Parameters
-    ----------
-    rng : numpy.random.Generator
-        Source of all randomness (turn-on biases, noise, walk).
-    gyro_noise : float
-        White-noise standard deviation per sample (rad/s), default 0.004 (a small
-        MEMS gyro at 1 kHz: ~1.3e-4 rad/s/sqrt(Hz)).
-    accel_noise : float
-        White-noise standard deviation per sample (m/s^2), default 0.03
-        (~9.5e-4 m/s^2/sqrt(Hz) at 1 kHz).
-    gyro_bias : float or 3 floats
-        A float is the 1-sigma (rad/s) of a constant turn-on bias drawn from ``rng``
-        per axis (default 0.003); three floats set the bias exactly.
-    accel_bias : float or 3 floats
-        Same for the accelerometer (m/s^2), default sigma 0.05.
-    bias_walk : (float, float)
-        Bias random-walk intensities ``(gyro rad/s/sqrt(s), accel m/s^2/sqrt(s))``;
-        each sample the biases move by ``walk * sqrt(1 / rate_hz)`` times a standard
-        normal. Default ``(0, 0)``: constant biases.
-    rate_hz : float
-        Sample rate (Hz) assumed by the walk, default 1000.
-
-    Attributes
-    ----------
-    gyro_bias, accel_bias : list of 3 floats
-        The current true biases (rad/s, m/s^2), body FRD.
-    gyro, accel : tuple of 3 floats
-        The last sample (rad/s, m/s^2), body FRD.
-    count : int
-        Samples taken.
+    ``gyro_noise`` / ``accel_noise``: white noise, 1 sigma per sample (default 0.004
+    rad/s and 0.03 m/s^2: a small MEMS IMU at 1 kHz, ~1.3e-4 rad/s/sqrt(Hz) and
+    ~9.5e-4 m/s^2/sqrt(Hz)). ``gyro_bias`` / ``accel_bias``: a float is the 1 sigma of
+    a constant turn-on bias drawn from ``rng`` per axis (default 0.003 rad/s, 0.05
+    m/s^2), three floats set it exactly. ``bias_walk``: random-walk intensities
+    ``(gyro rad/s/sqrt(s), accel m/s^2/sqrt(s))``, each sample the biases move by
+    ``walk * sqrt(1 / rate_hz)`` standard normals (default 0: constant biases).
     """
 
     DTYPE = fsense.IMU
     MODULES = fw.MODULES
-    gyro_bias = jit.field("bg")
-    accel_bias = jit.field("ba")
-    count = jit.field("count", int)
+    gyro_bias = jit.field("bg", doc="The true gyro bias (rad/s), body FRD.")
+    accel_bias = jit.field("ba", doc="The true accelerometer bias (m/s^2), body FRD.")
+    count = jit.field("count", int, doc="Samples taken.")
+    gyro = jit.vector("gyro", "The last gyro sample (rad/s), body FRD.")
+    accel = jit.vector("accel", "The last accelerometer sample (m/s^2), body FRD.")
 
     def __init__(self, rng: np.random.Generator, gyro_noise: float = 0.004,
                  accel_noise: float = 0.03, gyro_bias: float | Sequence[float] = 0.003,
@@ -223,16 +185,6 @@ class Imu(jit.Row):
         if ni[i] + fsense.DRAWS_PER_TICK > self.noise.shape[1]:
             self.noise[i] = self.rng.standard_normal(self.noise.shape[1])
             ni[i] = 0
-
-    @property
-    def gyro(self) -> tuple[float, float, float]:
-        """The last gyro sample (rad/s), body FRD."""
-        return tuple(self._a["gyro"][self._i].tolist())
-
-    @property
-    def accel(self) -> tuple[float, float, float]:
-        """The last accelerometer sample (m/s^2), body FRD."""
-        return tuple(self._a["accel"][self._i].tolist())
 
     def measure(self, omega: Sequence[float], specific_force: Sequence[float]
                 ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
@@ -290,25 +242,12 @@ class MocapSystem:
     * :meth:`drop`-ped: omitted from the frame altogether (the body id is absent
       from ``frame.bodies``), like a rigid body disabled in the MOCAP software.
 
-    Parameters
-    ----------
-    rng : numpy.random.Generator
-    rate_hz : float
-        Capture rate (Hz), default 50.
-    pos_noise : float
-        Position noise, 1 sigma per axis (m), default 0.0005.
-    att_noise_deg : float
-        Attitude noise, 1 sigma per axis of a small body-frame rotation (deg),
-        default 0.1.
-    latency : float
-        Capture to release (s), default 0.010.
-    dropout : float
-        Probability in [0, 1] that a body is not tracked in a frame, default 0.
-    volume : ((xmin, xmax), (ymin, ymax), (zmin, zmax)) or None
-        Capture volume (NED, m), default the paper's; None = unbounded.
-    t0 : float or None
-        Origin (s) of the capture grid ``t0 + k / rate_hz``; None (default): the
-        time of the first :meth:`step` (which always captures).
+    ``pos_noise`` (m, per axis) and ``att_noise_deg`` (per axis of a small body-frame
+    rotation) are 1 sigma; ``latency`` (s) is capture to release; ``dropout`` the
+    probability that a body is not tracked in a frame; ``volume`` (NED, m) the
+    capture volume (default the paper's; None: unbounded); ``t0`` the origin (s) of
+    the capture grid ``t0 + k / rate_hz`` (None: the first :meth:`step`, which
+    always captures).
     """
 
     def __init__(self, rng: np.random.Generator, rate_hz: float = 50.0,
@@ -323,10 +262,8 @@ class MocapSystem:
         self.att_noise_deg = _nonneg("att_noise_deg", att_noise_deg)
         self.att_noise = math.radians(self.att_noise_deg)
         self.latency = _nonneg("latency", latency)
-        self.dropout = _nonneg("dropout", dropout)
-        if self.dropout > 1.0:
-            raise ValueError(f"dropout must be a probability in [0, 1], got {dropout!r}")
-        self.volume = self._check_volume(volume)
+        self.dropout = _probability("dropout", dropout)
+        self.volume = None if volume is None else box3("volume", volume)
         self._bodies: dict[int, _Body] = {}
         self._normal = _Block(self.rng, 3000)
         self._uniform = _Block(self.rng, 1000, kind="uniform")
@@ -338,21 +275,6 @@ class MocapSystem:
         self._n_next = 0
         self._t_last: float | None = None
         self.seq = 0
-
-    @staticmethod
-    def _check_volume(volume):
-        if volume is None:
-            return None
-        try:
-            vol = tuple((float(lo), float(hi)) for lo, hi in volume)
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"volume must be ((xmin, xmax), (ymin, ymax), (zmin, zmax)), got {volume!r}"
-            ) from None
-        if len(vol) != 3 or not all(
-                math.isfinite(lo) and math.isfinite(hi) and lo < hi for lo, hi in vol):
-            raise ValueError(f"volume must be 3 finite (min < max) ranges, got {volume!r}")
-        return vol
 
     # -- configuration -----------------------------------------------------------
     def add_body(self, body_id: int, pose_fn: PoseFn) -> None:
@@ -556,13 +478,11 @@ class PositionSensor(jit.Row):
     """The vehicle's own position/attitude source (MOCAP quality, no ground station).
 
     Samples the airframe's true pose on a grid of ``rate_hz`` (from the first
-    :meth:`step`), adds noise (position per axis; attitude as a small body rotation),
-    and releases each sample ``latency`` s later as a
-    :class:`sitl.api.VisionMeasurement` stamped with its capture time (``t_sample``)
-    and the sensor's noise as ``pos_var`` / ``att_var``. Untracked samples
-    (``dropout``) and faults (:meth:`freeze`, :meth:`drop`, :meth:`jump`) yield no
-    measurement or a faulty one. The code is :mod:`sitl.fw.sense`'s, which the
-    vehicle step runs compiled, fusing the samples as they are released.
+    :meth:`step`), adds noise as :class:`MocapSystem` does, and releases each sample
+    ``latency`` s later as a :class:`sitl.api.VisionMeasurement` stamped with its
+    capture time (``t_sample``) and the sensor's noise as ``pos_var`` / ``att_var``.
+    Untracked samples (``dropout``) and faults (:meth:`freeze`, :meth:`drop`,
+    :meth:`jump`) yield no measurement or a faulty one.
     """
 
     DTYPE = fsense.SENSOR
@@ -577,9 +497,7 @@ class PositionSensor(jit.Row):
         if self.latency > (fsense.PEND - 1) / rate:
             raise ValueError(f"latency must be at most {(fsense.PEND - 1) / rate:g} s at "
                              f"{rate:g} Hz, got {latency!r}")
-        drop = _nonneg("dropout", dropout)
-        if drop > 1.0:
-            raise ValueError(f"dropout must be a probability in [0, 1], got {dropout!r}")
+        drop = _probability("dropout", dropout)
         self._bind(array, row)
         #: Where the random numbers come from (the vehicle's IMU row: one stream).
         self.imu = imu if imu is not None else Imu(rng, gyro_bias=(0, 0, 0),
