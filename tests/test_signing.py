@@ -118,12 +118,12 @@ def test_unsigned_setpoints_are_no_proof_of_life_and_vision_is_not_fused():
     r.run(0.5)
     v = r.w.vehicles[0]
     bad = Client(r.w, None)
-    t_before = v._sp_times[2]
+    t_before = v._sp_t
     for _ in range(25):
         bad.send(M.MAVLink_set_position_target_local_ned_message(
             0, 1, 1, M.MAV_FRAME_LOCAL_NED, 2552, 0.5, -1.0, -1.0, 0, 0, 0, 0, 0, 0, 0.0, 0))
         r.run(0.02)
-    assert v._sp_times[2] == t_before                 # the setpoints never reached it
+    assert v._sp_t == t_before                 # the setpoints never reached it
     bad.command(176, 1, 6, 0)                         # OFFBOARD: refused for the signature
     r.run(0.05)
     assert r.acks(176) == [] and v.nav != "OFFBOARD"
@@ -132,7 +132,7 @@ def test_unsigned_setpoints_are_no_proof_of_life_and_vision_is_not_fused():
         good.send(M.MAVLink_set_position_target_local_ned_message(
             0, 1, 1, M.MAV_FRAME_LOCAL_NED, 2552, 0.5, -1.0, -1.0, 0, 0, 0, 0, 0, 0, 0.0, 0))
         r.run(0.02)
-    assert v._sp_times[2] > t_before
+    assert v._sp_t > t_before
     good.command(176, 1, 6, 0)
     r.run(0.05)
     assert [a.result for a in r.acks(176)] == [0] and v.nav == "OFFBOARD"

@@ -2,24 +2,16 @@
 
 This is the firmware side of :class:`sitl.api.VehicleAPI`: everything a PX4
 quadrotor does between its MAVLink link and its motors, stepped at 1 kHz and never
-looking at a wall clock.
-
-* **The 1 kHz step** is :mod:`sitl.fw` (IMU, estimator, on-board position sensor,
-  shaper, LQR, mixer, motors, rigid body, floor), written once and run compiled
-  over the fleet's arrays; this vehicle's state is its row of them
-  (:class:`sitl.fw.state.Fleet`), and :attr:`quad`, :attr:`imu`, :attr:`est`,
-  :attr:`shaper`, :attr:`ctrl` are views of that row. :meth:`step` advances it by
-  one tick, :func:`step_vehicles` a whole fleet by many.
-* **The commander** (Python, 100 Hz, after every 10th tick): arming checks, PX4's
-  navigation states (:mod:`sitl.commander.modes`: what each needs and what the step flies in
-  it), the land detector, auto-disarm, the navigator's tasks (takeoff, Return,
-  missions, landing) and the failsafe table (:mod:`sitl.commander.failsafes`).
-* **Airframe** with the *true* parameters (which may differ from the controller's
-  model, e.g. a heavier vehicle); **estimate** fusing the on-board position sensor
-  (like PX4 SITL's GPS, at MOCAP quality) or only the external vision messages
-  with ``vision="external"``. The controllers fly on the estimate, never on the
-  true state. Direct motor commands from a companion (SET_ACTUATOR_CONTROL_TARGET,
-  a documented non-PX4 extension) fall back to the on-board controller when they stop.
+looking at a wall clock. The 1 kHz step is :mod:`sitl.fw` (this vehicle's state is
+its row of the fleet's arrays; :attr:`Vehicle.quad`, ``imu``, ``est``, ``shaper``,
+``ctrl`` are views of it). The commander here is Python, at 100 Hz after every 10th
+tick: arming checks, PX4's navigation states (:mod:`sitl.commander.modes`), the land
+detector, auto-disarm, the navigator's tasks (takeoff, Return, missions, landing)
+and the failsafe table (:mod:`sitl.commander.failsafes`). The controllers fly on
+the estimate (the on-board position sensor, like PX4 SITL's GPS at MOCAP quality,
+or only external vision with ``vision="external"``), never on the true state;
+direct motor commands from a companion (SET_ACTUATOR_CONTROL_TARGET, a documented
+non-PX4 extension) fall back to the on-board controller when they stop.
 """
 
 from __future__ import annotations
@@ -53,7 +45,7 @@ from sitl.fw import step as fstep
 from sitl.fw.state import Fleet
 from sitl.geo import geodetic_to_ne
 from sitl.params import EXTERNAL_VISION_PARAMS, ParamStore
-from sitl.sensors import Imu, PositionSensor
+from sitl.sensors import Imu, PositionSensor, box3
 
 COMMANDER_EVERY = fstep.COMMANDER_EVERY   # the commander runs after every 10th tick (100 Hz)
 BATTERY_CELLS = 4
@@ -61,57 +53,29 @@ BATTERY_CELLS = 4
 
 @dataclass
 class VehicleConfig:
-    """How to build one simulated vehicle.
+    """How to build one simulated vehicle."""
 
-    Attributes
-    ----------
-    sysid : int
-        MAVLink system id (MAV_SYS_ID), 1..250.
-    start : (3,) floats
-        Start position, NED (m); z = 0 is on the floor.
-    yaw : float
-        Start heading (rad).
-    model : QuadParams
-        What the controller believes (mass for the thrust trim, mixer).
-    true_params : QuadParams or None
-        The real airframe; default the model. A heavier real vehicle shows the
-        paper's z offset, which integral action removes.
-    vision : str
-        "internal": the vehicle's own position sensor (fly with no ground station);
-        "external": only VISION_POSITION_ESTIMATE / ODOMETRY it receives.
-    gains, gains_integral : GainSet or None
-        Plain and integral gain sets; default designed from ``model``.
-    params : dict
-        Parameter overrides (PX4 names), e.g. {"MFM_CTRL_INT": 1}.
-    motor_tau, drag : float
-        Motor time constant (s) and linear drag (N s/m) of the airframe.
-    battery_mah : float
-        The pack's capacity (mAh); BAT1_CAPACITY is only what the firmware is told.
-    sensor_rate_hz, sensor_latency : float
-        On-board position sensor rate (Hz) and latency (s) in "internal" mode.
-    imu : dict
-        Keyword overrides for :class:`sitl.sensors.Imu`.
-    geofence : ((xmin, xmax), (ymin, ymax), (zmin, zmax)) or None
-        A box fence in the local NED frame (m), as a fence uploaded to PX4 would
-        be; checked with GF_MAX_HOR_DIST / GF_MAX_VER_DIST (around home), and a
-        breach triggers GF_ACTION. None: only the GF_* distances.
-    """
-
-    sysid: int = 1
-    start: tuple = (0.0, 0.0, 0.0)
-    yaw: float = 0.0
+    sysid: int = 1                   # MAVLink system id (MAV_SYS_ID), 1..250
+    start: tuple = (0.0, 0.0, 0.0)   # NED (m); z = 0 is on the floor
+    yaw: float = 0.0                 # start heading (rad)
+    #: What the controller believes (mass for the thrust trim, mixer), and the real
+    #: airframe (default the model: a heavier one shows the paper's z offset).
     model: QuadParams = field(default_factory=QuadParams)
     true_params: QuadParams | None = None
+    #: "internal": the vehicle's own position sensor (no ground station needed);
+    #: "external": only the VISION_POSITION_ESTIMATE / ODOMETRY it receives.
     vision: str = "internal"
-    gains: GainSet | None = None
+    gains: GainSet | None = None     # plain and integral gains; default from ``model``
     gains_integral: GainSet | None = None
-    params: dict = field(default_factory=dict)
-    motor_tau: float = 0.02
-    drag: float = 0.0
-    battery_mah: float = 2200.0
-    sensor_rate_hz: float = 50.0
+    params: dict = field(default_factory=dict)   # PX4 parameter overrides
+    motor_tau: float = 0.02          # motor time constant (s)
+    drag: float = 0.0                # linear drag (N s/m)
+    battery_mah: float = 2200.0      # the pack (BAT1_CAPACITY is what PX4 is told)
+    sensor_rate_hz: float = 50.0     # the on-board position sensor ("internal")
     sensor_latency: float = 0.010
-    imu: dict = field(default_factory=dict)
+    imu: dict = field(default_factory=dict)      # keywords for :class:`sitl.sensors.Imu`
+    #: A box fence, local NED (m), as one uploaded to PX4, checked with GF_MAX_HOR_DIST /
+    #: GF_MAX_VER_DIST (around home); a breach triggers GF_ACTION.
     geofence: tuple | None = None
 
     def __post_init__(self) -> None:
@@ -127,15 +91,7 @@ class VehicleConfig:
         if self.start[2] > 0:
             raise ValueError(f"start must not be below the floor (z = {self.start[2]} > 0)")
         if self.geofence is not None:
-            try:
-                box = tuple((float(lo), float(hi)) for lo, hi in self.geofence)
-            except (TypeError, ValueError):
-                box = ()
-            if len(box) != 3 or not all(math.isfinite(lo) and math.isfinite(hi) and lo < hi
-                                        for lo, hi in box):
-                raise ValueError("geofence must be ((xmin, xmax), (ymin, ymax), (zmin, zmax)) "
-                                 f"with min < max, got {self.geofence!r}")
-            self.geofence = box
+            self.geofence = box3("geofence", self.geofence)
 
 
 class Vehicle:
@@ -195,43 +151,34 @@ class Vehicle:
         self.nav = BOOT_STATE
         self.failsafe: str | None = None
         self._fs_action_t: float | None = None   # a failsafe's action after COM_FAIL_ACT_T
-        self._fs_action = ""
-        self._fs_cause = ""
+        self._fs_action = self._fs_cause = ""
         self._fs_seen: dict[str, tuple[bool, float]] = {}   # latched rows: (active, since)
-        self._x = None
+        self._x = None                           # the estimate of this commander cycle
         self._takeoff_alt: float | None = None
-        # The mission (sitl.mission.MissionItem list) and where the navigator is in it.
+        self._takeoff_target = None
+        # The mission (sitl.mission.MissionItem list), where the navigator is in it, when
+        # the current item was reached and the point the shaper holds.
         self.mission: list = []
-        self.mission_current = 0
-        self._mission_reached = -1
-        self._mission_item_t: float | None = None     # when the current item was reached
-        self._mission_target = None                    # the point the shaper holds
+        self.mission_current, self._mission_reached = 0, -1
+        self._mission_item_t: float | None = None
+        self._mission_target = None
         self._mission_climb = False
-        self.landed = True
+        self.landed, self.crashed = True, False
         self._land_t0: float | None = None
-        self._landed_since = 0.0
-        self._armed_t = 0.0
-        self._took_off = False
-        self.crashed = False
-        self.home = tuple(cfg.start)
-        self._home_set = False
+        self._landed_since = self._armed_t = 0.0
+        self._took_off = self._home_set = False
+        self.home = self._hold_target = tuple(cfg.start)
         # The geodetic origin of the local frame (lat, lon deg, alt m AMSL). PX4 SITL's
         # GPS gives one at boot; a vehicle on external vision alone has none until a
         # client sends SET_GPS_GLOBAL_ORIGIN (ekf2: no global position before that).
         self.origin = PX4_SITL_ORIGIN if cfg.vision == "internal" else None
         self._events: list[tuple[int, str]] = []
-        self._hold_target = tuple(cfg.start)
-        self._takeoff_target = None
         self._rtl_phase = 0
         self._pos_lost_t: float | None = None
-        # Offboard inputs.
-        self._sp_pos: PositionSetpoint | None = None
-        self._sp_times = [-1e9, -1e9, -1e9]   # last three proof-of-life times
-        # Battery.
-        self._bat_used_mah = 0.0
+        self._sp_pos: PositionSetpoint | None = None     # the offboard position setpoint
+        self._sp_t = -1e9                                # the last offboard proof of life
+        self._bat_used_mah = self._bat_current = 0.0
         self.battery_capacity = float(cfg.battery_mah)
-        self._bat_current = 0.0
-        # Geofence.
         self.fence = cfg.geofence
 
     # ----------------------------------------------- the step's record (views)
@@ -332,6 +279,11 @@ class Vehicle:
     def _pos_valid(self) -> bool:
         return self.est.pos_valid(self.t)
 
+    def _hold(self, target, yaw: float) -> None:
+        """Hold ``target`` (NED m) at heading ``yaw`` (rad)."""
+        self._hold_target = tuple(target)
+        self.shaper.hold(self.t, self._hold_target, yaw)
+
     def _set_nav(self, nav: str, why: str | None = None) -> None:
         if nav == self.nav:
             return
@@ -344,8 +296,7 @@ class Vehicle:
             self.ctrl.reset()
             self._c["flown"] = fstep.F_POSITION
         if nav in ("LOITER", "POSCTL"):
-            self._hold_target = (x[0], x[1], x[2]) if not self.landed else tuple(x[0:3])
-            self.shaper.hold(self.t, self._hold_target, x[3])
+            self._hold(x[0:3], x[3])
         elif nav == "LAND":
             self._c["land_xy"] = (x[0], x[1])
         elif nav == "RTL":
@@ -362,24 +313,15 @@ class Vehicle:
     def status(self) -> VehicleStatus:
         x = self.est_state
         ns = NAV[self.nav]
-        main, sub = ns.main, ns.sub
-        if self.crashed:
-            ls = LandedState.ON_GROUND
-        elif self.landed:
-            ls = LandedState.ON_GROUND
-        elif self.nav in ("LAND", "DESCEND"):
-            ls = LandedState.LANDING
-        elif self.nav == "TAKEOFF":
-            ls = LandedState.TAKEOFF
-        else:
-            ls = LandedState.IN_AIR
-        rem = self.battery_remaining
+        ls = (LandedState.ON_GROUND if self.crashed or self.landed else
+              LandedState.LANDING if self.nav in ("LAND", "DESCEND") else
+              LandedState.TAKEOFF if self.nav == "TAKEOFF" else LandedState.IN_AIR)
         sp = self._sp_pos if self.nav == "OFFBOARD" and self._sp_pos is not None else None
         r = self.ref
         target = sp or PositionSetpoint(pos=r.pos, vel=r.vel, acc=r.acc, yaw=r.yaw,
                                         yaw_rate=r.yaw_rate)
         return VehicleStatus(
-            t=self.t, armed=self.armed, main_mode=int(main), sub_mode=int(sub),
+            t=self.t, armed=self.armed, main_mode=int(ns.main), sub_mode=int(ns.sub),
             system_status=5 if (self.failsafe or self.crashed) else (4 if self.armed else 3),
             landed_state=int(ls), failsafe=self.failsafe is not None,
             pos=(x[0], x[1], x[2]), vel=(x[6], x[7], x[8]), quat=tuple(self.est.quat),
@@ -387,7 +329,7 @@ class Vehicle:
             pos_valid=self._pos_valid(), att_valid=self.est.att_valid,
             gyro=self.imu.gyro, accel=self.imu.accel,
             battery_voltage=self.battery_voltage, battery_current=self._bat_current,
-            battery_remaining=rem, battery_consumed_mah=self._bat_used_mah,
+            battery_remaining=self.battery_remaining, battery_consumed_mah=self._bat_used_mah,
             target=target, home=self.home, origin=self.origin, gps=self.sensor is not None,
             motors=tuple(self.mu),
             sensors_healthy=not self.crashed, crashed=self.crashed,
@@ -415,8 +357,7 @@ class Vehicle:
         self.ctrl.reset()
         self.shaper.reset(x[0:3], yaw=x[3])
         if self.nav in ("LOITER", "POSCTL"):
-            self._hold_target = (x[0], x[1], x[2])
-            self.shaper.hold(self.t, self._hold_target, x[3])
+            self._hold(x[0:3], x[3])
         elif self.nav == "TAKEOFF":
             self._start_takeoff(self._takeoff_alt)
         self._say(Severity.INFO, "Armed by external command")
@@ -472,9 +413,10 @@ class Vehicle:
         self._fs_action_t = None
         self._say(Severity.INFO, why)
 
-    def _switch(self, nav: str) -> tuple[Result, str]:
+    def _switch(self, nav: str) -> tuple[Result, str] | None:
         """A client's mode change (``UserModeIntention::change``): always while disarmed
-        (not out of TERMINATION); armed, only into a state that can run now."""
+        (not out of TERMINATION); armed, only into a state that can run now. None when
+        accepted, else the refusal."""
         if self.crashed:
             return Result.TEMPORARILY_REJECTED, "Mode change denied: vehicle crashed"
         if self.nav == "TERMINATION" and nav != "TERMINATION":
@@ -484,13 +426,12 @@ class Vehicle:
                 f"Switching to {NAV[nav].label} is currently not available")
         self.failsafe = None
         self._fs_action_t = None
-        return Result.ACCEPTED, ""
+        return None
 
     def takeoff(self, t: float, altitude: float | None = None) -> tuple[Result, str]:
         """MAV_CMD_NAV_TAKEOFF: into AUTO.TAKEOFF; climbs MIS_TAKEOFF_ALT (or
         ``altitude``, m above home) once armed."""
-        r = self._switch("TAKEOFF")
-        if r[0] != Result.ACCEPTED:
+        if r := self._switch("TAKEOFF"):
             return r
         self._takeoff_alt = altitude
         self.nav = "TAKEOFF"
@@ -533,8 +474,7 @@ class Vehicle:
         """DO_REPOSITION: into Hold (if it can run), then, armed and in the air, fly to
         ``pos`` (NED m) and hold there (``navigator/navigator_main.cpp``); a point
         beyond the geofence is not flown ("Reposition is outside geofence")."""
-        r = self._switch("LOITER")
-        if r[0] != Result.ACCEPTED:
+        if r := self._switch("LOITER"):
             return r
         self._set_nav("LOITER")
         if pos is None or not self.armed or self.landed:
@@ -542,9 +482,7 @@ class Vehicle:
         if self.origin is not None and self.fence_violation(pos):
             self._say(Severity.CRITICAL, "Reposition is outside geofence")
             return Result.ACCEPTED, ""
-        x = self.est_state
-        self._hold_target = tuple(pos)
-        self.shaper.hold(self.t, self._hold_target, yaw if math.isfinite(yaw) else x[3])
+        self._hold(pos, yaw if math.isfinite(yaw) else self.est_state[3])
         return Result.ACCEPTED, ""
 
     # -------------------------------------------------------------- mission
@@ -638,16 +576,12 @@ class Vehicle:
 
     def _mission_done_item(self, t: float) -> None:
         self._mission_reached = self.mission_current
-        if self.mission_current < len(self.mission) - 1:
-            self.mission_current += 1
-        else:
-            self.mission_current = len(self.mission)
+        self.mission_current = min(self.mission_current + 1, len(self.mission))
         self._mission_item_t = None
 
     def land(self, t: float) -> tuple[Result, str]:
         """MAV_CMD_NAV_LAND: into AUTO.LAND, which needs a local position when armed."""
-        r = self._switch("LAND")
-        if r[0] != Result.ACCEPTED:
+        if r := self._switch("LAND"):
             return r
         self._set_nav("LAND")
         return Result.ACCEPTED, ""
@@ -661,8 +595,7 @@ class Vehicle:
             return self.land(t)
         if nav == "TAKEOFF":
             return self.takeoff(t, None)
-        r = self._switch(nav)
-        if r[0] != Result.ACCEPTED:
+        if r := self._switch(nav):
             return r
         if nav == "OFFBOARD":
             if self.nav != "OFFBOARD":
@@ -676,8 +609,7 @@ class Vehicle:
 
     def offboard_position(self, t: float, sp: PositionSetpoint) -> None:
         self._sp_pos = sp
-        self._c["t_pos"] = self.t
-        self._proof_of_life()
+        self._c["t_pos"] = self._sp_t = self.t
         if self.nav == "OFFBOARD":
             self._apply_offboard_setpoint()
 
@@ -685,7 +617,7 @@ class Vehicle:
         c = self._c
         c["rates"], c["thrust"] = sp.rates, sp.thrust
         c["has_rates"], c["t_rates"] = 1, self.t
-        self._proof_of_life()
+        self._sp_t = self.t
 
     def offboard_actuators(self, t: float, sp: ActuatorSetpoint) -> None:
         if not self.params["MFM_EXT_CTRL"]:
@@ -693,7 +625,7 @@ class Vehicle:
         c = self._c
         c["act"] = sp.motors
         c["has_act"], c["t_act"] = 1, self.t
-        self._proof_of_life()
+        self._sp_t = self.t
 
     def vision(self, t: float, meas: VisionMeasurement) -> None:
         if self.params["EKF2_EV_CTRL"] == 0:
@@ -705,15 +637,11 @@ class Vehicle:
         return ev
 
     # ------------------------------------------------------------- offboard
-    def _proof_of_life(self) -> None:
-        s = self._sp_times
-        s[0], s[1], s[2] = s[1], s[2], self.t
-
     def _offboard_alive(self, pos_ok: bool | None = None) -> bool:
         """The offboard signal (``commander/HealthAndArmingChecks/checks/offboardCheck.cpp``):
         a setpoint within COM_OF_LOSS_T, and a valid local position for position
         setpoints (rates and motors need only the attitude)."""
-        if self.t - self._sp_times[2] > self.params["COM_OF_LOSS_T"]:
+        if self.t - self._sp_t > self.params["COM_OF_LOSS_T"]:
             return False
         c = self._cells
         pos_sp = c["t_pos"][0] >= max(c["t_rates"][0], c["t_act"][0])
@@ -775,8 +703,7 @@ class Vehicle:
         if self.nav == "TAKEOFF" and self.armed and self._takeoff_target is not None:
             if abs(x[2] - self._takeoff_target[2]) < 0.1:
                 self._set_nav("LOITER", "Takeoff complete")
-                self._hold_target = self._takeoff_target
-                self.shaper.hold(t, self._hold_target, x[3])
+                self._hold(self._takeoff_target, x[3])
         elif self.nav == "RTL" and self.armed and not self.landed:
             self._rtl(t, x)
         elif self.nav == "MISSION" and self.armed:
@@ -832,16 +759,16 @@ class Vehicle:
             pos_ok = pos_fs if fs.delayed_position else pos_now
             cause = fs.condition(self, pos_ok)
             if fs.latch is not None:
+                # Once per occurrence: re-armed when clear for ``latch`` s.
                 key = fs.condition.__name__
-                seen = self._fs_seen.get(key)
+                active, since = self._fs_seen.get(key, (False, t))
                 if not cause:
-                    if seen is not None and seen[0] and t - seen[1] > fs.latch:
+                    if active and t - since > fs.latch:
                         self._fs_seen[key] = (False, t)
                     continue
-                if seen is not None and seen[0]:
-                    self._fs_seen[key] = (True, t)
-                    continue
                 self._fs_seen[key] = (True, t)
+                if active:
+                    continue
             elif not cause:
                 continue
             self._trigger(fs, cause, pos_ok)
@@ -877,9 +804,7 @@ class Vehicle:
             self._say(fs.severity, text)
             self._act(act, pos_ok, "")
         if fs.hold_at and self.nav == "LOITER":
-            x = self._x
-            self._hold_target = fs.hold_at(self, x)
-            self.shaper.hold(self.t, self._hold_target, x[3])
+            self._hold(fs.hold_at(self, self._x), self._x[3])
 
     def _act(self, act: str, pos_ok: bool, cause: str, announced: bool = False) -> None:
         """Carry out a failsafe action: a navigation state (down the chain while it
@@ -1015,10 +940,6 @@ class Vehicle:
         self.armed = False
         self.mu = [0, 0, 0, 0]
         self._say(Severity.EMERGENCY, f"Crash: {why}")
-
-    @property
-    def true_state(self) -> list[float]:
-        return self.quad.state
 
 
 def step_vehicles(vehicles, k: int, rows=None) -> None:
