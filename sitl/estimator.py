@@ -1,73 +1,50 @@
 """The vehicle's state estimate: a 1 kHz IMU strapdown fused with delayed external
 vision (MOCAP) at ~50 Hz, like PX4's EKF2 with external vision, made small and fast.
 
-Structure
----------
-* **Prediction** (:meth:`Estimator.predict`, every IMU sample, plain floats): the
-  attitude quaternion integrates the bias-corrected gyro; velocity and position
-  integrate the bias-corrected specific force rotated to NED plus gravity
-  (``a = R (f - b_a) + [0, 0, g]``; at rest the accelerometer reads
-  ``[0, 0, -g]``). Each predicted position and attitude goes into a ring buffer.
+* **Prediction** (:meth:`Estimator.predict`, every IMU sample): the attitude
+  quaternion integrates the bias-corrected gyro; velocity and position integrate
+  the bias-corrected specific force rotated to NED plus gravity
+  (``a = R (f - b_a) + [0, 0, g]``). Each predicted position and attitude goes
+  into a ring buffer.
 * **Delayed-state correction** (:meth:`Estimator.fuse`): a measurement captured at
   ``t_sample`` (up to ``max_delay`` s ago) is compared with the *buffered* state at
-  ``t_sample``. The correction computed there is carried to the current time
-  exactly as re-running the prediction from ``t_sample`` would carry it (a
-  velocity correction ``dv`` made ``tau`` s ago is now ``dv tau`` of position, a
-  bias correction has acted on the velocity for ``tau`` s), and applied to the
-  current state. Corrections are logged so that later look-ups into the buffer see
-  the history as if it had been corrected (no double counting of one innovation by
-  the next measurements while both are in flight).
-* **Constant gains.** Each axis is a small linear error model, and its steady-state
-  Kalman gain is solved once at construction (discrete Riccati equation at the
-  measurement period ``meas_period``):
-
-  - position, per NED axis: states (position, velocity, accel-bias error in NED),
-    ``p' = v``, ``v' = -c + w_a``, ``c' = w_c``; measured: position.
-  - attitude, per NED axis (x, y tilt; z yaw): states (angle, gyro-bias error),
-    ``theta' = -c_g + w_g``, ``c_g' = w_cg``; measured: angle (the measured
-    quaternion against the estimate, as a small NED rotation).
-
-  The noise assumptions are the constructor arguments (defaults in parentheses):
-  ``accel_noise`` (0.02 m/s^2/sqrt(Hz); ~20x the IMU's white noise, covering
-  attitude error times thrust and unmodelled effects), ``accel_bias_walk``
-  (0.01 m/s^3/sqrt(Hz)), ``pos_noise`` (0.001 m, 1 sigma of the vision position,
-  twice the MOCAP's), ``gyro_noise`` (0.001 rad/s/sqrt(Hz)), ``gyro_bias_walk``
-  (3e-4 rad/s^2/sqrt(Hz)), ``att_noise`` / ``yaw_noise`` (0.003 rad, 1 sigma of the
-  vision tilt / heading). With these: position/velocity time constant ~0.12 s,
-  accelerometer bias ~2 s, attitude ~0.4 s, gyro bias ~3.3 s.
-  The biases are body-frame states; the NED corrections are rotated into the body
-  frame (the position gains are isotropic, so this is exact for them).
-* **Gating.** The covariance of each axis model is propagated and updated (Joseph
-  form, with the constant gain) at the measurement rate only, to gate innovations:
-  a position innovation beyond ``gate`` sigma (EKF2_EVP_GATE, default 5) on any
-  axis, and beyond ``gate_min`` (default 0.05 m), rejects the whole measurement; an
-  attitude innovation beyond ``gate`` sigma and ``att_gate_min`` (0.02 rad) rejects
-  only its attitude part. The covariance grows while measurements are missing or
-  rejected, so the gate widens during outages. (5 sigma alone is ~6 mm with MOCAP;
-  the floor lets the filter ride through what the IMU cannot see, e.g. the
-  simulator's touchdown, which stops the vehicle without an accelerometer impulse:
-  at 0.5 m/s the innovation grows by 1 cm per measurement.)
-* **Timeout and re-acquisition.** ``pos_valid(t)`` is True while a measurement was
-  fused within ``noaid_timeout`` s (EKF2_NOAID_TOUT, default 5 s: the estimate
-  dead-reckons on the IMU meanwhile). Fusion itself stops after ``timeout`` s
-  without a measurement (0.4 s, as EKF2's), and the first measurement after that
-  (or the first ever) *resets* the position (keeping the motion
-  integrated since its capture) instead of being gated; for ``timeout`` s after
-  such a reset, a measurement that fails the gate resets position and velocity
-  (the velocity from the measured displacement since the previous measurement
-  against the estimated one) instead of being rejected, so a velocity that went
-  wrong during the outage cannot lock the filter out. Likewise an attitude that has
-  not been fused for ``timeout`` s (or never) is reset from the next measured
-  quaternion when it fails the gate. (Consequence: a persistent MOCAP jump or swap
-  is rejected for ``timeout`` s and then accepted, as in PX4.)
+  ``t_sample``; the correction is carried to now exactly as re-running the
+  prediction from ``t_sample`` would carry it (a velocity correction ``dv`` made
+  ``tau`` s ago is now ``dv tau`` of position, a bias correction has acted on the
+  velocity for ``tau`` s). Corrections are logged so that later look-ups into the
+  buffer see the corrected history (no innovation counted twice while in flight).
+* **Constant gains**: each axis is a small linear error model whose steady-state
+  Kalman gain is solved once (discrete Riccati at ``meas_period``). Position, per
+  NED axis: (position, velocity, accel-bias error), ``p' = v, v' = -c + w_a,
+  c' = w_c``; attitude, per NED axis (x, y tilt; z yaw): (angle, gyro-bias error),
+  ``theta' = -c_g + w_g, c_g' = w_cg``; each measures its state 0. With the
+  default noises: position/velocity time constant ~0.12 s, accelerometer bias ~2 s,
+  attitude ~0.4 s, gyro bias ~3.3 s. The biases are body-frame states; the NED
+  corrections are rotated into the body (exact for the isotropic position gains).
+* **Gating**: each model's covariance is propagated and updated (Joseph form, the
+  constant gain) at the measurement rate, to gate innovations: a position one
+  beyond ``gate`` sigma (EKF2_EVP_GATE) on any axis and beyond ``gate_min`` rejects
+  the whole measurement; an attitude one beyond ``gate`` sigma and ``att_gate_min``
+  only its attitude part. The covariance grows during outages, so the gate widens.
+  (5 sigma alone is ~6 mm with MOCAP; the floor lets the filter ride through what
+  the IMU cannot see, e.g. the simulator's touchdown, which stops the vehicle
+  without an accelerometer impulse.)
+* **Timeout and re-acquisition**: ``pos_valid(t)`` holds while a measurement was
+  fused within ``noaid_timeout`` s (EKF2_NOAID_TOUT; the estimate dead-reckons
+  meanwhile). Fusion stops after ``timeout`` s without a measurement (0.4 s, as
+  EKF2's), and the next (or the first ever) *resets* the position instead of being
+  gated; for ``timeout`` s after such a reset a measurement failing the gate resets
+  position and velocity (from the measured displacement since the previous one)
+  instead of being rejected, so a velocity that went wrong in the outage cannot
+  lock the filter out. An attitude not fused for ``timeout`` s (or never) is reset
+  from the next measured quaternion that fails the gate. (So a persistent MOCAP jump
+  or swap is rejected for ``timeout`` s and then accepted, as in PX4.)
 * **Bad input** (NaN/inf, a non-unit quaternion, a time stamp from the future or
   older than the buffer) is rejected before anything changes.
-* **One source.** The arithmetic (prediction, look-ups, gating, fusion, resets) is
-  :mod:`sitl.fw.estimate`, run compiled in the vehicle step; :class:`Estimator` is a
-  view over one row of its record (tests, tools, the commander).
 
-Frames and units: NED world, body FRD, SI units, radians; quaternions body-to-NED
-``(w, x, y, z)``; times in seconds on the vehicle's clock (passed in, no clocks here).
+The arithmetic is :mod:`sitl.fw.estimate`, run compiled in the vehicle step;
+:class:`Estimator` is a view over one row of its record. NED world, body FRD, SI,
+radians; quaternions body-to-NED ``(w, x, y, z)``; times in s on the vehicle's clock.
 """
 
 from __future__ import annotations
@@ -82,9 +59,9 @@ from mavform.core import jit, rotations
 from sitl import fw
 from sitl.api import VisionMeasurement
 from sitl.fw import estimate as fest
+from sitl.sensors import vec3
 
 G = 9.81
-_isfinite = math.isfinite
 
 
 def _number(name: str, v, lo: float | None = None, strict: bool = False) -> float:
@@ -100,20 +77,10 @@ def _number(name: str, v, lo: float | None = None, strict: bool = False) -> floa
 
 
 class AxisModel:
-    """One axis of the estimator's error model, its steady-state gain and a
-    covariance kept for gating.
-
-    ``kind`` "position": states (p, v, c), ``p' = v, v' = -c + w_a, c' = w_c``,
-    with ``q = (accel noise PSD, bias-walk PSD)``. ``kind`` "angle": states
-    (theta, c_g), ``theta' = -c_g + w_g, c_g' = w_cg``. The measurement is state 0
-    with variance ``r``; the gain ``K`` is the steady-state Kalman gain for
-    measurements every ``period`` s.
-
-    Attributes
-    ----------
-    K : tuple of floats, shape (n,)
-    P_post : list of lists, steady-state posterior covariance (n, n)
-    """
+    """One axis of the error model (``kind`` "position" or "angle", see the module
+    docstring; ``q`` = (noise PSD, bias-walk PSD), ``r`` the variance of state 0's
+    measurement): its steady-state Kalman gain ``K`` for measurements every
+    ``period`` s and posterior covariance ``P_post`` (n, n)."""
 
     def __init__(self, kind: str, q: tuple[float, float], r: float, period: float):
         if kind not in ("position", "angle"):
@@ -136,7 +103,6 @@ class AxisModel:
         Pp = (np.eye(self.n) - np.outer(K, H[0])) @ Pm
         self.K = tuple(float(k) for k in K)
         self.P_post = [[float(v) for v in row] for row in 0.5 * (Pp + Pp.T)]
-        self.innovation_sd = math.sqrt(S)
         cl = (np.eye(self.n) - np.outer(K, H[0])) @ Phi
         mags = np.abs(np.linalg.eigvals(cl))
         #: Closed-loop time constants of the error dynamics (s), sorted.
@@ -164,58 +130,26 @@ class AxisModel:
 class Estimator(jit.Row):
     """IMU strapdown + delayed vision, constant gains (see the module docstring).
 
-    Parameters
-    ----------
-    timeout : float
-        Vision fusion timeout (s), default 0.4: EKF2 stops fusing external vision
-        after 2 x EV_MAX_INTERVAL (200 ms) without data
-        (``ekf2/EKF/aid_sources/external_vision/ev_control.cpp``), and the next
-        measurement resets the position.
-    noaid_timeout : float
-        EKF2_NOAID_TOUT (s), default 5: ``pos_valid`` goes False this long after the
-        last fused measurement (``Ekf::updateHorizontalDeadReckoningStatus``); until
-        then the estimate dead-reckons on the IMU.
-    gate : float
-        Innovation gate (standard deviations), EKF2_EVP_GATE.
-    gate_min : float
-        Smallest position gate (m), whatever the covariance says.
-    att_gate_min : float
-        Smallest attitude gate (rad).
-    pos_noise : float
-        Assumed vision position noise, 1 sigma per axis (m).
-    att_noise, yaw_noise : float
-        Assumed vision tilt and heading noise, 1 sigma (rad).
-    accel_noise : float
-        Acceleration process noise density (m/s^2/sqrt(Hz)).
-    accel_bias_walk : float
-        Accelerometer bias random walk (m/s^3/sqrt(Hz)).
-    gyro_noise : float
-        Gyro noise density (rad/s/sqrt(Hz)).
-    gyro_bias_walk : float
-        Gyro bias random walk (rad/s^2/sqrt(Hz)).
-    meas_period : float
-        Vision period the gains are designed for (s), default 0.02 (50 Hz).
-    max_delay : float
-        Oldest measurement accepted (s after capture), default 0.3 (EKF2_EV_DELAY's range).
-    imu_rate_hz : float
-        IMU rate (Hz) used to size the ring buffer, default 1000.
-    delay_compensation : bool
-        Compare measurements with the buffered state at ``t_sample`` (default); False
-        compares them with the current state, as if they were not delayed.
-    g : float
-        Gravity (m/s^2).
+    ``timeout`` (s, default 0.4): EKF2 stops fusing external vision after 2 x
+    EV_MAX_INTERVAL (200 ms) without data (``ekf2/EKF/aid_sources/external_vision/
+    ev_control.cpp``) and the next measurement resets the position. ``noaid_timeout``
+    (s): EKF2_NOAID_TOUT (``Ekf::updateHorizontalDeadReckoningStatus``). ``gate``
+    (sigma), ``gate_min`` (m), ``att_gate_min`` (rad): the innovation gates.
 
-    Attributes
-    ----------
-    timeout, noaid_timeout : float
-        May be changed at run time (e.g. on an EKF2_NOAID_TOUT change).
-    fused_count, rejected_count, att_rejected_count, reset_count, imu_rejected_count : int
-        Measurements fused (resets included) / rejected whole / attitude part
-        rejected; position resets; IMU samples rejected.
-    last_reject_reason : str
-        Why the last measurement (or its attitude) was rejected, '' if none yet.
-    last_fusion_t : float or None
-        Vehicle time (s) of the last fused measurement.
+    The assumed noises: ``pos_noise`` (m; twice the MOCAP's), ``att_noise`` /
+    ``yaw_noise`` (rad), 1 sigma of the vision tilt / heading; ``accel_noise``
+    (m/s^2/sqrt(Hz); ~20x the IMU's white noise, covering attitude error times thrust
+    and unmodelled effects), ``accel_bias_walk`` (m/s^3/sqrt(Hz)), ``gyro_noise``
+    (rad/s/sqrt(Hz)), ``gyro_bias_walk`` (rad/s^2/sqrt(Hz)). ``meas_period`` (s): the
+    vision period the gains are designed for; ``max_delay`` (s): the oldest
+    measurement accepted (EKF2_EV_DELAY's range); ``imu_rate_hz`` sizes the ring
+    buffer; ``delay_compensation=False`` compares measurements with the current
+    state, as if they were not delayed.
+
+    ``timeout`` and ``noaid_timeout`` may be changed at run time. Counters:
+    ``fused_count`` (resets included), ``rejected_count`` (whole),
+    ``att_rejected_count`` (attitude part), ``reset_count`` (position resets),
+    ``imu_rejected_count``.
     """
 
     DTYPE = fest.EST
@@ -227,7 +161,6 @@ class Estimator(jit.Row):
     imu_rejected_count = jit.field("imu_rejected", int)
     timeout = jit.field("timeout")
     noaid_timeout = jit.field("noaid_timeout")
-    _bg = jit.field("bg")
 
     def __init__(self, timeout: float = 0.4, noaid_timeout: float = 5.0, gate: float = 5.0,
                  gate_min: float = 0.05,
@@ -253,12 +186,11 @@ class Estimator(jit.Row):
         self.__dict__.update({k: v for k, v in cfg.items()
                               if k not in ("timeout", "noaid_timeout")})
         self.delay_compensation = bool(delay_compensation)
+        gyro_q = (self.gyro_noise ** 2, self.gyro_bias_walk ** 2)
         self.pos_model = AxisModel("position", (self.accel_noise ** 2, self.accel_bias_walk ** 2),
                                    self.pos_noise ** 2, self.meas_period)
-        self.tilt_model = AxisModel("angle", (self.gyro_noise ** 2, self.gyro_bias_walk ** 2),
-                                    self.att_noise ** 2, self.meas_period)
-        self.yaw_model = AxisModel("angle", (self.gyro_noise ** 2, self.gyro_bias_walk ** 2),
-                                   self.yaw_noise ** 2, self.meas_period)
+        self.tilt_model = AxisModel("angle", gyro_q, self.att_noise ** 2, self.meas_period)
+        self.yaw_model = AxisModel("angle", gyro_q, self.yaw_noise ** 2, self.meas_period)
         self._bind(array, row)
         r = self.record
         self._a[self._i] = np.zeros((), fest.EST)
@@ -272,13 +204,10 @@ class Estimator(jit.Row):
                      "yts"):
             r[name] = math.nan
         r["dt"] = 1.0 / self.imu_rate_hz
-        pm, tm, ym = self.pos_model, self.tilt_model, self.yaw_model
-        r["P"] = r["P_post"] = pm.P_post
-        r["Pt"] = r["Pt_post"] = tm.P_post
-        r["Py"] = r["Py_post"] = ym.P_post
-        r["Kp"], r["Kt"], r["Ky"] = pm.K, tm.K, ym.K
-        r["qp"], r["qt"], r["qy"] = pm.q, tm.q, ym.q
-        r["rp"], r["rt"], r["ry"] = pm.r, tm.r, ym.r
+        for m, P, x in ((self.pos_model, "P", "p"), (self.tilt_model, "Pt", "t"),
+                        (self.yaw_model, "Py", "y")):
+            r[P] = r[P + "_post"] = m.P_post
+            r["K" + x], r["q" + x], r["r" + x] = m.K, m.q, m.r
         for k in ("timeout", "noaid_timeout", "gate", "gate_min", "att_gate_min", "max_delay",
                   "g"):
             r[k] = cfg[k]
@@ -305,19 +234,15 @@ class Estimator(jit.Row):
         """(yaw, pitch, roll), ZYX (rad)."""
         return rotations.euler_from_quat(self.quat)
 
-    def _opt(self, name) -> float | None:
-        v = float(self._a[name][self._i])
-        return None if math.isnan(v) else v
+    def _optional(name, doc):                                 # noqa: N805
+        def get(self) -> float | None:
+            v = float(self._a[name][self._i])
+            return None if math.isnan(v) else v
+        return property(get, doc=doc)
 
-    @property
-    def t(self) -> float | None:
-        """Time (s) of the last IMU sample, the time the state refers to."""
-        return self._opt("t")
-
-    @property
-    def last_fusion_t(self) -> float | None:
-        """Vehicle time (s) of the last fused measurement."""
-        return self._opt("last_fusion_t")
+    t = _optional("t", "Time (s) of the last IMU sample, the time the state refers to.")
+    last_fusion_t = _optional("last_fusion_t", "Vehicle time (s) of the last fused measurement.")
+    del _optional
 
     @property
     def last_reject_reason(self) -> str:
@@ -349,15 +274,7 @@ class Estimator(jit.Row):
         cleared. With ``t`` (s) the reset counts as a fusion at ``t`` for
         :meth:`pos_valid`; otherwise the next measurement re-acquires (resets the
         position to itself). Marks the attitude aligned."""
-        try:
-            p = [float(v) for v in pos]
-            vv = [float(v) for v in vel]
-        except (TypeError, ValueError):
-            raise ValueError(f"reset: pos and vel must be 3 numbers, got {pos!r}, {vel!r}") from None
-        if len(p) != 3 or not all(math.isfinite(v) for v in p):
-            raise ValueError(f"reset: pos must be 3 finite numbers, got {pos!r}")
-        if len(vv) != 3 or not all(math.isfinite(v) for v in vv):
-            raise ValueError(f"reset: vel must be 3 finite numbers, got {vel!r}")
+        p, vv = vec3("reset: pos", pos), vec3("reset: vel", vel)
         yaw = math.nan if yaw is None else _number("reset: yaw", yaw)
         t = math.nan if t is None else _number("reset: t", t)
         jit.call(fest.reset, self._arg, self._i, *p, yaw, *vv, t)
@@ -377,17 +294,10 @@ class Estimator(jit.Row):
 
     # ------------------------------------------------------------------ fuse
     def fuse(self, t: float, meas: VisionMeasurement) -> bool:
-        """Fuse one vision measurement at vehicle time ``t`` (s).
-
-        ``meas.t_sample`` is when it was captured (s, same clock, <= ``t``);
-        ``meas.pos`` NED (m); ``meas.quat`` body-to-NED (w, x, y, z) or None.
-
-        Returns
-        -------
-        bool
-            True when (at least its position) was fused or used for a reset; False
-            when rejected (see :attr:`last_reject_reason`), the estimate unchanged.
-        """
+        """Fuse one vision measurement at vehicle time ``t`` (s): ``meas.t_sample`` when
+        it was captured (s, same clock, <= ``t``), ``meas.pos`` NED (m), ``meas.quat``
+        body-to-NED or None. True when (at least its position) was fused or used for a
+        reset; False when rejected (:attr:`last_reject_reason`), the estimate unchanged."""
         t = _number("fuse: t", t)
         try:
             ts = float(meas.t_sample)

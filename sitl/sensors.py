@@ -110,7 +110,8 @@ def box3(name: str, box) -> tuple:
     return b
 
 
-def _vec3(name: str, v) -> tuple[float, float, float]:
+def vec3(name: str, v) -> tuple[float, float, float]:
+    """``v`` as 3 finite floats, else ValueError naming ``name``."""
     try:
         vals = tuple(float(x) for x in v)
     except (TypeError, ValueError):
@@ -176,7 +177,7 @@ class Imu(jit.Row):
         if isinstance(spec, (int, float)):
             sigma = _nonneg(name, spec)
             return [sigma * float(v) for v in self.rng.standard_normal(3)]
-        return list(_vec3(name, spec))
+        return list(vec3(name, spec))
 
     def refill(self) -> None:
         """New random numbers when fewer than a tick's worth are left."""
@@ -190,8 +191,8 @@ class Imu(jit.Row):
                 ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         """One sample from true body rates (rad/s) and specific force (m/s^2), FRD."""
         af = np.zeros(self._i + 1, AIRFRAME)
-        af["omega"][self._i] = _vec3("omega", omega)
-        af["sf"][self._i] = _vec3("specific_force", specific_force)
+        af["omega"][self._i] = vec3("omega", omega)
+        af["sf"][self._i] = vec3("specific_force", specific_force)
         return self._sample(jit.arg(af))
 
     def sample(self, quad) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
@@ -333,7 +334,7 @@ class MocapSystem:
         """Add ``offset`` (3, NED, m) to ``body_id``'s reported position from the next
         capture on (cumulative; a wrong calibration, a re-zeroed origin)."""
         b = self._body(body_id)
-        o = _vec3("offset", offset)
+        o = vec3("offset", offset)
         b.offset = (b.offset[0] + o[0], b.offset[1] + o[1], b.offset[2] + o[2])
 
     def swap(self, a: int, b: int) -> None:
@@ -532,7 +533,7 @@ class PositionSensor(jit.Row):
 
     def jump(self, offset: Sequence[float]) -> None:
         """Add ``offset`` (NED m) to every position from now on."""
-        self._a["offset"][self._i] = _vec3("offset", offset)
+        self._a["offset"][self._i] = vec3("offset", offset)
 
     def step(self, t: float, quad) -> list[VisionMeasurement]:
         """Advance to ``t`` (s) sampling ``quad`` (a :class:`sitl.dynamics.Quad` in the

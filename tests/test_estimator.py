@@ -153,7 +153,7 @@ def test_predict_integrates_gyro_and_specific_force():
 def test_predict_uses_bias_corrected_rates_in_state12():
     est = Estimator()
     est.reset((1.0, 2.0, -3.0), 0.7, vel=(0.1, 0.2, 0.3))
-    est._bg = [0.01, 0.02, 0.03]
+    est.record["bg"] = [0.01, 0.02, 0.03]
     est.predict(0.0, (0.11, 0.22, 0.33), (0.0, 0.0, -G))
     x = est.state12()
     assert len(x) == 12
