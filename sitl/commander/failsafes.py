@@ -17,6 +17,7 @@ To add a failsafe: its condition and its row here, plus a test.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -41,58 +42,30 @@ VERBS = {"LOITER": "holding inside", "RTL": "returning", "LAND": "landing",
 
 @dataclass(frozen=True)
 class Failsafe:
-    """One row of the failsafe table.
+    """One row of the failsafe table."""
 
-    Attributes
-    ----------
-    name : str
-        What the vehicle's ``failsafe`` says while it acts ('' : it does not set it).
-    condition : callable
-        ``(vehicle, pos_ok) -> cause`` ('' while it does not hold), below.
-    param, actions, default :
-        The parameter that picks the action, PX4's map of its values, and the action
-        for a value not in the map (or without a parameter).
-    delay : str or None
-        Parameter: a delayed action holds this long first (s).
-    text : str
-        What the vehicle says when it triggers (``{cause}`` is the condition's).
-    severity : Severity
-        Of ``text`` (a ``WARN`` action says it as a warning).
-    announce : bool
-        Say the action too ("Failsafe: geofence breach, landing"); else a state
-        change says "Failsafe activated: {cause}, switching to {state}".
-    latch : float or None
-        None: acts whenever the condition holds (the action makes it clear). Else
-        once per occurrence, re-armed after the condition has been clear this long
-        (s; ``inf``: once per flight).
-    delayed_position : bool
-        Conditions judge the position as the failsafes do (invalid only after
-        COM_POS_FS_DELAY); False: as it is now.
-    skip_while_holding : bool
-        Not checked while a delayed action holds first.
-    in_air : bool
-        Acts only in the air (the message is said on the ground too).
-    hold_at : callable or None
-        ``(vehicle, x) -> point`` where a Hold action holds (None: where it is).
-    overrides : bool
-        Its ``name`` replaces a failsafe already acting (False: only names a new one).
-    """
-
-    name: str
-    condition: Callable
+    name: str                  # the vehicle's ``failsafe`` while it acts ('': not set)
+    condition: Callable        # ``(vehicle, pos_ok) -> cause`` ('' while it does not hold)
+    #: The parameter that picks the action, PX4's map of its values, and the action for
+    #: a value not in the map (or without a parameter).
     param: str | None = None
     actions: dict = field(default_factory=dict)
     default: str = "NONE"
-    delay: str | None = None
-    text: str = "Failsafe activated: {cause}"
-    severity: Severity = Severity.CRITICAL
+    delay: str | None = None   # parameter: a delayed action holds this long first (s)
+    text: str = "Failsafe activated: {cause}"    # said when it triggers
+    severity: Severity = Severity.CRITICAL       # of ``text`` (WARN says it as a warning)
+    #: Say the action too ("Failsafe: geofence breach, landing"); else a state change
+    #: says "Failsafe activated: {cause}, switching to {state}".
     announce: bool = False
+    #: None: acts whenever the condition holds (the action clears it); else once per
+    #: occurrence, re-armed when clear this long (s; ``inf``: once per flight).
     latch: float | None = None
+    #: Judge the position as the failsafes do (invalid only after COM_POS_FS_DELAY).
     delayed_position: bool = True
-    skip_while_holding: bool = False
-    in_air: bool = False
-    hold_at: Callable | None = None
-    overrides: bool = True
+    skip_while_holding: bool = False   # not checked while a delayed action holds first
+    in_air: bool = False               # acts only in the air (says it on the ground too)
+    hold_at: Callable | None = None    # ``(vehicle, x) -> point`` a Hold holds (None: here)
+    overrides: bool = True             # its name replaces one acting (False: only a new one)
 
     def action(self, params) -> str:
         """The action the parameters choose now."""
@@ -149,9 +122,27 @@ def fence_breach(v, pos_ok: bool) -> str:
     return v.fence_violation(v._x)
 
 
-def fence_hold(v, x):
-    """Where a geofence Hold holds: the point nearest to the estimate inside the fence."""
-    return v._fence_clamp(x)
+def fence_hold(v, pos) -> tuple[float, float, float]:
+    """Where a geofence Hold holds: the point nearest to the estimate ``pos`` inside the
+    fence (0.1 m in from a box face, and from the GF_MAX_* limits)."""
+    x, y, z = float(pos[0]), float(pos[1]), float(pos[2])
+    if v.fence is not None:
+        c = []
+        for i, u in enumerate((x, y, z)):
+            lo, hi = v.fence[i]
+            m = min(0.1, 0.25 * (hi - lo))
+            c.append(min(max(u, lo + m), hi - m))
+        x, y, z = c
+    hx, hy, hz = v.home
+    hor, ver = v.params["GF_MAX_HOR_DIST"], v.params["GF_MAX_VER_DIST"]
+    if hor > 0:
+        d = math.hypot(x - hx, y - hy)
+        lim = max(hor - 0.1, 0.5 * hor)
+        if d > lim:
+            x, y = hx + (x - hx) * lim / d, hy + (y - hy) * lim / d
+    if ver > 0:
+        z = max(z, hz - max(ver - 0.1, 0.5 * ver))
+    return (x, y, z)
 
 
 #: The table, in the order the commander checks it.

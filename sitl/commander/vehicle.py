@@ -346,14 +346,11 @@ class Vehicle:
             return Result.TEMPORARILY_REJECTED, (
                 "Arming denied: Resolve system health failures first\n" + reason)
         x = self.est_state
-        self.armed = True
-        self._armed_t = self.t
+        self.armed = self.landed = self._home_set = True
         self._took_off = False
-        self.landed = True
-        self._landed_since = self.t
+        self._armed_t = self._landed_since = self.t
         self.home = (x[0], x[1], x[2])
         self._c["home_z"] = x[2]
-        self._home_set = True
         self.ctrl.reset()
         self.shaper.reset(x[0:3], yaw=x[3])
         if self.nav in ("LOITER", "POSCTL"):
@@ -409,8 +406,7 @@ class Vehicle:
     def _disarm(self, why: str) -> None:
         self.armed = False
         self.mu = [0, 0, 0, 0]
-        self.failsafe = None
-        self._fs_action_t = None
+        self.failsafe = self._fs_action_t = None
         self._say(Severity.INFO, why)
 
     def _switch(self, nav: str) -> tuple[Result, str] | None:
@@ -424,8 +420,7 @@ class Vehicle:
         if self.armed and self.cannot_run(nav):
             return Result.TEMPORARILY_REJECTED, (
                 f"Switching to {NAV[nav].label} is currently not available")
-        self.failsafe = None
-        self._fs_action_t = None
+        self.failsafe = self._fs_action_t = None
         return None
 
     def takeoff(self, t: float, altitude: float | None = None) -> tuple[Result, str]:
@@ -628,9 +623,8 @@ class Vehicle:
         self._sp_t = self.t
 
     def vision(self, t: float, meas: VisionMeasurement) -> None:
-        if self.params["EKF2_EV_CTRL"] == 0:
-            return
-        self.est.fuse(self.t, meas)
+        if self.params["EKF2_EV_CTRL"] != 0:
+            self.est.fuse(self.t, meas)
 
     def pop_events(self) -> list[tuple[int, str]]:
         ev, self._events = self._events, []
@@ -649,20 +643,18 @@ class Vehicle:
 
     def _apply_offboard_setpoint(self) -> None:
         sp = self._sp_pos
-        if sp is None:
-            return
-        self.shaper.set_target(self.t, sp.pos, sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
+        if sp is not None:
+            self.shaper.set_target(self.t, sp.pos, sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
 
     # -------------------------------------------------------------- battery
     @property
     def battery_remaining(self) -> float:
-        cap = self.battery_capacity
-        return max(0.0, 1.0 - self._bat_used_mah / cap)
+        return max(0.0, 1.0 - self._bat_used_mah / self.battery_capacity)
 
     @property
     def battery_voltage(self) -> float:
-        soc = self.battery_remaining
-        cell = 3.5 + 0.7 * soc - 0.004 * self._bat_current  # internal resistance sag
+        # 3.5 V per empty cell, 4.2 V full, less the internal resistance's sag.
+        cell = 3.5 + 0.7 * self.battery_remaining - 0.004 * self._bat_current
         return BATTERY_CELLS * max(cell, 3.0)
 
     def set_battery(self, remaining: float) -> None:
@@ -672,12 +664,9 @@ class Vehicle:
         self._bat_used_mah = (1.0 - r) * self.battery_capacity
 
     def _battery(self, dt: float) -> None:
-        if self.armed:
-            # Electrical current ~ proportional to thrust^1.5 (momentum theory), 10 A at hover.
-            ratio = max(self._thrust[0] / self.model.hover_thrust, 0.0)
-            self._bat_current = 0.4 + 10.0 * ratio**1.5
-        else:
-            self._bat_current = 0.4
+        # The current ~ thrust^1.5 (momentum theory): 10 A at hover, 0.4 A disarmed.
+        ratio = max(self._thrust[0] / self.model.hover_thrust, 0.0)
+        self._bat_current = 0.4 + 10.0 * ratio**1.5 if self.armed else 0.4
         self._bat_used_mah += self._bat_current * dt / 3.6
 
     # ------------------------------------------------------------ commander
@@ -866,28 +855,6 @@ class Vehicle:
                 if pos[i] > hi:
                     return f"{a} = {pos[i]:.2f} m > {hi:g} m"
         return ""
-
-    def _fence_clamp(self, pos) -> tuple[float, float, float]:
-        """The point nearest to ``pos`` inside the fence (0.1 m in from a box face)."""
-        x, y, z = float(pos[0]), float(pos[1]), float(pos[2])
-        if self.fence is not None:
-            c = []
-            for i, v in enumerate((x, y, z)):
-                lo, hi = self.fence[i]
-                m = min(0.1, 0.25 * (hi - lo))
-                c.append(min(max(v, lo + m), hi - m))
-            x, y, z = c
-        p = self.params
-        hx, hy, hz = self.home
-        hor, ver = p["GF_MAX_HOR_DIST"], p["GF_MAX_VER_DIST"]
-        if hor > 0:
-            d = math.hypot(x - hx, y - hy)
-            lim = max(hor - 0.1, 0.5 * hor)
-            if d > lim:
-                x, y = hx + (x - hx) * lim / d, hy + (y - hy) * lim / d
-        if ver > 0:
-            z = max(z, hz - max(ver - 0.1, 0.5 * ver))
-        return (x, y, z)
 
     def _land_detector(self, x) -> None:
         t = self.t
