@@ -1,22 +1,15 @@
 """The flight code, once: setpoint shaping, the paper's LQR (with integral action)
 and its motor mixer, as numba-compatible functions over one-row records.
 
-The simulator's firmware step (``sitl.fw.step``) runs these compiled at 1 kHz for
-every vehicle; the Python classes :class:`mavform.flight.shaping.ReferenceShaper`,
-:class:`mavform.flight.control.LQRController` and :class:`mavform.flight.control.Mixer` (ground
-stations, the companion computer, tests) are views over one row of the same
-records and call the same functions. Each function takes ``(array, row, ...)`` and
-changes only that row.
-
-Records
--------
-:data:`SHAPER`: the shaper's state (``p v a yaw yaw_rate``), its target (``sp_*``),
-its limits (PX4's MPC_* parameters) and its output reference (``ref_*``).
-:data:`CTRL`: the gain matrix ``K`` (4 x 15; 12 columns without integral action),
-the integrator, the controller's output ``u`` (torques, thrust), the mixer's
-constants and dither residuals, and the motor commands ``mu``.
-
-Frames and units: NED, FRD body, SI, radians; motor commands are integers 0..200.
+The simulator's firmware step (``sitl.fw.step``) runs them compiled at 1 kHz for every
+vehicle; :class:`mavform.flight.shaping.ReferenceShaper`,
+:class:`mavform.flight.control.LQRController` and :class:`~mavform.flight.control.Mixer`
+are views over one row of the same records (:data:`SHAPER`: the shaper's state,
+target ``sp_*``, MPC_* limits and output ``ref_*``; :data:`CTRL`: the gains ``K``
+(4 x 15; 12 columns without integral action), the integrator, the output ``u``, the
+mixer's constants and dither residuals, the motor commands ``mu``) and call the same
+functions. Each takes ``(array, row, ...)`` and changes only that row. NED, FRD
+body, SI, radians; motor commands are integers 0..200.
 """
 
 from __future__ import annotations
@@ -27,9 +20,9 @@ import numpy as np
 
 from mavform.core import rotations
 
-JIT = ("fill", "copy1", "copy2", "limit_xy_z", "shaper_reset", "shaper_move_to", "shaper_wants_climb", "shaper_target",
-       "shaper_step", "approach", "ctrl_reset", "lqr_control", "integrate", "spin_squared",
-       "mixer_commands", "lqr_step", "rate_control")
+JIT = ("fill", "copy1", "copy2", "limit_xy_z", "shaper_reset", "shaper_move_to",
+       "shaper_wants_climb", "shaper_target", "shaper_step", "approach", "ctrl_reset",
+       "lqr_control", "integrate", "spin_squared", "mixer_commands", "lqr_step", "rate_control")
 
 G = 9.81
 V3 = ("f8", 3)
@@ -156,12 +149,10 @@ def shaper_target(S, i, t, px, py, pz, vx, vy, vz, ax, ay, az, yaw, yaw_rate):
     else:
         s.has_sp_p = 1
         s.sp_p[0], s.sp_p[1], s.sp_p[2] = px, py, pz
-    s.sp_v[0] = 0.0 if vx != vx else vx
-    s.sp_v[1] = 0.0 if vy != vy else vy
-    s.sp_v[2] = 0.0 if vz != vz else vz
-    s.sp_a[0] = 0.0 if ax != ax else ax
-    s.sp_a[1] = 0.0 if ay != ay else ay
-    s.sp_a[2] = 0.0 if az != az else az
+    v, a = (vx, vy, vz), (ax, ay, az)
+    for k in range(3):
+        s.sp_v[k] = 0.0 if v[k] != v[k] else v[k]
+        s.sp_a[k] = 0.0 if a[k] != a[k] else a[k]
     if yaw != yaw:
         s.has_sp_yaw = 0
     else:
@@ -218,13 +209,11 @@ def shaper_step(S, i, t, dt):
     a0, a1, a2 = limit_xy_z(s.sp_a[0] + kv * (w0 - s.v[0]), s.sp_a[1] + kv * (w1 - s.v[1]),
                             s.sp_a[2] + kv * (w2 - s.v[2]), amax, s.acc_up, s.acc_dn)
     hd = 0.5 * dt * dt
-    s.p[0] += s.v[0] * dt + a0 * hd
-    s.p[1] += s.v[1] * dt + a1 * hd
-    s.p[2] += s.v[2] * dt + a2 * hd
-    s.v[0] += a0 * dt
-    s.v[1] += a1 * dt
-    s.v[2] += a2 * dt
-    s.a[0], s.a[1], s.a[2] = a0, a1, a2
+    acc = (a0, a1, a2)
+    for k in range(3):
+        s.p[k] += s.v[k] * dt + acc[k] * hd
+        s.v[k] += acc[k] * dt
+        s.a[k] = acc[k]
     ymax = s.yaw_rate_max
     if s.has_sp_yaw:
         e = rotations.wrap_pi(s.sp_yaw + s.sp_yaw_rate * h - s.yaw)
@@ -249,13 +238,11 @@ def shaper_step(S, i, t, dt):
 def ctrl_reset(C, i):
     """Clear the integrator and the dither residuals (arming, mode change)."""
     c = C[i]
-    for k in range(3):
-        c.integ[k] = 0.0
-        c.e_prev[k] = 0.0
+    fill(c.integ, 0.0)
+    fill(c.e_prev, 0.0)
     c.has_e_prev = 0
-    for k in range(4):
-        c.res[k] = 0.0
-        c.u[k] = 0.0
+    fill(c.res, 0.0)
+    fill(c.u, 0.0)
     c.u[3] = c.hover_thrust
     c.saturated = 0
 

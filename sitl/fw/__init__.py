@@ -1,13 +1,11 @@
 """The simulated vehicle's firmware step, written once over fleet arrays.
 
-One row per vehicle in a few structured arrays (:mod:`sitl.fw.state`); one
-numba-compatible function per stage: sense (:mod:`sitl.fw.sense`: IMU, on-board
-position sensor), estimate and fuse vision (:mod:`sitl.fw.estimate`), shape,
-control and mix (:mod:`mavform.flight.stages`), motors, integrate and contact
-(:mod:`sitl.fw.physics`), composed by :func:`sitl.fw.step.fleet_run`, which
-advances any set of rows by ``k`` ticks in one call. :mod:`mavform.core.jit` compiles
-it; with ``MAVFORM_JIT=0`` the same functions run as Python. The commander
-(modes, arming, failsafes, 100 Hz) is Python over the same rows
+One row per vehicle in a few record arrays (:mod:`sitl.fw.state`); one
+numba-compatible function per stage: sense (:mod:`sitl.fw.sense`), estimate
+(:mod:`sitl.fw.estimate`), shape, control and mix (:mod:`mavform.flight.stages`),
+motors, rigid body and floor (:mod:`sitl.fw.physics`), composed by
+:mod:`sitl.fw.step`. :mod:`mavform.core.jit` compiles it (``MAVFORM_JIT=0``: the same
+functions as Python). The commander is Python over the same rows
 (:class:`sitl.commander.vehicle.Vehicle`).
 """
 

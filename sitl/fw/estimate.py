@@ -17,9 +17,9 @@ import numpy as np
 from mavform.core import rotations
 from mavform.flight import stages as flight
 
-JIT = ("predict", "state12", "reset", "corrected", "lookup", "prior3", "prior2",
-       "update3", "update2", "reset_model", "_later", "log_correction", "_reject",
-       "gate_position", "gate_attitude", "correct_attitude", "fuse")
+JIT = ("predict", "state12", "reset", "_store", "corrected", "lookup", "prior3", "prior2",
+       "update", "reset_model", "_later", "log_correction", "_reject", "gate_position",
+       "gate_attitude", "correct_attitude", "fuse")
 
 NBUF = 516            # ceil((0.3 s max delay + 0.2 s) * 1 kHz) + 16
 NLOG = 64             # corrections still reachable by a look-up (0.35 s at up to ~180 Hz)
@@ -78,19 +78,12 @@ def reset(E, i, px, py, pz, yaw, vx, vy, vz, t):
     e.p[0], e.p[1], e.p[2] = px, py, pz
     e.v[0], e.v[1], e.v[2] = vx, vy, vz
     e.aligned = 1
-    e.reacq_until = math.nan
-    e.zp_t = math.nan
-    e.bi = 0
-    e.bn = 0
-    e.log_head = 0
-    e.log_n = 0
+    e.reacq_until = e.zp_t = math.nan
+    e.bi = e.bn = e.log_head = e.log_n = 0
     flight.copy2(e.P, e.P_post)
     flight.copy2(e.Pt, e.Pt_post)
     flight.copy2(e.Py, e.Py_post)
-    ts = t if t == t else e.t
-    e.pts = ts
-    e.tts = ts
-    e.yts = ts
+    e.pts = e.tts = e.yts = t if t == t else e.t
 
 
 # ------------------------------------------------------------------- predict
@@ -126,10 +119,7 @@ def predict(E, i, t, gx, gy, gz, fx, fy, fz):
     e.t = t
     e.w[0], e.w[1], e.w[2] = wx, wy, wz
     b = e.bi
-    row = e.buf[b]
-    row[0] = t
-    row[1], row[2], row[3] = e.p[0], e.p[1], e.p[2]
-    row[4], row[5], row[6], row[7] = q0, q1, q2, q3
+    _store(e, e.buf[b])
     b += 1
     e.bi = 0 if b == NBUF else b
     if e.bn < NBUF:
@@ -138,6 +128,13 @@ def predict(E, i, t, gx, gy, gz, fx, fy, fz):
 
 
 # --------------------------------------------------------------- the history
+def _store(e, row):
+    """The state (t, position, attitude) into a buffer row."""
+    row[0] = e.t
+    row[1], row[2], row[3] = e.p[0], e.p[1], e.p[2]
+    row[4], row[5], row[6], row[7] = e.q[0], e.q[1], e.q[2], e.q[3]
+
+
 def corrected(E, i, row):
     """A buffer row with the logged corrections made after it was recorded applied:
     ``(px, py, pz, (qw, qx, qy, qz))``."""
@@ -255,20 +252,13 @@ def prior2(P, pts, ts, qa, qb):
     return out
 
 
-def update3(P, Pp, K, r):
+def update(P, Pp, K, r):
     """Joseph-form update with the constant gain ``K``, measuring state 0 (variance
     ``r``): ``P_ij = Pp_ij - K_i Pp_0j - K_j Pp_0i + K_i K_j (Pp_00 + r)``, into ``P``."""
     s = Pp[0, 0] + r
-    for a in range(3):
-        for b in range(3):
-            P[a, b] = Pp[a, b] - K[a] * Pp[0, b] - K[b] * Pp[0, a] + K[a] * K[b] * s
-
-
-def update2(P, Pp, K, r):
-    """:func:`update3` for an angle model."""
-    s = Pp[0, 0] + r
-    for a in range(2):
-        for b in range(2):
+    n = P.shape[0]
+    for a in range(n):
+        for b in range(n):
             P[a, b] = Pp[a, b] - K[a] * Pp[0, b] - K[b] * Pp[0, a] + K[a] * K[b] * s
 
 
@@ -314,10 +304,7 @@ def log_correction(E, i, ts, t_state, dp, dv, dc, has_dq, dq, has_cg, cg):
         c[L_HC] = 1.0 if has_cg else 0.0
         e.log_n += 1
     if e.bn and e.t == e.t:
-        row = e.buf[(e.bi - 1) % NBUF]
-        row[0] = e.t
-        row[1], row[2], row[3] = e.p[0], e.p[1], e.p[2]
-        row[4], row[5], row[6], row[7] = e.q[0], e.q[1], e.q[2], e.q[3]
+        _store(e, e.buf[(e.bi - 1) % NBUF])
     oldest = t_state - e.max_delay - 0.05
     while e.log_n and e.log[e.log_head, L_T] < oldest:
         e.log_head = (e.log_head + 1) % NLOG
@@ -392,8 +379,8 @@ def correct_attitude(E, i, t, ts, tau, ea, att_reset, Pt, Py, q_now):
         d0, d1, d2 = kt0 * ea[0], kt0 * ea[1], ky0 * ea[2]
         cg = (kt1 * ea[0], kt1 * ea[1], ky1 * ea[2])
         has_cg = True
-        update2(e.Pt, Pt, e.Kt, e.rt)
-        update2(e.Py, Py, e.Ky, e.ry)
+        update(e.Pt, Pt, e.Kt, e.rt)
+        update(e.Py, Py, e.Ky, e.ry)
         dq = rotations.quat_exp(d0, d1, d2)
         now = rotations.quat_exp(d0 - cg[0] * tau, d1 - cg[1] * tau, d2 - cg[2] * tau)
         qn = rotations.quat_normalize(rotations.quat_mul(now, q_now))
@@ -470,7 +457,7 @@ def fuse(E, i, t, ts, zx, zy, zz, has_q, m0, m1, m2, m3):
         dp = (k0 * r[0], k0 * r[1], k0 * r[2])
         dv = (k1 * r[0], k1 * r[1], k1 * r[2])
         dc = (k2 * r[0], k2 * r[1], k2 * r[2])
-        update3(e.P, Pp, e.Kp, e.rp)
+        update(e.P, Pp, e.Kp, e.rp)
         e.pts = _later(e.pts, ts)
     tau = t_state - ts
     hh = 0.5 * tau * tau

@@ -1,15 +1,12 @@
-"""The 1 kHz tick, composed from the stages, and :func:`fleet_run` over many vehicles.
+"""The 1 kHz tick of one vehicle, composed from the stages, and :func:`fleet_run` over
+many: clock, IMU, estimator prediction, the on-board position sensor and its fusion
+(when it has one), control as the commander's control mode says (:data:`CONTROL`),
+motors, rigid body and floor.
 
-One tick of vehicle ``i`` (``Vehicle.step`` before this was a Python method):
-clock; IMU (:func:`sitl.fw.sense.imu_sample`); estimator prediction
-(:func:`sitl.fw.estimate.predict`); the on-board position sensor and its fusion
-when it has one; control as the commander's control mode says (:data:`CONTROL`);
-motors, rigid body and floor (:func:`sitl.fw.physics.integrate`).
-
-Record :data:`CMD`: what the commander (Python, 100 Hz, :class:`sitl.commander.vehicle.Vehicle`)
-tells the step (armed, the control mode of the navigation state, the companion's
-setpoints and their times, landing parameters) and what the step reports back
-(motor commands, the control mode it flew, the reference).
+Record :data:`CMD`: what the commander (:class:`sitl.commander.vehicle.Vehicle`) tells
+the step (armed, the control mode, the companion's setpoints and their times, landing
+parameters) and what the step reports back (motor commands, the mode it flew, the
+reference).
 """
 
 from __future__ import annotations
@@ -21,10 +18,7 @@ from sitl.fw import estimate, physics, sense
 
 JIT = ("control", "tick", "fleet_run")
 
-#: The step's control modes (a navigation state's ``ctrl`` in :mod:`sitl.commander.modes`):
-#: position control through the shaper; offboard (companion motors or rates while
-#: fresh, else position setpoints through the shaper); land (the shaper descends at
-#: MPC_LAND_SPEED at the place landing began); descend (no position: level, sink).
+#: The step's control modes (what each flies: :attr:`sitl.commander.modes.NavState.control`).
 CONTROL = {"position": 0, "offboard": 1, "land": 2, "descend": 3}
 C_POSITION, C_OFFBOARD, C_LAND, C_DESCEND = 0, 1, 2, 3
 #: What the step flew last (``CMD.flown``).
