@@ -1,17 +1,16 @@
 """One simulated vehicle: the commander over the firmware step's rows.
 
-This is the firmware side of :class:`sitl.api.VehicleAPI`: everything a PX4
-quadrotor does between its MAVLink link and its motors, stepped at 1 kHz and never
-looking at a wall clock. The 1 kHz step is :mod:`sitl.fw` (this vehicle's state is
-its row of the fleet's arrays; :attr:`Vehicle.quad`, ``imu``, ``est``, ``shaper``,
-``ctrl`` are views of it). The commander here is Python, at 100 Hz after every 10th
-tick: arming checks, PX4's navigation states (:mod:`sitl.commander.modes`), the land
-detector, auto-disarm, the navigator's tasks (takeoff, Return, missions, landing)
-and the failsafe table (:mod:`sitl.commander.failsafes`). The controllers fly on
-the estimate (the on-board position sensor, like PX4 SITL's GPS at MOCAP quality,
-or only external vision with ``vision="external"``), never on the true state;
-direct motor commands from a companion (SET_ACTUATOR_CONTROL_TARGET, a documented
-non-PX4 extension) fall back to the on-board controller when they stop.
+The firmware side of :class:`sitl.api.VehicleAPI`: everything a PX4 quadrotor does
+between its MAVLink link and its motors, never looking at a wall clock. The 1 kHz
+step is :mod:`sitl.fw` (:attr:`Vehicle.quad`, ``imu``, ``est``, ``shaper``, ``ctrl``
+are views of this vehicle's row); the commander here is Python, at 100 Hz after
+every 10th tick: arming checks, PX4's navigation states (:mod:`sitl.commander.modes`),
+the land detector, auto-disarm, the navigator's tasks (takeoff, Return, missions,
+landing) and the failsafe table (:mod:`sitl.commander.failsafes`). The controllers
+fly on the estimate (of the on-board position sensor, PX4 SITL's GPS at MOCAP
+quality, or with ``vision="external"`` of the vision messages only), never on the
+true state; a companion's direct motor commands (SET_ACTUATOR_CONTROL_TARGET, a
+documented non-PX4 extension) fall back to the on-board controller when they stop.
 """
 
 from __future__ import annotations
@@ -115,20 +114,17 @@ class Vehicle:
         airframe = EXTERNAL_VISION_PARAMS if cfg.vision == "external" else {}
         self.params = ParamStore({"MAV_SYS_ID": self.sysid, **airframe, **cfg.params})
         self.model = cfg.model
-        truth = cfg.true_params or cfg.model
-        self.quad = Quad(truth, motor_tau=cfg.motor_tau, drag=cfg.drag, position=cfg.start,
+        self.quad = Quad(cfg.true_params or cfg.model, motor_tau=cfg.motor_tau, drag=cfg.drag, position=cfg.start,
                          yaw=cfg.yaw, array=f.af, row=i)
         self._thrust = jit.cell(f.af, "thrust", i)       # the rotors' total thrust (N)
         self.imu = Imu(self.rng, **cfg.imu, array=f.imu, row=i, noise=f.noise)
         self.est = Estimator(noaid_timeout=self.params["EKF2_NOAID_TOUT"] * 1e-6,
                              array=f.est, row=i)
         self.est.reset(cfg.start, cfg.yaw)
-        self.sensor = None
         f.sensor[i] = np.zeros((), f.sensor.dtype)
-        if cfg.vision == "internal":
-            self.sensor = PositionSensor(self.rng, rate_hz=cfg.sensor_rate_hz,
-                                         latency=cfg.sensor_latency, array=f.sensor, row=i,
-                                         imu=self.imu)
+        self.sensor = PositionSensor(self.rng, rate_hz=cfg.sensor_rate_hz,
+                                     latency=cfg.sensor_latency, array=f.sensor, row=i,
+                                     imu=self.imu) if cfg.vision == "internal" else None
         self._gains = cfg.gains or design_gains(self.model)
         self._gains_i = cfg.gains_integral or design_gains(self.model, integral=True)
         self.ctrl = LQRController(self._gains, params=self.model, dt=self.dt,
@@ -444,14 +440,10 @@ class Vehicle:
         self.shaper.hold(self.t, self._takeoff_target, x[3])
 
     def set_origin(self, t: float, lat: float, lon: float, alt: float) -> tuple[Result, str]:
-        """SET_GPS_GLOBAL_ORIGIN: the geodetic position of the local frame's origin.
-
-        From then on the vehicle has a global position (Hold, Return and the geofence
-        can run; home gets a global position). EKF2 takes it whatever its sources
-        (``ekf2/EKF2.cpp``, ``Ekf::setEkfGlobalOrigin``); here a vehicle with its own
-        GPS (``vision="internal"``, PX4 SITL) keeps the GPS's origin, as EKF2 resets
-        it from the GPS again.
-        """
+        """SET_GPS_GLOBAL_ORIGIN: the geodetic position of the local frame's origin; from
+        then on the vehicle has a global position (Hold, Return and the geofence can
+        run). EKF2 takes it whatever its sources (``Ekf::setEkfGlobalOrigin``); a vehicle
+        with its own GPS (``vision="internal"``) keeps the GPS's, as EKF2 resets it."""
         if self.sensor is not None:
             return Result.DENIED, "Global origin ignored: the GPS sets it"
         vals = (float(lat), float(lon), float(alt))
