@@ -221,7 +221,6 @@ class Estimator(jit.Row):
         kw.update(kwargs)
         return cls(**kw)
 
-    # ------------------------------------------------------------------- views
     quat = jit.vector("q", "Attitude, body-to-NED unit quaternion (w, x, y, z).")
     pos = jit.vector("p", "Position, NED (m).")
     vel = jit.vector("v", "Velocity, NED (m/s).")
@@ -266,7 +265,6 @@ class Estimator(jit.Row):
         ZYX angles (rad), NED velocity (m/s), bias-corrected body rates (rad/s)."""
         return list(jit.call(fest.state12, self._arg, self._i))
 
-    # ----------------------------------------------------------------- reset
     def reset(self, pos: Sequence[float], yaw: float | None = None,
               vel: Sequence[float] = (0.0, 0.0, 0.0), t: float | None = None) -> None:
         """Set the position (NED, m), heading (rad; tilt kept; None = keep) and
@@ -279,7 +277,6 @@ class Estimator(jit.Row):
         t = math.nan if t is None else _number("reset: t", t)
         jit.call(fest.reset, self._arg, self._i, *p, yaw, *vv, t)
 
-    # --------------------------------------------------------------- predict
     def predict(self, t: float, gyro: Sequence[float], accel: Sequence[float]) -> bool:
         """Propagate with one IMU sample taken at ``t`` (s): ``gyro`` body rates, FRD
         (rad/s, biased); ``accel`` specific force, FRD (m/s^2, biased; ``[0, 0, -g]``
@@ -292,7 +289,6 @@ class Estimator(jit.Row):
             raise ValueError("predict: gyro and accel must each be 3 numbers") from None
         return bool(jit.call(fest.predict, self._arg, self._i, float(t), gx, gy, gz, fx, fy, fz))
 
-    # ------------------------------------------------------------------ fuse
     def fuse(self, t: float, meas: VisionMeasurement) -> bool:
         """Fuse one vision measurement at vehicle time ``t`` (s): ``meas.t_sample`` when
         it was captured (s, same clock, <= ``t``), ``meas.pos`` NED (m), ``meas.quat``

@@ -121,7 +121,6 @@ def vec3(name: str, v) -> tuple[float, float, float]:
     return vals  # type: ignore[return-value]
 
 
-# ---------------------------------------------------------------------------- IMU
 class Imu(jit.Row):
     """A 1 kHz MEMS gyro + accelerometer of one vehicle, body FRD:
     ``gyro = omega + b_g + n_g`` and ``accel = f + b_a + n_a``, with ``omega`` the
@@ -208,7 +207,6 @@ class Imu(jit.Row):
         return self.gyro, self.accel
 
 
-# ------------------------------------------------------------------------- MOCAP
 class _Body:
     __slots__ = ("id", "pose_fn", "label", "last", "freeze_until", "frozen", "frozen_pose",
                  "drop_until", "dropped", "offset")
@@ -474,7 +472,6 @@ class MocapSystem:
         return out
 
 
-# --------------------------------------------------------------- on-board position
 class PositionSensor(jit.Row):
     """The vehicle's own position/attitude source (MOCAP quality, no ground station).
 
