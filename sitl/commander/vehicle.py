@@ -114,8 +114,8 @@ class Vehicle:
         airframe = EXTERNAL_VISION_PARAMS if cfg.vision == "external" else {}
         self.params = ParamStore({"MAV_SYS_ID": self.sysid, **airframe, **cfg.params})
         self.model = cfg.model
-        self.quad = Quad(cfg.true_params or cfg.model, motor_tau=cfg.motor_tau, drag=cfg.drag, position=cfg.start,
-                         yaw=cfg.yaw, array=f.af, row=i)
+        self.quad = Quad(cfg.true_params or cfg.model, motor_tau=cfg.motor_tau, drag=cfg.drag,
+                         position=cfg.start, yaw=cfg.yaw, array=f.af, row=i)
         self._thrust = jit.cell(f.af, "thrust", i)       # the rotors' total thrust (N)
         self.imu = Imu(self.rng, **cfg.imu, array=f.imu, row=i, noise=f.noise)
         self.est = Estimator(noaid_timeout=self.params["EKF2_NOAID_TOUT"] * 1e-6,
