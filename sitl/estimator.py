@@ -59,21 +59,9 @@ from mavform.core import jit, rotations
 from sitl import fw
 from sitl.api import VisionMeasurement
 from sitl.fw import estimate as fest
-from sitl.sensors import vec3
+from sitl.sensors import number, vec3
 
 G = 9.81
-
-
-def _number(name: str, v, lo: float | None = None, strict: bool = False) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {v!r}") from None
-    if not math.isfinite(f):
-        raise ValueError(f"{name} must be finite, got {v!r}")
-    if lo is not None and (f <= lo if strict else f < lo):
-        raise ValueError(f"{name} must be {'>' if strict else '>='} {lo:g}, got {v!r}")
-    return f
 
 
 class AxisModel:
@@ -171,7 +159,7 @@ class Estimator(jit.Row):
                  meas_period: float = 0.02, max_delay: float = 0.3,
                  imu_rate_hz: float = 1000.0, delay_compensation: bool = True,
                  g: float = G, array=None, row: int = 0):
-        cfg = {k: _number(k, v, 0.0, strict=True) for k, v in (
+        cfg = {k: number(k, v, 0.0, strict=True) for k, v in (
             ("timeout", timeout), ("noaid_timeout", noaid_timeout), ("gate", gate),
             ("pos_noise", pos_noise), ("att_noise", att_noise), ("yaw_noise", yaw_noise),
             ("accel_noise", accel_noise), ("accel_bias_walk", accel_bias_walk),
@@ -179,7 +167,7 @@ class Estimator(jit.Row):
             ("meas_period", meas_period), ("imu_rate_hz", imu_rate_hz), ("g", g))}
         for k, v in (("gate_min", gate_min), ("att_gate_min", att_gate_min),
                      ("max_delay", max_delay)):
-            cfg[k] = _number(k, v, 0.0)
+            cfg[k] = number(k, v, 0.0)
         if (cfg["max_delay"] + 0.2) * cfg["imu_rate_hz"] + 16 > fest.NBUF:
             raise ValueError(f"max_delay {max_delay!r} s at {imu_rate_hz!r} Hz needs more than "
                              f"the {fest.NBUF} rows of the delay buffer")
@@ -273,8 +261,8 @@ class Estimator(jit.Row):
         :meth:`pos_valid`; otherwise the next measurement re-acquires (resets the
         position to itself). Marks the attitude aligned."""
         p, vv = vec3("reset: pos", pos), vec3("reset: vel", vel)
-        yaw = math.nan if yaw is None else _number("reset: yaw", yaw)
-        t = math.nan if t is None else _number("reset: t", t)
+        yaw = math.nan if yaw is None else number("reset: yaw", yaw)
+        t = math.nan if t is None else number("reset: t", t)
         jit.call(fest.reset, self._arg, self._i, *p, yaw, *vv, t)
 
     def predict(self, t: float, gyro: Sequence[float], accel: Sequence[float]) -> bool:
@@ -294,7 +282,7 @@ class Estimator(jit.Row):
         it was captured (s, same clock, <= ``t``), ``meas.pos`` NED (m), ``meas.quat``
         body-to-NED or None. True when (at least its position) was fused or used for a
         reset; False when rejected (:attr:`last_reject_reason`), the estimate unchanged."""
-        t = _number("fuse: t", t)
+        t = number("fuse: t", t)
         try:
             ts = float(meas.t_sample)
             zx, zy, zz = (float(v) for v in meas.pos)

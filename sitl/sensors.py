@@ -73,27 +73,20 @@ def _check_rng(rng) -> np.random.Generator:
     return rng
 
 
-def _nonneg(name: str, v) -> float:
+def number(name: str, v, lo: float | None = None, strict: bool = False,
+           hi: float | None = None) -> float:
+    """``v`` as a finite float, at least ``lo`` (above it when ``strict``) and at most
+    ``hi``; else ValueError naming ``name``."""
     try:
         f = float(v)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a number, got {v!r}") from None
-    if not (math.isfinite(f) and f >= 0.0):
-        raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
-    return f
-
-
-def _positive(name: str, v) -> float:
-    f = _nonneg(name, v)
-    if f <= 0.0:
-        raise ValueError(f"{name} must be > 0, got {v!r}")
-    return f
-
-
-def _probability(name: str, v) -> float:
-    f = _nonneg(name, v)
-    if f > 1.0:
-        raise ValueError(f"{name} must be a probability in [0, 1], got {v!r}")
+    if not math.isfinite(f):
+        raise ValueError(f"{name} must be finite, got {v!r}")
+    if lo is not None and (f <= lo if strict else f < lo):
+        raise ValueError(f"{name} must be {'>' if strict else '>='} {lo:g}, got {v!r}")
+    if hi is not None and f > hi:
+        raise ValueError(f"{name} must be <= {hi:g}, got {v!r}")
     return f
 
 
@@ -150,15 +143,16 @@ class Imu(jit.Row):
                  bias_walk: Sequence[float] = (0.0, 0.0), rate_hz: float = 1000.0,
                  array=None, row: int = 0, noise=None):
         self.rng = _check_rng(rng)
-        self.gyro_noise = _nonneg("gyro_noise", gyro_noise)
-        self.accel_noise = _nonneg("accel_noise", accel_noise)
-        self.rate_hz = _positive("rate_hz", rate_hz)
+        self.gyro_noise = number("gyro_noise", gyro_noise, 0.0)
+        self.accel_noise = number("accel_noise", accel_noise, 0.0)
+        self.rate_hz = number("rate_hz", rate_hz, 0.0, strict=True)
         try:
             gw, aw = bias_walk
         except (TypeError, ValueError):
             raise ValueError(
                 f"bias_walk must be (gyro, accel) intensities, got {bias_walk!r}") from None
-        self.bias_walk = (_nonneg("bias_walk[0] (gyro)", gw), _nonneg("bias_walk[1] (accel)", aw))
+        self.bias_walk = (number("bias_walk[0] (gyro)", gw, 0.0),
+                          number("bias_walk[1] (accel)", aw, 0.0))
         self._bind(array, row)
         #: The random numbers this IMU draws from (a fleet's, or its own row).
         self.noise = noise if noise is not None else np.zeros((1, NOISE_WIDTH))
@@ -174,7 +168,7 @@ class Imu(jit.Row):
 
     def _turn_on(self, name: str, spec) -> list[float]:
         if isinstance(spec, (int, float)):
-            sigma = _nonneg(name, spec)
+            sigma = number(name, spec, 0.0)
             return [sigma * float(v) for v in self.rng.standard_normal(3)]
         return list(vec3(name, spec))
 
@@ -255,13 +249,13 @@ class MocapSystem:
                  volume: Sequence[Sequence[float]] | None = PAPER_VOLUME,
                  t0: float | None = None):
         self.rng = _check_rng(rng)
-        self.rate_hz = _positive("rate_hz", rate_hz)
+        self.rate_hz = number("rate_hz", rate_hz, 0.0, strict=True)
         self.period = 1.0 / self.rate_hz
-        self.pos_noise = _nonneg("pos_noise", pos_noise)
-        self.att_noise_deg = _nonneg("att_noise_deg", att_noise_deg)
+        self.pos_noise = number("pos_noise", pos_noise, 0.0)
+        self.att_noise_deg = number("att_noise_deg", att_noise_deg, 0.0)
         self.att_noise = math.radians(self.att_noise_deg)
-        self.latency = _nonneg("latency", latency)
-        self.dropout = _probability("dropout", dropout)
+        self.latency = number("latency", latency, 0.0)
+        self.dropout = number("dropout", dropout, 0.0, hi=1.0)
         self.volume = None if volume is None else box3("volume", volume)
         self._bodies: dict[int, _Body] = {}
         self._normal = _Block(self.rng, 3000)
@@ -490,12 +484,12 @@ class PositionSensor(jit.Row):
                  pos_noise: float = 0.0005, att_noise_deg: float = 0.1,
                  latency: float = 0.010, dropout: float = 0.0,
                  array=None, row: int = 0, imu: Imu | None = None):
-        rate = _positive("rate_hz", rate_hz)
-        self.latency = _nonneg("latency", latency)
+        rate = number("rate_hz", rate_hz, 0.0, strict=True)
+        self.latency = number("latency", latency, 0.0)
         if self.latency > (fsense.PEND - 1) / rate:
             raise ValueError(f"latency must be at most {(fsense.PEND - 1) / rate:g} s at "
                              f"{rate:g} Hz, got {latency!r}")
-        drop = _probability("dropout", dropout)
+        drop = number("dropout", dropout, 0.0, hi=1.0)
         self._bind(array, row)
         #: Where the random numbers come from (the vehicle's IMU row: one stream).
         self.imu = imu if imu is not None else Imu(rng, gyro_bias=(0, 0, 0),
@@ -505,8 +499,8 @@ class PositionSensor(jit.Row):
         r["period"] = 1.0 / rate
         r["latency"] = self.latency
         r["t_first"] = math.nan
-        r["pos_noise"] = _nonneg("pos_noise", pos_noise)
-        r["att_noise"] = math.radians(_nonneg("att_noise_deg", att_noise_deg))
+        r["pos_noise"] = number("pos_noise", pos_noise, 0.0)
+        r["att_noise"] = math.radians(number("att_noise_deg", att_noise_deg, 0.0))
         r["dropout"] = drop
         r["freeze_until"] = r["drop_until"] = math.nan
         pv = float(r["pos_noise"]) ** 2
