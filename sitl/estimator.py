@@ -96,23 +96,17 @@ class AxisModel:
         #: Closed-loop time constants of the error dynamics (s), sorted.
         self.time_constants = tuple(sorted(float(-self.period / math.log(m)) for m in mags))
 
-    # Transition and process noise over tau seconds, closed form.
     def phi(self, tau: float) -> list[list[float]]:
+        """The transition over ``tau`` s."""
         if self.n == 3:
             return [[1.0, tau, -0.5 * tau * tau], [0.0, 1.0, -tau], [0.0, 0.0, 1.0]]
         return [[1.0, -tau], [0.0, 1.0]]
 
-    def qd(self, tau: float) -> list[list[float]]:
-        qa, qb = self.q
-        t2, t3 = tau * tau, tau * tau * tau
-        if self.n == 3:
-            t4, t5 = t2 * t2, t2 * t3
-            return [
-                [qa * t3 / 3 + qb * t5 / 20, qa * t2 / 2 + qb * t4 / 8, -qb * t3 / 6],
-                [qa * t2 / 2 + qb * t4 / 8, qa * tau + qb * t3 / 3, -qb * t2 / 2],
-                [-qb * t3 / 6, -qb * t2 / 2, qb * tau],
-            ]
-        return [[qa * tau + qb * t3 / 3, -qb * t2 / 2], [-qb * t2 / 2, qb * tau]]
+    def qd(self, tau: float) -> np.ndarray:
+        """The process noise over ``tau`` s: the step's own closed form
+        (:func:`sitl.fw.estimate.prior3` / ``prior2`` of a zero covariance)."""
+        prior = fest.prior3 if self.n == 3 else fest.prior2
+        return prior(np.zeros((self.n, self.n)), 0.0, float(tau), self.q[0], self.q[1])
 
 
 class Estimator(jit.Row):
