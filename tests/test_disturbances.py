@@ -32,6 +32,11 @@ HOVER = (0.5, 0.5, -1.0)
 K_D, K_Z = 1.2e-4, 2.3e-4
 
 
+def forces(q: Quad, sigma) -> tuple:
+    """(tau1, tau2, tau3, thrust) of the step's Eq. 4 at rotor speeds ``sigma``."""
+    return jit.call(physics.forces, q._arg, q._i, *[float(v) for v in sigma])
+
+
 def airframe(effects: Effects, params: QuadParams = P, dt: float = 0.001) -> tuple:
     """(fleet, quad) of one vehicle with ``effects``."""
     f = Fleet(1)
@@ -50,7 +55,7 @@ def test_ground_effect_is_cheeseman_bennett(z_over_r):
     want = 1.0 / (1.0 - (1.0 / (4.0 * z_over_r)) ** 2)
     assert f.af["ge"][0] == pytest.approx([want] * 4, rel=1e-12)
     s = P.hover_sigma
-    assert q.forces([s] * 4)[3] == pytest.approx(want * P.hover_thrust, rel=1e-12)
+    assert forces(q, [s] * 4)[3] == pytest.approx(want * P.hover_thrust, rel=1e-12)
 
 
 def test_ground_effect_fades_with_height_and_is_capped_on_the_floor():
@@ -188,7 +193,7 @@ def test_motor_scatter_and_com_offset_in_eq4():
                   com=(0.004, -0.002, 0.0))
     f, q = airframe(eff)
     s = P.hover_sigma
-    t1, t2, t3, T = q.forces([s] * 4)
+    t1, t2, t3, T = forces(q, [s] * 4)
     f0 = P.kF * s * s
     assert T == pytest.approx(4 * f0, rel=1e-12)
     assert t2 == pytest.approx(P.l * f0 * 0.06 - T * 0.004, rel=1e-9)       # front - back
