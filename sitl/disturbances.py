@@ -161,7 +161,12 @@ SCHEMA = {
                "speed_noise": (0.0, "f"), "battery_sag": (False, "b")},
     "mismatch": {"mass": (0.0, "f"), "inertia": (0.0, "f"), "com": (0.0, "f")},
     "mocap": {"rate_hz": (50.0, "f"), "latency": (0.010, "f"), "pos_noise": (0.0005, "f"),
-              "att_noise_deg": (0.1, "f"), "dropout": (0.0, "f")},
+              "att_noise_deg": (0.1, "f"), "dropout": (0.0, "f"),
+              # sitl.sensors.MocapImperfections
+              "latency_jitter": (0.0, "f"), "bias": (0.0, "f"), "bias_tau": (10.0, "f"),
+              "occlusion_rate": (0.0, "f"), "occlusion_mean": (0.2, "f"),
+              "occlusion_near": (0.0, "f"), "occlusion_near_gain": (5.0, "f"),
+              "jump_rate": (0.0, "f"), "jump_size": (0.05, "f"), "jump_frames": (3.0, "f")},
     "imu": {"bias_walk": ((0.0, 0.0), "v2")},
 }
 
@@ -261,7 +266,12 @@ class Profile:
 
     def mocap(self) -> dict:
         """The :class:`sitl.world.MocapConfig` keywords of this world."""
-        return {k: self.get("mocap", k) for k in SCHEMA["mocap"]}
+        from sitl.sensors import MocapImperfections
+
+        kw = {k: self.get("mocap", k) for k in SCHEMA["mocap"]}
+        imp = {f: kw.pop(f) for f in MocapImperfections.__dataclass_fields__}
+        imp["jump_frames"] = int(imp["jump_frames"])
+        return {**kw, "imperfections": MocapImperfections(**imp)}
 
     def imu(self) -> dict:
         """Keyword overrides for :class:`sitl.sensors.Imu`."""
@@ -313,10 +323,13 @@ def parse_profile(data: dict, source: str = "<profile>") -> Profile:
                                                        SCHEMA[sec][key][1], v)
     if p.get("mocap", "dropout") >= 1.0:
         raise ProfileError(f"{source}: mocap.dropout must be < 1")
-    if p.get("mocap", "rate_hz") <= 0 or p.get("wind", "speed") <= 0 or \
-            min(p.get("wind", "scale")) <= 0 or p.get("airframe", "rotor_radius") <= 0:
-        raise ProfileError(f"{source}: mocap.rate_hz, wind.speed, wind.scale and "
-                           "airframe.rotor_radius must be > 0")
+    if min(p.get("mocap", k) for k in ("rate_hz", "bias_tau", "occlusion_mean")) <= 0 or \
+            p.get("wind", "speed") <= 0 or min(p.get("wind", "scale")) <= 0 or \
+            p.get("airframe", "rotor_radius") <= 0:
+        raise ProfileError(f"{source}: mocap.rate_hz, mocap.bias_tau, mocap.occlusion_mean, "
+                           "wind.speed, wind.scale and airframe.rotor_radius must be > 0")
+    if p.get("mocap", "jump_frames") != int(p.get("mocap", "jump_frames")):
+        raise ProfileError(f"{source}: mocap.jump_frames must be a whole number")
     return p
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -201,9 +202,44 @@ class Imu(jit.Row):
         return self.gyro, self.accel
 
 
+@dataclass(frozen=True)
+class MocapImperfections:
+    """What a real MOCAP system adds to noise and independent dropouts (all off at 0).
+
+    latency_jitter : s, 1 sigma of each frame's extra delay (half-normal; frames stay
+        in order, as on one Ethernet link);
+    bias, bias_tau : m per axis and s: a slowly wandering offset of each body's
+        reported position (Gauss-Markov, a calibration that drifts with temperature);
+    occlusion_rate, occlusion_mean : bursts of lost tracking per second and body, and
+        their mean length (s): a two-state Markov chain per body and frame;
+    occlusion_near, occlusion_near_gain : within ``occlusion_near`` m of another body
+        the burst rate is ``occlusion_near_gain`` times higher (markers hide each other);
+    jump_rate, jump_size, jump_frames : rigid-body jumps per second and body (a marker
+        mislabelled by the solver): the reported position is off by ``jump_size`` m
+        in a random direction for ``jump_frames`` frames.
+    """
+
+    latency_jitter: float = 0.0
+    bias: float = 0.0
+    bias_tau: float = 10.0
+    occlusion_rate: float = 0.0
+    occlusion_mean: float = 0.2
+    occlusion_near: float = 0.0
+    occlusion_near_gain: float = 5.0
+    jump_rate: float = 0.0
+    jump_size: float = 0.05
+    jump_frames: int = 3
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            strict = f.name in ("bias_tau", "occlusion_mean", "occlusion_near_gain")
+            number(f.name, v, 0.0, strict=strict)
+
+
 class _Body:
     __slots__ = ("id", "pose_fn", "label", "last", "freeze_until", "frozen", "frozen_pose",
-                 "drop_until", "dropped", "offset")
+                 "drop_until", "dropped", "offset", "bias", "occluded", "jump", "jump_left")
 
     def __init__(self, body_id: int, pose_fn: PoseFn):
         self.id = body_id
@@ -216,6 +252,10 @@ class _Body:
         self.dropped = False
         self.drop_until: float | None = None
         self.offset = (0.0, 0.0, 0.0)
+        self.bias = (0.0, 0.0, 0.0)         # the drifting calibration (MocapImperfections)
+        self.occluded = False
+        self.jump = (0.0, 0.0, 0.0)
+        self.jump_left = 0
 
 
 class MocapSystem:
@@ -240,15 +280,19 @@ class MocapSystem:
     probability that a body is not tracked in a frame; ``volume`` (NED, m) the
     capture volume (default the paper's; None: unbounded); ``t0`` the origin (s) of
     the capture grid ``t0 + k / rate_hz`` (None: the first :meth:`step`, which
-    always captures).
+    always captures); ``imperfections`` what a real system adds
+    (:class:`MocapImperfections`: latency jitter, a drifting bias, burst occlusions
+    that are likelier when bodies are close, rigid-body jumps).
     """
 
     def __init__(self, rng: np.random.Generator, rate_hz: float = 50.0,
                  pos_noise: float = 0.0005, att_noise_deg: float = 0.1,
                  latency: float = 0.010, dropout: float = 0.0,
                  volume: Sequence[Sequence[float]] | None = PAPER_VOLUME,
-                 t0: float | None = None):
+                 t0: float | None = None,
+                 imperfections: MocapImperfections = MocapImperfections()):
         self.rng = _check_rng(rng)
+        self.imp = imperfections
         self.rate_hz = number("rate_hz", rate_hz, 0.0, strict=True)
         self.period = 1.0 / self.rate_hz
         self.pos_noise = number("pos_noise", pos_noise, 0.0)
@@ -267,6 +311,7 @@ class MocapSystem:
         self._t_first: float | None = None
         self._n_next = 0
         self._t_last: float | None = None
+        self._released = -math.inf
         self.seq = 0
 
     # -- configuration -----------------------------------------------------------
@@ -369,9 +414,49 @@ class MocapSystem:
         return (vol[0][0] <= pos[0] <= vol[0][1] and vol[1][0] <= pos[1] <= vol[1][1]
                 and vol[2][0] <= pos[2] <= vol[2][1])
 
+    def _occluded(self, b: _Body, pos, poses: dict) -> bool:
+        """Body ``b``'s occlusion burst goes on or off this frame (a Markov chain)."""
+        imp = self.imp
+        u = self._uniform.one()
+        if b.occluded:
+            b.occluded = u >= 1.0 - math.exp(-self.period / imp.occlusion_mean)
+            return b.occluded
+        rate = imp.occlusion_rate
+        if imp.occlusion_near > 0.0 and any(
+                o is not b and math.dist(pos, p) < imp.occlusion_near for o, p in poses.items()):
+            rate *= imp.occlusion_near_gain
+        b.occluded = u < 1.0 - math.exp(-rate * self.period)
+        return b.occluded
+
+    def _imperfect(self, b: _Body, p: tuple) -> tuple:
+        """``p`` with body ``b``'s drifting bias and any rigid-body jump on it."""
+        imp = self.imp
+        if imp.bias > 0.0:
+            a = math.exp(-self.period / imp.bias_tau)
+            k = imp.bias * math.sqrt(1.0 - a * a)
+            i = self._normal.take(3)
+            n = self._normal.buf
+            b.bias = (a * b.bias[0] + k * n[i], a * b.bias[1] + k * n[i + 1],
+                      a * b.bias[2] + k * n[i + 2])
+            p = (p[0] + b.bias[0], p[1] + b.bias[1], p[2] + b.bias[2])
+        if imp.jump_rate > 0.0:
+            if b.jump_left == 0 and self._uniform.one() < 1.0 - math.exp(-imp.jump_rate *
+                                                                           self.period):
+                i = self._normal.take(3)
+                n = self._normal.buf
+                d = math.sqrt(n[i] ** 2 + n[i + 1] ** 2 + n[i + 2] ** 2) or 1.0
+                b.jump = tuple(imp.jump_size * n[i + k] / d for k in range(3))
+                b.jump_left = int(imp.jump_frames)
+            if b.jump_left > 0:
+                b.jump_left -= 1
+                p = (p[0] + b.jump[0], p[1] + b.jump[1], p[2] + b.jump[2])
+        return p
+
     def capture(self, t: float) -> dict[int, RigidBody]:
         """Sample all bodies now (time ``t``, s): the bodies of one frame, by reported id."""
         out: dict[int, RigidBody] = {}
+        occl = self.imp.occlusion_rate > 0.0
+        poses = {b: b.pose_fn()[0] for b in self._bodies.values()} if occl else {}
         for b in self._bodies.values():
             if b.dropped:
                 if b.drop_until is None or t < b.drop_until - T_EPS:
@@ -387,10 +472,12 @@ class MocapSystem:
             tracked = self._inside(pos)
             if tracked and self.dropout > 0.0:
                 tracked = self._uniform.one() >= self.dropout
+            if occl and self._occluded(b, pos, poses):
+                tracked = False
             if tracked:
                 p, q = self._noisy(pos, quat)
                 o = b.offset
-                p = (p[0] + o[0], p[1] + o[1], p[2] + o[2])
+                p = self._imperfect(b, (p[0] + o[0], p[1] + o[1], p[2] + o[2]))
                 b.last = (p, q)
                 if b.frozen:
                     b.frozen_pose = b.last
@@ -450,8 +537,15 @@ class MocapSystem:
 
     def capture_frame(self, t: float) -> None:
         """Capture every body now (poses read from their pose functions) as the frame of
-        instant ``t`` (s) and queue it for release at ``t + latency``."""
-        self._queue.append((t + self.latency, self.seq, t, self.capture(t)))
+        instant ``t`` (s) and queue it for release at ``t + latency`` (plus its jitter;
+        never before an earlier frame)."""
+        release = t + self.latency
+        if self.imp.latency_jitter > 0.0:
+            i = self._normal.take(1)
+            release = max(release + self.imp.latency_jitter * abs(self._normal.buf[i]),
+                          self._released)
+        self._released = release
+        self._queue.append((release, self.seq, t, self.capture(t)))
         self.seq += 1
 
     def release(self, t: float) -> list[MocapFrame]:

@@ -20,7 +20,7 @@ from sitl.api import Severity
 from sitl.autopilot import Autopilot
 from sitl.commander.vehicle import Vehicle, VehicleConfig, step_vehicles
 from sitl.fw.state import Fleet
-from sitl.sensors import MocapSystem
+from sitl.sensors import MocapImperfections, MocapSystem
 
 #: Rotor-disc radius of the paper's airframe class (8" props on 0.1725 m arms), m.
 VEHICLE_RADIUS = 0.1725 + 0.1016
@@ -86,6 +86,8 @@ class MocapConfig:
     latency: float = 0.010
     dropout: float = 0.0
     volume: tuple = PAPER_VOLUME
+    #: Latency jitter, a drifting bias, burst occlusions, rigid-body jumps.
+    imperfections: MocapImperfections = field(default_factory=MocapImperfections)
 
 
 @dataclass
@@ -136,7 +138,8 @@ class World:
         self.mocap = MocapSystem(np.random.default_rng([cfg.seed, 0]), rate_hz=m.rate_hz,
                                  pos_noise=m.pos_noise, att_noise_deg=m.att_noise_deg,
                                  latency=m.latency, dropout=m.dropout, volume=m.volume,
-                                 t0=0.0)     # frames on the clock's own grid: 0, 20, 40 ms...
+                                 t0=0.0,     # frames on the clock's own grid: 0, 20, 40 ms...
+                                 imperfections=m.imperfections)
         for i, v in enumerate(self.vehicles):
             self.mocap.add_body(i + 1, (lambda q=v.quad: (q.pos, q.q)))
         self.autopilots = [Autopilot(v, links=tuple(cfg.links)) for v in self.vehicles] \

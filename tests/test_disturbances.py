@@ -330,3 +330,81 @@ def test_demo_in_the_paper_profile_chases_with_a_lag(tmp_path):
                              plots=False, workers=1))
     assert s["lag_s"] > 0.4                    # no feed-forward: the follower trails
     assert s["follower_rms_m"] > 0.1 and s["collisions"] == 0
+
+
+# ------------------------------------------------------------------ MOCAP's flaws
+def _mocap(imp, bodies=((0.0, 0.0, -1.0),), seconds=200.0, seed=5):
+    """Frames of a 50 Hz MOCAP watching still bodies for ``seconds``."""
+    from sitl.sensors import MocapSystem
+
+    m = MocapSystem(np.random.default_rng(seed), pos_noise=0.0, att_noise_deg=0.0, t0=0.0,
+                    volume=None, imperfections=imp)
+    for k, p in enumerate(bodies):
+        m.add_body(k + 1, (lambda p=p: (p, (1.0, 0.0, 0.0, 0.0))))
+    out = []
+    for i in range(int(seconds * 1000)):
+        out += m.step(i * 0.001)
+    return out
+
+
+def test_mocap_latency_jitter_keeps_frames_in_order():
+    from sitl.sensors import MocapImperfections
+
+    fr = _mocap(MocapImperfections(latency_jitter=0.004), seconds=60.0)
+    lat = np.array([f.t_received - f.t_capture for f in fr])
+    assert [f.seq for f in fr] == sorted(f.seq for f in fr)
+    assert lat.min() >= 0.010 - 1e-9
+    # Half-normal: mean extra 4 ms x sqrt(2/pi) (on the 1 ms grid: +0.5 ms).
+    assert lat.mean() - 0.010 == pytest.approx(0.004 * math.sqrt(2 / math.pi) + 0.0005, abs=4e-4)
+
+
+def test_mocap_bias_drifts_with_its_sigma_and_time_constant():
+    from sitl.sensors import MocapImperfections
+
+    fr = _mocap(MocapImperfections(bias=0.001, bias_tau=2.0), seconds=400.0)
+    z = np.array([f.bodies[1].pos[0] for f in fr])
+    assert z.std() == pytest.approx(0.001, rel=0.15)
+    lag = 100                                            # 2 s at 50 Hz: e^-1
+    r = np.corrcoef(z[:-lag], z[lag:])[0, 1]
+    assert r == pytest.approx(math.exp(-1.0), abs=0.1)
+
+
+def test_mocap_occlusion_bursts_and_their_rate_near_another_body():
+    from sitl.sensors import MocapImperfections
+
+    imp = MocapImperfections(occlusion_rate=0.5, occlusion_mean=0.2, occlusion_near=0.5,
+                             occlusion_near_gain=4.0)
+    far = _mocap(imp, bodies=((0.0, 0.0, -1.0), (3.0, 0.0, -1.0)), seconds=400.0)
+    near = _mocap(imp, bodies=((0.0, 0.0, -1.0), (0.3, 0.0, -1.0)), seconds=400.0)
+
+    def lost(frames):
+        return np.mean([not f.bodies[1].tracked for f in frames])
+
+    def stationary(rate):                  # the Markov chain's share of lost frames
+        a, b = 1 - math.exp(-rate / 50), 1 - math.exp(-1 / (0.2 * 50))
+        return a / (a + b)
+
+    assert lost(far) == pytest.approx(stationary(0.5), rel=0.2)
+    assert lost(near) == pytest.approx(stationary(2.0), rel=0.2)
+    runs = np.diff(np.flatnonzero(np.diff([f.bodies[1].tracked for f in far])))
+    assert runs[::2].mean() * 0.02 == pytest.approx(0.2, rel=0.35) or \
+        runs[1::2].mean() * 0.02 == pytest.approx(0.2, rel=0.35)    # bursts ~0.2 s
+
+
+def test_mocap_rigid_body_jumps():
+    from sitl.sensors import MocapImperfections
+
+    fr = _mocap(MocapImperfections(jump_rate=0.1, jump_size=0.04, jump_frames=3), seconds=400.0)
+    off = np.array([np.linalg.norm(np.subtract(f.bodies[1].pos, (0.0, 0.0, -1.0))) for f in fr])
+    jumped = off > 1e-9
+    assert np.allclose(off[jumped], 0.04)
+    starts = np.flatnonzero(np.diff(jumped.astype(int)) == 1)
+    assert len(starts) == pytest.approx(0.1 * 400, rel=0.35)
+    assert jumped.sum() == pytest.approx(3 * len(starts), abs=3)
+
+
+def test_profile_sets_the_mocap_flaws():
+    kw = load_profile("lab").mocap()
+    imp = kw["imperfections"]
+    assert imp.latency_jitter == 0.002 and imp.occlusion_near == 0.5 and kw["pos_noise"] == 0.001
+    assert load_profile("ideal").mocap()["imperfections"] == type(imp)()
