@@ -6,8 +6,13 @@ parser, the stations' bytes go back the same way, and MOCAP frames travel over
 the in-process bus. Everything runs on the simulated clock, so a 60 s flight takes
 a few seconds and gives the same result for the same seed.
 
-Fault hooks (used by :mod:`mavform.sim.faults`): a per-vehicle link impairment
-(:attr:`CoSim.impair`: loss, delay, cut), a station killed for good
+The radio (``radio``, :mod:`mavform.sim.radio`): each vehicle's MAVLink passes one
+:class:`~mavform.sim.radio.RadioLink` (latency, jitter, loss, a serial bandwidth
+limit with its buffer), seeded from ``radio_seed`` and the vehicle's system id; none
+by default (every datagram in the same tick).
+
+Fault hooks (used by :mod:`mavform.sim.faults`): the per-vehicle link
+(:attr:`CoSim.impair`: loss, delay, cut, in the radio's own queue), a station killed for good
 (:meth:`CoSim.kill_station`) or hung for a while (:meth:`CoSim.hang_station`), the
 bus stopped (:attr:`CoSim.bus_up`), a MOCAP frame filter, and a fleet commander
 whose heartbeat is the stations' dead-man timer (``commander_period``). A station
@@ -38,6 +43,7 @@ from mavform.bus import (
 )
 from mavform.core.frames import MocapFrame
 from mavform.link import MemoryLink, setup_signing
+from mavform.sim.radio import RadioConfig, RadioLink
 from mavform.station.groundstation import GroundStation, StationConfig
 from sitl.world import tick_before
 
@@ -100,6 +106,11 @@ class CoSim:
         them a ``bus_timeout``). None: no commander.
     signing_key : bytes or None
         MAVLink 2 signing (32 bytes) on every station link and vehicle.
+    radio : RadioConfig, its keywords (dict), or None
+        The MAVLink radio of every station's vehicle (:mod:`mavform.sim.radio`), and the
+        stations' clock offset; None or a perfect one: no radio.
+    radio_seed : int
+        Seed of the radio's draws (with each vehicle's system id).
     """
 
     #: Step the ticks on which only the vehicles move in runs (:meth:`quiet_ticks`,
@@ -108,7 +119,7 @@ class CoSim:
 
     def __init__(self, world, stations: list[StationConfig], log_factory: Callable | None = None,
                  bus=None, commander_period: float | None = None,
-                 signing_key: bytes | None = None):
+                 signing_key: bytes | None = None, radio=None, radio_seed: int = 0):
         self.world = world
         self.bus = bus or InProcessBus()
         self.links: list[MemoryLink] = []
@@ -139,7 +150,10 @@ class CoSim:
             for ap in world.autopilots:
                 ap.enable_signing(signing_key)
         # Fault hooks.
-        self.impair: dict = {}                 # vehicle index -> link impairment
+        self.impair: dict = {}                 # vehicle index -> RadioLink
+        self.radio = RadioConfig.from_dict(radio)
+        if self.radio is not None:
+            self._radio_links(self.radio, radio_seed)
         self.dead: set[int] = set()            # station indices stopped for good
         self.hung_until: dict[int, float] = {}
         self._held: dict[int, list] = {}
@@ -154,6 +168,18 @@ class CoSim:
             self.commander = FleetCommander(self.bus, issuer="cosim", period=commander_period,
                                             clock=lambda: self.world.t)
         self.on_fault: Callable[[float, str], None] | None = None
+
+    def _radio_links(self, radio: RadioConfig, seed: int) -> None:
+        """A radio link for every station's vehicle, and the stations' clocks offset."""
+        for gs, vi in zip(self.stations, self.station_vehicle):
+            gs.clock_offset = radio.clock_offset
+            if not radio.perfect:
+                self.impair[vi] = RadioLink.seeded(radio, seed, self.world.vehicles[vi].sysid)
+
+    def radio_stats(self) -> dict:
+        """Each radio link's counters (:meth:`RadioLink.stats`), by vehicle system id."""
+        vs = self.world.vehicles
+        return {vs[vi].sysid: imp.stats(self.world.t) for vi, imp in sorted(self.impair.items())}
 
     def _subscribe(self, leader: str | None):
         if leader is None:
@@ -421,7 +447,7 @@ class CoSim:
         """How many of the next ticks (at most ``limit``) no ground station, bus
         message, fleet heartbeat or link fault needs: :meth:`World.quiet_ticks`
         narrowed to before the next station cycle (every 20 ms), heartbeat, hung
-        station's resumption or delayed datagram."""
+        station's resumption or datagram due out of a radio link."""
         if limit <= 0:
             return 0
         w = self.world
@@ -444,8 +470,9 @@ class CoSim:
             stop = min(stop, th)
         for until in self.hung_until.values():
             stop = min(stop, tick_before(until, dt))
-        if self.impair and any(imp.pending for imp in self.impair.values()):
-            return 0
+        if self.impair:
+            due = min((imp.next_due() for imp in self.impair.values()), default=math.inf)
+            stop = min(stop, tick_before(due, dt))
         return max(0, stop - t0)
 
     def _dispatch(self, gs: GroundStation, t: float, m, k: int = 0) -> None:

@@ -40,11 +40,12 @@ import dataclasses
 import math
 import random
 import tomllib
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from mavform.sim.radio import RadioLink
 
 DEFAULT_AT = 10.0
 
@@ -281,62 +282,10 @@ def load_fleet_with_faults(path):
 
 
 # ---------------------------------------------------------- link impairment
-class LinkImpairment:
-    """Loss, delay and cut of one vehicle's MAVLink, per direction ("up" = ground to
-    vehicle, "down" = vehicle to ground). Items are opaque (bytes, or tuples)."""
-
-    def __init__(self, rng: random.Random | None = None):
-        self.rng = rng or random.Random(0)
-        self.loss = {"up": 0.0, "down": 0.0}
-        self.delay = {"up": 0.0, "down": 0.0}
-        self.cut = {"up": 0, "down": 0}
-        self.q = {"up": deque(), "down": deque()}
-        self.dropped = {"up": 0, "down": 0}
-        self.delayed = {"up": 0, "down": 0}
-
-    @property
-    def pending(self) -> bool:
-        return bool(self.q["up"] or self.q["down"])
-
-    @property
-    def active(self) -> bool:
-        return any(self.loss.values()) or any(self.delay.values()) or any(self.cut.values())
-
-    def _pass(self, d: str, t: float, item) -> bool:
-        if self.cut[d]:
-            self.dropped[d] += 1
-            return False
-        p = self.loss[d]
-        if p > 0.0 and self.rng.random() < p:
-            self.dropped[d] += 1
-            return False
-        dl = self.delay[d]
-        q = self.q[d]
-        if dl > 0.0 or q:
-            q.append((t + dl, item))       # FIFO: nothing overtakes a delayed datagram
-            self.delayed[d] += 1
-            return False
-        return True
-
-    def up(self, t: float, item) -> bool:
-        """True: deliver ``item`` now; False: dropped or queued (see :meth:`due_up`)."""
-        return self._pass("up", t, item)
-
-    def down(self, t: float, item) -> bool:
-        return self._pass("down", t, item)
-
-    def _due(self, d: str, t: float) -> list:
-        q = self.q[d]
-        out = []
-        while q and q[0][0] <= t + 1e-9:
-            out.append(q.popleft()[1])
-        return out
-
-    def due_up(self, t: float) -> list:
-        return self._due("up", t)
-
-    def due_down(self, t: float) -> list:
-        return self._due("down", t)
+#: The link faults act on the vehicle's radio link itself (:mod:`mavform.sim.radio`):
+#: one queue per direction, whose loss, delay and cut the faults set; a link with no
+#: radio (a perfect one) is made when the first link fault is planned.
+LinkImpairment = RadioLink
 
 
 def _dirs(d: str) -> tuple[str, ...]:

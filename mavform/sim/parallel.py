@@ -764,6 +764,7 @@ class _ShardCoSim(CoSim):
         samples, self.samples = self.samples, []
         return {"vehicles": veh, "stations": sta, "samples": samples,
                 "station_errors": dict(getattr(self, "station_errors", {})),
+                "radio": self.radio_stats(),
                 "dead": sorted(self.gidx[k] for k in getattr(self, "dead", ())),
                 "rounds": sw.comm.rounds, "wait_s": sw.comm.wait_s, "mid_syncs": sw.mid_syncs,
                 "skipped": sw.skipped, "late_contacts": sw.late_contacts, "t": sw.w.t, "ticks": sw.w.ticks,
@@ -957,6 +958,7 @@ class ParallelCoSim:
         self.station_errors: dict[str, str] = {}
         self.dead: set[int] = set()          # stations (global index) stopped for good
         self._fingerprints: dict[int, tuple] = {}
+        self._radio: dict = {}
 
     # ------------------------------------------------------------------- running
     def run(self, duration: float, progress: Callable[[float], None] | None = None,
@@ -986,6 +988,10 @@ class ParallelCoSim:
 
     def done(self) -> bool:
         return all(gs.phase in DONE_PHASES for gs in self.stations)
+
+    def radio_stats(self) -> dict:
+        """As :meth:`CoSim.radio_stats`: every shard's radio links after the last run."""
+        return dict(sorted(self._radio.items()))
 
     def fingerprints(self) -> list[tuple]:
         """:func:`vehicle_fingerprint` of every vehicle after the last run, each taken in
@@ -1031,6 +1037,7 @@ class ParallelCoSim:
             st["cpu_s"][r] = rep["cpu_s"]           # process CPU time of that worker (s)
             self.station_errors.update(rep["station_errors"])
             self.dead.update(rep["dead"])
+            self._radio.update(rep["radio"])
         # Trace: every shard sampled the same instants.
         n = len(w.vehicles)
         ns = len(self.stations)

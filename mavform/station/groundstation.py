@@ -277,6 +277,11 @@ class GroundStation:
         self._hb_out_t = -math.inf
         self._streams_set = False
         self.link_rtt = math.nan        # s, MAVLink round trip (our TIMESYNC requests)
+        #: This station's clock minus the vehicle's boot clock (s): the time stamps it
+        #: puts on the wire (vision, setpoints, TIMESYNC) are on its own clock, which
+        #: PX4 maps through timesync. The station reads no vehicle time stamp (it dates
+        #: telemetry by arrival), so nothing else depends on it. Set by the simulator.
+        self.clock_offset = 0.0
         self._rtt_sent: set[int] = set()   # our TIMESYNC requests not answered yet
         self._rtts: deque = deque(maxlen=3)
         self._rtt_t = -math.inf
@@ -413,7 +418,8 @@ class GroundStation:
             # both ways the vehicle dates the pose to its capture.
             if tc - self._vision_tc >= self._vision_period:
                 self._vision_tc = tc
-                ml.vision_position_estimate(self.mav, int(t * 1e6), b.pos, (roll, pitch, yaw),
+                ml.vision_position_estimate(self.mav, int((t + self.clock_offset) * 1e6), b.pos,
+                                            (roll, pitch, yaw),
                                             cfg.pos_sigma, cfg.att_sigma)
                 self.vision_sent += 1
         faults = self.other_faults
@@ -485,10 +491,10 @@ class GroundStation:
             self.landed_state = msg.landed_state
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:        # PX4 asks for our time (its lib/timesync, 10 Hz)
-                self.mav.timesync_send(int(t * 1e9), msg.ts1)
+                self.mav.timesync_send(int((t + self.clock_offset) * 1e9), msg.ts1)
             elif msg.ts1 in self._rtt_sent:   # PX4's answer to our request: the round trip
                 self._rtt_sent.discard(msg.ts1)
-                self._rtts.append(t - msg.ts1 * 1e-9)
+                self._rtts.append(t + self.clock_offset - msg.ts1 * 1e-9)
                 # The least of the last three: a sustained delay, not one late answer
                 # (a loaded machine, a Wi-Fi retry).
                 self.link_rtt = min(self._rtts)
@@ -646,7 +652,7 @@ class GroundStation:
             ml.heartbeat(self.mav)
             self._hb_out_t = t
         if t - self._rtt_t >= 0.5:
-            ts1 = int(t * 1e9)
+            ts1 = int((t + self.clock_offset) * 1e9)
             if len(self._rtt_sent) >= 8:       # a silent link: forget the oldest
                 self._rtt_sent.discard(min(self._rtt_sent))
             self._rtt_sent.add(ts1)
@@ -966,7 +972,8 @@ class GroundStation:
                 self._avoid_t = t
             pos, vel, acc = sp.pos, sp.vel, sp.acc
         self.setpoint = (pos, vel, acc, yaw)
-        ml.position_target(self.mav, cfg.sysid, int(t * 1000), pos, vel, acc, yaw)
+        ml.position_target(self.mav, cfg.sysid, int((t + self.clock_offset) * 1000), pos, vel,
+                           acc, yaw)
         self.setpoints_sent += 1
 
     def _log_row(self, t: float) -> None:
