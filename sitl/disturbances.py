@@ -149,7 +149,11 @@ class Effects:
 
 # -------------------------------------------------------------------- profiles
 #: A profile's sections and keys: (default, kind). Kinds: "f" number >= 0, "b" bool,
-#: "v2"/"v3" lists of numbers >= 0, "w3" a list of 3 numbers (any sign).
+#: "v2"/"v3" lists of numbers >= 0, "w3" a list of 3 numbers (any sign), "baud" a
+#: baud rate (a number, or 0 / "udp" for no limit: :func:`mavform.sim.radio.parse_baud`).
+#: ``[radio]``: the MAVLink radio of the co-simulation (:mod:`mavform.sim.radio`):
+#: latency and jitter (s), loss (probability), baud, buffer (bytes), and the ground
+#: station's clock minus the vehicle's (s, ``clock_offset``); no section: no radio.
 SCHEMA = {
     "airframe": {"rotor_drag": ((0.0, 0.0), "v2"), "parasitic_drag": ((0.0, 0.0, 0.0), "v3"),
                  "linear_drag": (0.0, "f"), "ground_effect": (False, "b"),
@@ -163,6 +167,8 @@ SCHEMA = {
     "mocap": {"rate_hz": (50.0, "f"), "latency": (0.010, "f"), "pos_noise": (0.0005, "f"),
               "att_noise_deg": (0.1, "f"), "dropout": (0.0, "f")},
     "imu": {"bias_walk": ((0.0, 0.0), "v2")},
+    "radio": {"latency": (0.0, "f"), "jitter": (0.0, "f"), "loss": (0.0, "f"), "baud": (0, "baud"),
+              "buffer": (4096.0, "f"), "clock_offset": (0.0, "f")},
 }
 
 
@@ -232,6 +238,15 @@ class Profile:
         """The :class:`sitl.world.MocapConfig` keywords of this world."""
         return {k: self.get("mocap", k) for k in SCHEMA["mocap"]}
 
+    def radio(self) -> dict | None:
+        """The :class:`mavform.sim.radio.RadioConfig` keywords of this world's MAVLink
+        radio; None when the profile has no ``[radio]`` (a perfect link)."""
+        if "radio" not in self.values:
+            return None
+        d = {k: self.get("radio", k) for k in SCHEMA["radio"]}
+        d["buffer"] = int(d["buffer"])
+        return d
+
     def imu(self) -> dict:
         """Keyword overrides for :class:`sitl.sensors.Imu`."""
         walk = tuple(self.get("imu", "bias_walk"))
@@ -246,6 +261,13 @@ def _value(where: str, kind: str, v):
             raise ProfileError(f"{where}: must be >= 0, got {x!r}")
         return float(x)
 
+    if kind == "baud":
+        from mavform.sim.radio import parse_baud
+
+        try:
+            return parse_baud(v, where)
+        except ValueError as exc:
+            raise ProfileError(str(exc)) from None
     if kind == "b":
         if not isinstance(v, bool):
             raise ProfileError(f"{where}: expected true or false, got {v!r}")
@@ -282,6 +304,10 @@ def parse_profile(data: dict, source: str = "<profile>") -> Profile:
                                                        SCHEMA[sec][key][1], v)
     if p.get("mocap", "dropout") >= 1.0:
         raise ProfileError(f"{source}: mocap.dropout must be < 1")
+    if p.get("radio", "loss") >= 1.0:
+        raise ProfileError(f"{source}: radio.loss must be < 1")
+    if p.get("radio", "buffer") < 280:
+        raise ProfileError(f"{source}: radio.buffer must be >= 280 bytes (one MAVLink 2 frame)")
     if p.get("mocap", "rate_hz") <= 0 or p.get("wind", "speed") <= 0 or \
             min(p.get("wind", "scale")) <= 0 or p.get("airframe", "rotor_radius") <= 0:
         raise ProfileError(f"{source}: mocap.rate_hz, wind.speed, wind.scale and "

@@ -263,6 +263,12 @@ def test_low_altitude_turbulence_is_mil_f_8785c():
     ("[mocap]\ndropout = 1.0\n", "mocap.dropout must be < 1"),
     ("[wind]\nspeed = 0\n", "must be > 0"),
     ("[airframe\n", "not TOML"),
+    ("[radio]\nbaud = -1\n", "radio.baud: must be a number >= 0"),
+    ("[radio]\nbaud = \"fast\"\n", "radio.baud: 'fast' is not a baud rate"),
+    ("[radio]\nloss = 1.0\n", "radio.loss must be < 1"),
+    ("[radio]\nbuffer = 10\n", "radio.buffer must be >= 280"),
+    ("[radio]\nlatency = -0.1\n", "radio.latency: must be >= 0"),
+    ("[radio]\nrange = 3\n", "unknown key radio.range"),
 ])
 def test_bad_profiles_are_refused_in_one_line(tmp_path, text, msg):
     p = tmp_path / "bad.toml"

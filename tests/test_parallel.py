@@ -228,3 +228,45 @@ def test_injected_faults_reach_the_airframe_rows_and_repeat():
         assert w.fleet.af["ext_force"][0].tolist() == [0.0, 0.0, 0.0]     # the gust is over
         fps.append(world_fingerprints(w))
     assert fps[0] == fps[1]
+
+
+# ------------------------------------------------------------------------ the radio
+#: A radio with every part at work: latency, jitter, loss, a serial line whose buffer
+#: overflows at start (the vehicles' default streams), a clock offset.
+RADIO = dict(latency=0.03, jitter=0.005, loss=0.05, baud=115200, buffer=512, clock_offset=0.35)
+
+
+def test_a_radio_flies_the_same_on_two_processes():
+    from mavform.sim.radio import RadioConfig
+
+    radio = RadioConfig(**RADIO)
+    wa, ca = _demo_world(n=3, plan="box")
+    single = CoSim(wa, ca, commander_period=0.2, radio=radio, radio_seed=4)
+    single.run(10.0, stop_when_done=False)
+    single.run(2.0, stop_when_done=False)
+    wb, cb = _demo_world(n=3, plan="box")
+    with ParallelCoSim(wb, cb, workers=2, commander_period=0.2, radio=radio,
+                       radio_seed=4) as par:
+        par.run(10.0, stop_when_done=False)
+        par.run(2.0, stop_when_done=False)
+        assert par.fingerprints() == world_fingerprints(wa)
+        assert [gs.events for gs in par.stations] == [gs.events for gs in single.stations]
+        assert [gs.phase for gs in par.stations] == [gs.phase for gs in single.stations]
+        assert par.radio_stats() == single.radio_stats()
+        ta, tb = single.trace.arrays(), par.trace.arrays()
+        assert np.array_equal(ta[1], tb[1])
+    st = single.radio_stats()
+    assert sorted(st) == [1, 2, 3]
+    assert all(st[s]["down"]["overflow"] > 0 and st[s]["up"]["lost"] > 0 for s in st)
+    assert [gs.phase for gs in single.stations] == ["mission"] * 3
+
+
+def test_the_lab_demo_is_the_same_on_one_and_two_processes(tmp_path):
+    a, b = tmp_path / "one", tmp_path / "two"
+    sa = run_demo(DemoOptions(plan="hover", profile="lab", duration=14.0, out=str(a), seed=2,
+                              plots=False, workers=1))
+    sb = run_demo(DemoOptions(plan="hover", profile="lab", duration=14.0, out=str(b), seed=2,
+                              plots=False, workers=2))
+    assert _same_logs(a, b) == []
+    assert sa["radio"] == sb["radio"] and set(sa["radio"]) == {"leader", "follower"}
+    assert sa["follower_rms_m"] == sb["follower_rms_m"]

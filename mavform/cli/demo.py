@@ -59,6 +59,20 @@ def _fmt(v, unit="m"):
     return f"{v:.3f} {unit}" if unit == "m" else f"{v:.2f} {unit}"
 
 
+def _radio_table(out, radio: dict) -> None:
+    from rich.table import Table
+
+    rt = Table(title="MAVLink radio (up: station to vehicle, down: vehicle to station)")
+    for c in ("station", "way", "load (B/s)", "lost", "overflow", "queueing mean / max"):
+        rt.add_column(c, justify="left" if c in ("station", "way") else "right")
+    for name, link in radio.items():
+        for d, e in link.items():
+            load = f"{e.get('load_Bps', 0.0):.0f}" + (f"/{e['baud'] / 10:.0f}" if e["baud"] else "")
+            rt.add_row(name, d, load, f"{e['lost']} / {e['sent']}", str(e["overflow"]),
+                       f"{e['queue_delay_mean_s'] * 1e3:.1f} / {e['queue_delay_max_s'] * 1e3:.1f} ms")
+    out.print(rt)
+
+
 def run(args) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -141,6 +155,8 @@ def run(args) -> int:
     t.add_row("simulated / wall time", f"{s['sim_s']:.1f} s / {s['wall_s']:.1f} s "
                                        f"(x{s['realtime_factor']})", "-")
     out.print(t)
+    if s.get("radio"):
+        _radio_table(out, s["radio"])
     if s["faults"] or s["failsafes"]:
         ft = Table(title="faults injected and failsafes")
         ft.add_column("t (s)", justify="right")

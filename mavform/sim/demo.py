@@ -13,6 +13,7 @@ outside the fleet's (``vehicle_fence``), faults can be injected at set times
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -158,17 +159,20 @@ def run_demo(opts: DemoOptions, progress: Callable[[float, float], None] | None 
         logs[name] = VehicleLogWriter(out, name)
         return logs[name]
 
+    # The profile's radio (none: a perfect link), seeded by the run's seed and each
+    # vehicle's system id; the link faults act in its queues.
+    radio = radio_config(opts)
+    kw = dict(commander_period=0.2 if opts.deadman else None, signing_key=key, radio=radio,
+              radio_seed=opts.seed)
     if specs:
         # Fault injection reaches into every vehicle: it runs in one process.
-        sim = CoSim(world, cfgs, log_factory=log_factory,
-                    commander_period=0.2 if opts.deadman else None, signing_key=key)
+        sim = CoSim(world, cfgs, log_factory=log_factory, **kw)
     else:
         from mavform.sim.parallel import make_cosim
 
         # One process per idle CPU (the shards run in lockstep); the flight is bit for bit
         # the same whatever the count (tests/test_parallel.py).
-        sim = make_cosim(world, cfgs, log_factory=log_factory, workers=opts.workers,
-                         commander_period=0.2 if opts.deadman else None, signing_key=key)
+        sim = make_cosim(world, cfgs, log_factory=log_factory, workers=opts.workers, **kw)
     injector = None
     if specs:
         from mavform.sim.faults import FaultInjector
@@ -181,6 +185,7 @@ def run_demo(opts: DemoOptions, progress: Callable[[float, float], None] | None 
         "fleet": fleet.name, "plan": plan_name, "seed": opts.seed,
         "profile": load_profile(opts.profile).name,
         "faults": [str(s) for s in specs], "signing": key is not None,
+        "radio": dataclasses.asdict(radio) if radio is not None else None,
         "integral": opts.integral, "mass_error": opts.mass_error,
         "mocap": {"rate_hz": world.cfg.mocap.rate_hz, "latency_s": world.cfg.mocap.latency,
                   "pos_noise_m": world.cfg.mocap.pos_noise},
@@ -230,6 +235,7 @@ def run_demo(opts: DemoOptions, progress: Callable[[float, float], None] | None 
         "faults": [{"t": round(t, 3), "fault": x} for t, x in
                    (injector.applied if injector is not None else [])],
         "failsafes": failsafe_events(sim),
+        "radio": radio_summary(sim, cfgs),
         "out": str(out),
     })
     if plan_name in PAPER and not opts.fleet:
@@ -244,6 +250,20 @@ def run_demo(opts: DemoOptions, progress: Callable[[float, float], None] | None 
                                                   "per_vehicle": res.per_vehicle}, indent=2,
                                                  default=float) + "\n")
     return summary
+
+
+def radio_config(opts: DemoOptions):
+    """The :class:`~mavform.sim.radio.RadioConfig` of the options' profile (None: none)."""
+    from mavform.sim.radio import RadioConfig
+
+    return RadioConfig.from_dict(load_profile(opts.profile).radio())
+
+
+def radio_summary(sim, cfgs) -> dict:
+    """Each station's radio link counters (``up``: to the vehicle, ``down``: from it;
+    :meth:`mavform.sim.radio.RadioLink.stats`), by station name; {} with no radio."""
+    name = {c.sysid: c.name for c in cfgs}
+    return {name.get(sysid, str(sysid)): st for sysid, st in sim.radio_stats().items()}
 
 
 def failsafe_events(sim) -> list[dict]:
