@@ -315,3 +315,40 @@ def test_a_clock_offset_is_removed_by_timesync(tmp_path):
     for k in ("follower_rms_m", "leader_rms_m", "follower_std_m", "lag_s"):
         assert s1[k] == pytest.approx(s0[k], rel=1e-4, abs=1e-6), k
     assert s1["all_landed"] and set(s1["stations"].values()) == {"done"}
+
+
+def test_a_lost_stream_request_is_asked_again():
+    """SET_MESSAGE_INTERVAL is not acknowledged per stream: on a lossy radio a silenced
+    stream that still arrives a second later is silenced again (a forgotten 30 Hz
+    ODOMETRY is 7 kB/s: more than a 57600-baud radio carries)."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    _, world, cfgs = build(DemoOptions(plan="hover", seed=0, plots=False))
+    radio = RadioConfig(latency=0.02)
+    sim = CoSim(world, cfgs[:1], commander_period=0.2, radio=radio, radio_seed=0)
+    link = sim.impair[0]
+    up = link.up
+    dropped = []
+
+    def up_losing_odometry_off(t, data):       # the request that silences ODOMETRY: lost
+        if data[7] == mavlink2.MAVLINK_MSG_ID_COMMAND_LONG and not dropped:
+            m = mavlink2.MAVLink(None).decode(bytearray(data))
+            if m.command == 511 and m.param1 == 331 and m.param2 == -1:
+                dropped.append(t)
+                return False
+        return up(t, data)
+
+    link.up = up_losing_odometry_off
+    odo = []
+    down = link.down
+
+    def down_watch(t, data):
+        if data[7] | data[8] << 8 | data[9] << 16 == mavlink2.MAVLINK_MSG_ID_ODOMETRY:
+            odo.append(t)
+        return down(t, data)
+
+    link.down = down_watch
+    sim.run(6.0, stop_when_done=False)
+    assert dropped and odo
+    assert 1.0 < odo[-1] - dropped[0] < 1.2         # on for a second more, then off
+    assert len(odo) < 40

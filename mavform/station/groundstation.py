@@ -64,6 +64,13 @@ FLYING = ("takeoff", "mission", "hold")
 _ARMING_FLYING = ("arming",) + FLYING
 _ZERO3 = (0.0, 0.0, 0.0)
 _ACTION_TEXT = {"hold": "holding", "land": "landing", "log": "logged", "kill": "motors off"}
+#: The streams the station silences (SET_MESSAGE_INTERVAL -1), by name: ATTITUDE,
+#: ATTITUDE_QUATERNION, GLOBAL_POSITION_INT, HIGHRES_IMU, ODOMETRY,
+#: POSITION_TARGET_LOCAL_NED, BATTERY_STATUS, GPS_RAW_INT, SERVO_OUTPUT_RAW, VFR_HUD.
+#: Not TIMESYNC: PX4's requests are how it learns this station's clock.
+_SILENCED = {"ATTITUDE": 30, "ATTITUDE_QUATERNION": 31, "GLOBAL_POSITION_INT": 33,
+             "HIGHRES_IMU": 105, "ODOMETRY": 331, "POSITION_TARGET_LOCAL_NED": 85,
+             "BATTERY_STATUS": 147, "GPS_RAW_INT": 24, "SERVO_OUTPUT_RAW": 36, "VFR_HUD": 74}
 
 
 @dataclass
@@ -276,6 +283,8 @@ class GroundStation:
         self._acks: dict[int, int] = {}
         self._hb_out_t = -math.inf
         self._streams_set = False
+        self._streams_t = -math.inf
+        self._silenced_t: dict[str, float] = {}      # stream name -> last renewed request
         self.link_rtt = math.nan        # s, MAVLink round trip (our TIMESYNC requests)
         #: This station's clock minus the vehicle's boot clock (s): the time stamps it
         #: puts on the wire (vision, setpoints, TIMESYNC) are on its own clock, which
@@ -502,6 +511,8 @@ class GroundStation:
             self._acks[msg.command] = msg.result
             if msg.result != 0:
                 self.event("refused", f"command {msg.command} refused (result {msg.result})")
+        elif kind in _SILENCED:
+            self._silence_again(t, kind)
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             text = text.rstrip("\x00")
@@ -890,12 +901,21 @@ class GroundStation:
         mav, s = self.mav, self.cfg.sysid
         for msg_id, hz in ((32, 50.0), (1, 5.0), (245, 5.0)):
             ml.set_message_interval(mav, s, msg_id, 1e6 / hz)
-        # ATTITUDE, ATTITUDE_QUATERNION, GLOBAL_POSITION_INT, HIGHRES_IMU, ODOMETRY,
-        # POSITION_TARGET_LOCAL_NED, BATTERY_STATUS, GPS_RAW_INT, SERVO_OUTPUT_RAW,
-        # VFR_HUD. Not TIMESYNC: PX4's requests are how it learns this station's clock.
-        for msg_id in (30, 31, 33, 105, 331, 85, 147, 24, 36, 74):
+        for msg_id in _SILENCED.values():
             ml.set_message_interval(mav, s, msg_id, -1)
         self._streams_set = True
+        self._streams_t = self.t
+
+    def _silence_again(self, t: float, kind: str) -> None:
+        """A stream asked off still arrives more than 1 s after the request: that command
+        was lost (SET_MESSAGE_INTERVAL is not retried; on a lossy radio one of the ten
+        often is, and a forgotten 30 Hz ODOMETRY alone is 7 kB/s). Ask again, at most
+        once a second per stream."""
+        if not self._streams_set or t - self._streams_t < 1.0 or \
+                t - self._silenced_t.get(kind, -math.inf) < 1.0:
+            return
+        self._silenced_t[kind] = t
+        ml.set_message_interval(self.mav, self.cfg.sysid, _SILENCED[kind], -1)
 
     def _stream_hold(self) -> None:
         p = self.own.pos
