@@ -149,7 +149,11 @@ class Effects:
 
 # -------------------------------------------------------------------- profiles
 #: A profile's sections and keys: (default, kind). Kinds: "f" number >= 0, "b" bool,
-#: "v2"/"v3" lists of numbers >= 0, "w3" a list of 3 numbers (any sign).
+#: "v2"/"v3" lists of numbers >= 0, "w3" a list of 3 numbers (any sign), "baud" a
+#: baud rate (a number, or 0 / "udp" for no limit: :func:`mavform.sim.radio.parse_baud`).
+#: ``[radio]``: the MAVLink radio of the co-simulation (:mod:`mavform.sim.radio`):
+#: latency and jitter (s), loss (probability), baud, buffer (bytes), and the ground
+#: station's clock minus the vehicle's (s, ``clock_offset``); no section: no radio.
 SCHEMA = {
     "airframe": {"rotor_drag": ((0.0, 0.0), "v2"), "parasitic_drag": ((0.0, 0.0, 0.0), "v3"),
                  "linear_drag": (0.0, "f"), "ground_effect": (False, "b"),
@@ -168,6 +172,8 @@ SCHEMA = {
               "occlusion_near": (0.0, "f"), "occlusion_near_gain": (5.0, "f"),
               "jump_rate": (0.0, "f"), "jump_size": (0.05, "f"), "jump_frames": (3.0, "f")},
     "imu": {"bias_walk": ((0.0, 0.0), "v2")},
+    "radio": {"latency": (0.0, "f"), "jitter": (0.0, "f"), "loss": (0.0, "f"), "baud": (0, "baud"),
+              "buffer": (4096.0, "f"), "clock_offset": (0.0, "f")},
 }
 
 
@@ -184,6 +190,7 @@ EFFECTS = {
     "model mismatch": [("mismatch", k) for k in SCHEMA["mismatch"]],
     "MOCAP": [("mocap", k) for k in SCHEMA["mocap"]],
     "IMU bias walk": [("imu", "bias_walk")],
+    "radio": [("radio", k) for k in SCHEMA["radio"]],
 }
 
 
@@ -273,6 +280,15 @@ class Profile:
         imp["jump_frames"] = int(imp["jump_frames"])
         return {**kw, "imperfections": MocapImperfections(**imp)}
 
+    def radio(self) -> dict | None:
+        """The :class:`mavform.sim.radio.RadioConfig` keywords of this world's MAVLink
+        radio; None when the profile has no ``[radio]`` (a perfect link)."""
+        if "radio" not in self.values:
+            return None
+        d = {k: self.get("radio", k) for k in SCHEMA["radio"]}
+        d["buffer"] = int(d["buffer"])
+        return d
+
     def imu(self) -> dict:
         """Keyword overrides for :class:`sitl.sensors.Imu`."""
         walk = tuple(self.get("imu", "bias_walk"))
@@ -287,6 +303,13 @@ def _value(where: str, kind: str, v):
             raise ProfileError(f"{where}: must be >= 0, got {x!r}")
         return float(x)
 
+    if kind == "baud":
+        from mavform.sim.radio import parse_baud
+
+        try:
+            return parse_baud(v, where)
+        except ValueError as exc:
+            raise ProfileError(str(exc)) from None
     if kind == "b":
         if not isinstance(v, bool):
             raise ProfileError(f"{where}: expected true or false, got {v!r}")
@@ -323,6 +346,10 @@ def parse_profile(data: dict, source: str = "<profile>") -> Profile:
                                                        SCHEMA[sec][key][1], v)
     if p.get("mocap", "dropout") >= 1.0:
         raise ProfileError(f"{source}: mocap.dropout must be < 1")
+    if p.get("radio", "loss") >= 1.0:
+        raise ProfileError(f"{source}: radio.loss must be < 1")
+    if p.get("radio", "buffer") < 280:
+        raise ProfileError(f"{source}: radio.buffer must be >= 280 bytes (one MAVLink 2 frame)")
     if min(p.get("mocap", k) for k in ("rate_hz", "bias_tau", "occlusion_mean")) <= 0 or \
             p.get("wind", "speed") <= 0 or min(p.get("wind", "scale")) <= 0 or \
             p.get("airframe", "rotor_radius") <= 0:

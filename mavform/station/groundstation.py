@@ -65,6 +65,13 @@ _ARMING_FLYING = ("arming",) + FLYING
 _ZERO3 = (0.0, 0.0, 0.0)
 FOLLOWER_MODES = ("filtered", "paper")
 _ACTION_TEXT = {"hold": "holding", "land": "landing", "log": "logged", "kill": "motors off"}
+#: The streams the station silences (SET_MESSAGE_INTERVAL -1), by name: ATTITUDE,
+#: ATTITUDE_QUATERNION, GLOBAL_POSITION_INT, HIGHRES_IMU, ODOMETRY,
+#: POSITION_TARGET_LOCAL_NED, BATTERY_STATUS, GPS_RAW_INT, SERVO_OUTPUT_RAW, VFR_HUD.
+#: Not TIMESYNC: PX4's requests are how it learns this station's clock.
+_SILENCED = {"ATTITUDE": 30, "ATTITUDE_QUATERNION": 31, "GLOBAL_POSITION_INT": 33,
+             "HIGHRES_IMU": 105, "ODOMETRY": 331, "POSITION_TARGET_LOCAL_NED": 85,
+             "BATTERY_STATUS": 147, "GPS_RAW_INT": 24, "SERVO_OUTPUT_RAW": 36, "VFR_HUD": 74}
 
 
 @dataclass
@@ -285,7 +292,14 @@ class GroundStation:
         self._acks: dict[int, int] = {}
         self._hb_out_t = -math.inf
         self._streams_set = False
+        self._streams_t = -math.inf
+        self._silenced_t: dict[str, float] = {}      # stream name -> last renewed request
         self.link_rtt = math.nan        # s, MAVLink round trip (our TIMESYNC requests)
+        #: This station's clock minus the vehicle's boot clock (s): the time stamps it
+        #: puts on the wire (vision, setpoints, TIMESYNC) are on its own clock, which
+        #: PX4 maps through timesync. The station reads no vehicle time stamp (it dates
+        #: telemetry by arrival), so nothing else depends on it. Set by the simulator.
+        self.clock_offset = 0.0
         self._rtt_sent: set[int] = set()   # our TIMESYNC requests not answered yet
         self._rtts: deque = deque(maxlen=3)
         self._rtt_t = -math.inf
@@ -423,7 +437,8 @@ class GroundStation:
             # both ways the vehicle dates the pose to its capture.
             if tc - self._vision_tc >= self._vision_period:
                 self._vision_tc = tc
-                ml.vision_position_estimate(self.mav, int(t * 1e6), b.pos, (roll, pitch, yaw),
+                ml.vision_position_estimate(self.mav, int((t + self.clock_offset) * 1e6), b.pos,
+                                            (roll, pitch, yaw),
                                             cfg.pos_sigma, cfg.att_sigma)
                 self.vision_sent += 1
         faults = self.other_faults
@@ -495,10 +510,10 @@ class GroundStation:
             self.landed_state = msg.landed_state
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:        # PX4 asks for our time (its lib/timesync, 10 Hz)
-                self.mav.timesync_send(int(t * 1e9), msg.ts1)
+                self.mav.timesync_send(int((t + self.clock_offset) * 1e9), msg.ts1)
             elif msg.ts1 in self._rtt_sent:   # PX4's answer to our request: the round trip
                 self._rtt_sent.discard(msg.ts1)
-                self._rtts.append(t - msg.ts1 * 1e-9)
+                self._rtts.append(t + self.clock_offset - msg.ts1 * 1e-9)
                 # The least of the last three: a sustained delay, not one late answer
                 # (a loaded machine, a Wi-Fi retry).
                 self.link_rtt = min(self._rtts)
@@ -506,6 +521,8 @@ class GroundStation:
             self._acks[msg.command] = msg.result
             if msg.result != 0:
                 self.event("refused", f"command {msg.command} refused (result {msg.result})")
+        elif kind in _SILENCED:
+            self._silence_again(t, kind)
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             text = text.rstrip("\x00")
@@ -656,7 +673,7 @@ class GroundStation:
             ml.heartbeat(self.mav)
             self._hb_out_t = t
         if t - self._rtt_t >= 0.5:
-            ts1 = int(t * 1e9)
+            ts1 = int((t + self.clock_offset) * 1e9)
             if len(self._rtt_sent) >= 8:       # a silent link: forget the oldest
                 self._rtt_sent.discard(min(self._rtt_sent))
             self._rtt_sent.add(ts1)
@@ -894,12 +911,21 @@ class GroundStation:
         mav, s = self.mav, self.cfg.sysid
         for msg_id, hz in ((32, 50.0), (1, 5.0), (245, 5.0)):
             ml.set_message_interval(mav, s, msg_id, 1e6 / hz)
-        # ATTITUDE, ATTITUDE_QUATERNION, GLOBAL_POSITION_INT, HIGHRES_IMU, ODOMETRY,
-        # POSITION_TARGET_LOCAL_NED, BATTERY_STATUS, GPS_RAW_INT, SERVO_OUTPUT_RAW,
-        # VFR_HUD. Not TIMESYNC: PX4's requests are how it learns this station's clock.
-        for msg_id in (30, 31, 33, 105, 331, 85, 147, 24, 36, 74):
+        for msg_id in _SILENCED.values():
             ml.set_message_interval(mav, s, msg_id, -1)
         self._streams_set = True
+        self._streams_t = self.t
+
+    def _silence_again(self, t: float, kind: str) -> None:
+        """A stream asked off still arrives more than 1 s after the request: that command
+        was lost (SET_MESSAGE_INTERVAL is not retried; on a lossy radio one of the ten
+        often is, and a forgotten 30 Hz ODOMETRY alone is 7 kB/s). Ask again, at most
+        once a second per stream."""
+        if not self._streams_set or t - self._streams_t < 1.0 or \
+                t - self._silenced_t.get(kind, -math.inf) < 1.0:
+            return
+        self._silenced_t[kind] = t
+        ml.set_message_interval(self.mav, self.cfg.sysid, _SILENCED[kind], -1)
 
     def _stream_hold(self) -> None:
         p = self.own.pos
@@ -980,7 +1006,8 @@ class GroundStation:
                 self._avoid_t = t
             pos, vel, acc = sp.pos, sp.vel, sp.acc
         self.setpoint = (pos, vel, acc, yaw)
-        ml.position_target(self.mav, cfg.sysid, int(t * 1000), pos, vel, acc, yaw)
+        ml.position_target(self.mav, cfg.sysid, int((t + self.clock_offset) * 1000), pos, vel,
+                           acc, yaw)
         self.setpoints_sent += 1
 
     def _log_row(self, t: float) -> None:
