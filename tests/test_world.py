@@ -405,3 +405,18 @@ def test_battery_drains_in_flight():
     rem = [b.battery_remaining for b in bats]
     assert rem == sorted(rem, reverse=True)
     assert r.w.summary()["vehicles"][0]["battery"] < 0.95
+
+
+@pytest.mark.parametrize("act, nav", [(0, None), (1, "RTL"), (2, "LAND"), (3, "RTL")])
+def test_critical_battery_takes_com_low_bat_act(act, nav):
+    """failsafe.cpp fromBatteryWarningActParam: 0 warns, 1 (deprecated) and 3 return,
+    2 lands."""
+    r = Rig(params={"MIS_TAKEOFF_ALT": 1.0, "COM_LOW_BAT_ACT": act, "COM_FAIL_ACT_T": 0.0})
+    r.run(0.3)
+    r.arm_and_takeoff()
+    r.run(1.0)
+    before = r.v().nav
+    r.v().set_battery(0.05)
+    r.run(1.5)
+    assert r.v().nav == (nav or before), r.texts()
+    assert any("attery" in t for t in r.texts())

@@ -63,11 +63,12 @@ def add_seed(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of every noise source")
 
 
-def add_profile(p: argparse.ArgumentParser) -> None:
+def add_profile(p: argparse.ArgumentParser, default: str = "ideal") -> None:
     """``--profile NAME|FILE``: the simulated world's disturbances (docs/world.md)."""
-    p.add_argument("--profile", default="ideal", metavar="NAME|FILE",
+    p.add_argument("--profile", default=default, metavar="NAME|FILE",
                    help="the world's disturbances (docs/world.md): ideal (none), lab (an indoor "
-                        "MOCAP room: drag, room air, motor scatter, mass error, 1 mm MOCAP), "
+                        "MOCAP room: drag, room air, motor scatter, mass error, MOCAP flaws, a "
+                        "telemetry radio), "
                         "paper (the paper's follower in that room), outdoor, or a profile file "
                         "(TOML; examples/profiles/)")
 

@@ -19,12 +19,13 @@ def register(sub) -> None:
             "Run the paper's experiment end to end, faster than real time: two simulated "
             "PX4-like quadrotors with MOCAP-only positioning, one ground station each over "
             "MAVLink, the leader on the standard flight plan (the box) and the follower 1 m "
-            "behind. Prints the results next to the paper's and writes the flight log and the "
+            "behind, in an indoor MOCAP room's disturbances (--profile lab; ideal for none). "
+            "Prints the results next to the paper's and writes the flight log and the "
             "figures into --out."
         ),
     )
     p.add_argument("--plan", default="box", help="leader plan: hover, box, or a plan file (TOML)")
-    cli.add_profile(p)
+    cli.add_profile(p, default="lab")
     p.add_argument("--budget", action="store_true",
                    help="the error budget of --profile: the flight with no effect, each effect "
                         "alone and all, over --seeds seeds; a table and OUT/error-budget.png")

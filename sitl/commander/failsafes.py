@@ -31,9 +31,10 @@ OFFBOARD_LOSS_ACTIONS = {0: "POSCTL", 1: "POSCTL", 2: "DESCEND", 3: "RTL", 4: "L
 #: GF_ACTION (``navigator/geofence_params.c``): 0 none, 1 warning, 2 Hold, 3 Return,
 #: 4 Terminate, 5 Land.
 GEOFENCE_ACTIONS = {0: "NONE", 1: "WARN", 2: "LOITER", 3: "RTL", 4: "TERMINATE", 5: "LAND"}
-#: COM_LOW_BAT_ACT (``commander_params.c``): 0 warning, 2 Land, 3 Return at the critical
-#: level (1, Return at the low level, is deprecated: a warning here).
-BATTERY_ACTIONS = {0: "WARN", 1: "WARN", 2: "LAND", 3: "RTL"}
+#: COM_LOW_BAT_ACT at the critical level (``failsafe/failsafe.cpp``
+#: ``fromBatteryWarningActParam``): 0 warning, 2 Land, 3 Return; 1 (``Return``,
+#: deprecated and no longer offered in the parameter's metadata) still returns.
+BATTERY_ACTIONS = {0: "WARN", 1: "RTL", 2: "LAND", 3: "RTL"}
 #: How a row that names its action says it (geofence).
 VERBS = {"LOITER": "holding inside", "RTL": "returning", "LAND": "landing",
          "TERMINATE": "terminating", "DESCEND": "descending", "POSCTL": "holding",
