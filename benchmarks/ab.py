@@ -30,8 +30,12 @@ def _worker(root: str, n: int, workers: int, warmup: float) -> None:
     sys.path.insert(0, str(Path(root) / "benchmarks"))
     import bench_cosim
 
-    from mavform.sim.cosim import CoSim
-    from mavform.sim.parallel import ParallelCoSim
+    try:
+        from mavform.sim.cosim import CoSim
+        from mavform.sim.parallel import ParallelCoSim
+    except ImportError:          # a checkout before the subpackage layout
+        from mavform.cosim import CoSim
+        from mavform.parallel import ParallelCoSim
     try:                         # a checkout before the firmware step was written once
         from sitl.fast import speed_up_world
     except ImportError:

@@ -222,12 +222,13 @@ class World:
     def _contacts(self) -> None:
         vs = self.vehicles
         af = self.fleet.af
-        og = af["on_ground"] != 0
         imp = af["impact_speed"]
-        for i in np.nonzero(og & (imp > HARD_IMPACT))[0].tolist():
-            if not vs[i].crashed:
-                self._crash(vs[i], f"hard ground impact at {imp[i]:.1f} m/s")
-        imp[og] = 0.0
+        if imp.any():                       # a touchdown since the last call (rare)
+            og = af["on_ground"] != 0
+            for i in np.nonzero(og & (imp > HARD_IMPACT))[0].tolist():
+                if not vs[i].crashed:
+                    self._crash(vs[i], f"hard ground impact at {imp[i]:.1f} m/s")
+            imp[og] = 0.0
         n = len(vs)
         if n < 2:
             return
