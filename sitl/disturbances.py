@@ -171,7 +171,7 @@ SCHEMA = {
               "occlusion_rate": (0.0, "f"), "occlusion_mean": (0.2, "f"),
               "occlusion_near": (0.0, "f"), "occlusion_near_gain": (5.0, "f"),
               "jump_rate": (0.0, "f"), "jump_size": (0.05, "f"), "jump_frames": (3.0, "f")},
-    "imu": {"bias_walk": ((0.0, 0.0), "v2")},
+    "imu": {"bias_walk": ((0.0, 0.0), "v2"), "vibration": ((0.0, 0.0), "v2")},
     "radio": {"latency": (0.0, "f"), "jitter": (0.0, "f"), "loss": (0.0, "f"), "baud": (0, "baud"),
               "buffer": (4096.0, "f"), "clock_offset": (0.0, "f")},
 }
@@ -190,6 +190,7 @@ EFFECTS = {
     "model mismatch": [("mismatch", k) for k in SCHEMA["mismatch"]],
     "MOCAP": [("mocap", k) for k in SCHEMA["mocap"]],
     "IMU bias walk": [("imu", "bias_walk")],
+    "IMU vibration": [("imu", "vibration")],
     "radio": [("radio", k) for k in SCHEMA["radio"]],
 }
 
@@ -291,8 +292,7 @@ class Profile:
 
     def imu(self) -> dict:
         """Keyword overrides for :class:`sitl.sensors.Imu`."""
-        walk = tuple(self.get("imu", "bias_walk"))
-        return {"bias_walk": walk} if any(walk) else {}
+        return {k: tuple(self.get("imu", k)) for k in SCHEMA["imu"] if any(self.get("imu", k))}
 
 
 def _value(where: str, kind: str, v):

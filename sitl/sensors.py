@@ -128,6 +128,9 @@ class Imu(jit.Row):
     m/s^2), three floats set it exactly. ``bias_walk``: random-walk intensities
     ``(gyro rad/s/sqrt(s), accel m/s^2/sqrt(s))``, each sample the biases move by
     ``walk * sqrt(1 / rate_hz)`` standard normals (default 0: constant biases).
+    ``vibration``: the rotors' vibration amplitudes at hover speed ``(accel m/s^2,
+    gyro rad/s)`` (default 0: none), each rotor along its own random direction
+    (:func:`sitl.fw.sense.vibration`); ``hover_sigma`` the speed they refer to.
     """
 
     DTYPE = fsense.IMU
@@ -142,6 +145,7 @@ class Imu(jit.Row):
                  accel_noise: float = 0.03, gyro_bias: float | Sequence[float] = 0.003,
                  accel_bias: float | Sequence[float] = 0.05,
                  bias_walk: Sequence[float] = (0.0, 0.0), rate_hz: float = 1000.0,
+                 vibration: Sequence[float] = (0.0, 0.0), hover_sigma: float = 481.8,
                  array=None, row: int = 0, noise=None):
         self.rng = _check_rng(rng)
         self.gyro_noise = number("gyro_noise", gyro_noise, 0.0)
@@ -166,6 +170,23 @@ class Imu(jit.Row):
         r["ni"] = self.noise.shape[1]
         r["gyro"] = r["accel"] = 0.0
         r["count"] = 0
+        self._vibration(vibration, hover_sigma)
+
+    def _vibration(self, amplitudes, hover_sigma: float) -> None:
+        try:
+            va, vg = (number(f"vibration[{k}]", v, 0.0) for k, v in enumerate(amplitudes))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"vibration must be (accel, gyro) amplitudes: {exc}") from None
+        r = self.record
+        r["vib_on"] = int(va > 0.0 or vg > 0.0)
+        r["vib_a"] = r["vib_g"] = r["phase"] = 0.0
+        if r["vib_on"]:
+            d = self.rng.standard_normal((2, 4, 3))
+            d /= np.linalg.norm(d, axis=2, keepdims=True)
+            r["vib_a"], r["vib_g"] = va * d[0], vg * d[1]
+            r["phase"] = self.rng.uniform(0.0, 2.0 * math.pi, 4)
+        r["vib_ref"] = number("hover_sigma", hover_sigma, 0.0, strict=True)
+        r["vib_dt"] = 1.0 / self.rate_hz
 
     def _turn_on(self, name: str, spec) -> list[float]:
         if isinstance(spec, (int, float)):

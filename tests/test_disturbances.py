@@ -414,3 +414,29 @@ def test_profile_sets_the_mocap_flaws():
     imp = kw["imperfections"]
     assert imp.latency_jitter == 0.002 and imp.occlusion_near == 0.5 and kw["pos_noise"] == 0.001
     assert load_profile("ideal").mocap()["imperfections"] == type(imp)()
+
+
+def test_imu_vibration_is_a_line_at_the_rotor_speed():
+    """A hovering airframe's accelerometer shows each rotor's imbalance at its spin
+    rate (sigma / 2 pi Hz) with the set amplitude."""
+    from scipy.signal import periodogram
+
+    from sitl.sensors import Imu
+
+    f, q = airframe(Effects())
+    q.set_hover(HOVER)
+    imu = Imu(np.random.default_rng(1), gyro_noise=0.0, accel_noise=0.0, gyro_bias=0.0,
+              accel_bias=0.0, vibration=(0.5, 0.02), hover_sigma=P.hover_sigma,
+              array=f.imu, row=0, noise=f.noise)
+    rec = imu.record
+    amp = (rec["vib_a"] * np.exp(1j * rec["phase"])[:, None]).sum(axis=0)   # one line, 4 rotors
+    acc = np.array([imu.sample(q)[1] for _ in range(4000)])
+    fr, p = periodogram(acc - acc.mean(axis=0), fs=1000.0, axis=0, scaling="spectrum")
+    peak = fr[np.argmax(p.sum(axis=1))]
+    assert peak == pytest.approx(P.hover_sigma / (2 * math.pi), abs=0.5)          # ~76.7 Hz
+    rms = np.sqrt(((acc - acc.mean(axis=0)) ** 2).sum(axis=1).mean())
+    assert rms == pytest.approx(math.sqrt((np.abs(amp) ** 2).sum() / 2), rel=0.01)
+    assert np.allclose(np.linalg.norm(rec["vib_a"], axis=1), 0.5)
+    assert imu.record["vib_on"] == 1
+    quiet = Imu(np.random.default_rng(1), array=np.zeros(1, imu.record.dtype), row=0)
+    assert quiet.record["vib_on"] == 0

@@ -44,7 +44,8 @@ def scenario() -> list[tuple[str, str, str]]:
                     wind=(0.3, -0.1, 0.0),
                     turbulence=Turbulence((0.3, 0.3, 0.2), (1.5, 1.5, 1.0), 1.0, 0.4))
     cfgs = [VehicleConfig(sysid=1, start=(0.0, 0.0, 0.0), params={"MFM_EXT_CTRL": 1},
-                          effects=world, imu={"bias_walk": (1e-3, 1e-2)}),
+                          effects=world, imu={"bias_walk": (1e-3, 1e-2),
+                                              "vibration": (0.5, 0.02)}),
             VehicleConfig(sysid=2, start=(2.0, 0.0, 0.0), yaw=0.5, vision="external",
                           params={"EKF2_NOAID_TOUT": 1000000})]
     vs = [Vehicle(c, rng=np.random.default_rng([7, i]), fleet=fleet, row=i)

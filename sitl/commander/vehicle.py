@@ -130,7 +130,8 @@ class Vehicle:
         self.effects = cfg.effects or Effects()
         self.effects.apply(f, i, self.dt)
         self._thrust = jit.cell(f.af, "thrust", i)       # the rotors' total thrust (N)
-        self.imu = Imu(self.rng, **cfg.imu, array=f.imu, row=i, noise=f.noise)
+        self.imu = Imu(self.rng, **{"hover_sigma": self.quad.params.hover_sigma, **cfg.imu},
+                       array=f.imu, row=i, noise=f.noise)
         self.est = Estimator(noaid_timeout=self.params["EKF2_NOAID_TOUT"] * 1e-6,
                              array=f.est, row=i)
         self.est.reset(cfg.start, cfg.yaw)

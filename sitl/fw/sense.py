@@ -20,7 +20,7 @@ from mavform.core import rotations
 from mavform.flight import stages as flight
 from sitl.fw import disturb, estimate
 
-JIT = ("imu_sample", "sensor_capture", "sensor_tick", "sensor_release", "sensor_step")
+JIT = ("vibration", "imu_sample", "sensor_capture", "sensor_tick", "sensor_release", "sensor_step")
 
 #: Most normal numbers one tick draws (IMU 6 + walk 6 + sensor 7 + the disturbances'
 #: :data:`sitl.fw.disturb.DRAWS`).
@@ -33,6 +33,9 @@ IMU = np.dtype([
     ("gyro_noise", "f8"), ("accel_noise", "f8"), ("bg", V3), ("ba", V3),
     ("walk_g", "f8"), ("walk_a", "f8"), ("gyro", V3), ("accel", V3), ("count", "i8"),
     ("ni", "i8"),
+    # Rotor vibration: per rotor an amplitude at the reference speed, a direction and a phase.
+    ("vib_on", "i8"), ("vib_a", "f8", (4, 3)), ("vib_g", "f8", (4, 3)), ("vib_ref", "f8"),
+    ("vib_dt", "f8"), ("phase", "f8", 4),
 ], align=True)
 
 #: Pending row: t_release, t_capture, pos(3), quat(4), tracked.
@@ -48,7 +51,8 @@ SENSOR = np.dtype([
 
 def imu_sample(I, A, NZ, i):
     """One IMU sample of the airframe row ``i``: ``gyro = omega + b_g + n_g``,
-    ``accel = f + b_a + n_a`` (body FRD), then the biases' random walk."""
+    ``accel = f + b_a + n_a`` (body FRD), plus the rotors' vibration when the IMU has
+    it (:func:`vibration`), then the biases' random walk."""
     m = I[i]
     a = A[i]
     n = NZ[i]
@@ -58,6 +62,8 @@ def imu_sample(I, A, NZ, i):
         m.gyro[k] = a.omega[k] + m.bg[k] + sg * n[j + k]
         m.accel[k] = a.sf[k] + m.ba[k] + sa * n[j + 3 + k]
     j += 6
+    if m.vib_on:
+        vibration(I, A, i)
     if m.walk_g > 0.0 or m.walk_a > 0.0:
         for k in range(3):
             m.bg[k] += m.walk_g * n[j + k]
@@ -65,6 +71,25 @@ def imu_sample(I, A, NZ, i):
         j += 6
     m.ni = j
     m.count += 1
+
+
+def vibration(I, A, i):
+    """The rotors' vibration on the last sample: each rotor ``r`` shakes the frame at
+    its spin rate, ``a_r (sigma_r / sigma_ref)^2 sin(phi_r)`` along its own direction
+    (an imbalance's force grows with the speed squared), ``phi_r`` advancing by
+    ``sigma_r dt``: the narrow band at 70-90 Hz a real airframe's IMU log shows."""
+    m = I[i]
+    sg = A[i].sigma
+    for r in range(4):
+        ph = m.phase[r] + sg[r] * m.vib_dt
+        while ph >= 2.0 * math.pi:
+            ph -= 2.0 * math.pi
+        m.phase[r] = ph
+        w = sg[r] / m.vib_ref
+        s = w * w * math.sin(m.phase[r])
+        for k in range(3):
+            m.accel[k] += s * m.vib_a[r, k]
+            m.gyro[k] += s * m.vib_g[r, k]
 
 
 def sensor_capture(S, I, A, NZ, i, t):
