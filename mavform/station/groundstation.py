@@ -101,6 +101,10 @@ class StationConfig:
         Height of the takeoff point above the floor (m).
     min_separation : float
         No setpoint closer than this to another body (m).
+    barrier : tuple or None
+        ``(radius m, alpha 1/s)`` of the control-barrier filter
+        (:class:`mavform.station.planning.BarrierFilter`) after the separation filter;
+        None (the default): off. Experimental: see docs in its class.
     geofence : mavform.station.plans.Box or None
         Setpoints are clamped into it; default the plan's (or the paper's volume
         less 0.25 m).
@@ -164,6 +168,7 @@ class StationConfig:
     offset_frame: str = "world"
     takeoff_height: float = 1.0
     min_separation: float = 0.6
+    barrier: tuple | None = None
     geofence: object = None
     mocap_timeout: float = 0.25
     other_timeout: float = 0.5
@@ -316,6 +321,12 @@ class GroundStation:
         # closing speeds above the slot-keeping jitter of neighbours in a tight V).
         self.sep = planning.SeparationFilter(min_distance=cfg.min_separation, influence=0.05,
                                              deadband=0.25)
+        # The authority: a barrier on the measured pair that moves the setpoint far
+        # enough for the position loop to push back; the leader gives way less, bounded.
+        lead = cfg.role == "leader"
+        self.barrier = None if cfg.barrier is None else planning.BarrierFilter(
+            cfg.barrier[0], alpha=cfg.barrier[1], share=0.5 if lead else 1.0,
+            max_shift=0.3 if lead else 1.0)
         fence = cfg.geofence or (cfg.plan.fence if cfg.plan is not None else DEFAULT_GEOFENCE)
         self.fence = planning.Geofence(fence)
         self.planner = None
@@ -999,6 +1010,8 @@ class GroundStation:
             own = self.own
             if t - own.t_received <= cfg.mocap_timeout:
                 sp = self.sep.apply(t, sp, own.pos, others)
+                if self.barrier is not None:
+                    sp = self.barrier.apply(t, sp, own.pos, others)
             sp = self.fence.apply(sp)
             if sp.avoiding:
                 if t - self._avoid_t > 2.0:

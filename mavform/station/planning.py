@@ -58,6 +58,7 @@ ZERO3: Vec3 = (0.0, 0.0, 0.0)
 TWO_PI = 2.0 * math.pi
 
 __all__ = [
+    "BarrierFilter",
     "Box",
     "FollowerPlanner",
     "Geofence",
@@ -1065,25 +1066,7 @@ class SeparationFilter:
         return c
 
     def _velocities(self, t: float, keys: list, qs: list[Vec3], given) -> list[list[float]]:
-        out = []
-        trk = {}
-        for key, q in zip(keys, qs):
-            old = self._trk.get(key)
-            if old is None or not (0.0 < t - old[0] <= 0.5):
-                qh, vh = list(q), [0.0, 0.0, 0.0]
-            else:
-                # Alpha-beta tracker per body: smooths the MOCAP noise, little lag.
-                dt = t - old[0]
-                (q0, q1, q2), (v0, v1, v2) = old[1], old[2]
-                r0 = q[0] - (q0 + v0 * dt)
-                r1 = q[1] - (q1 + v1 * dt)
-                r2 = q[2] - (q2 + v2 * dt)
-                qh = [q0 + (v0 * dt + 0.7 * r0), q1 + (v1 * dt + 0.7 * r1),
-                      q2 + (v2 * dt + 0.7 * r2)]
-                vh = [v0 + 0.38 * r0 / dt, v1 + 0.38 * r1 / dt, v2 + 0.38 * r2 / dt]
-            trk[key] = (t, qh, vh)
-            out.append(vh)
-        self._trk = trk
+        out = _track_all(self._trk, t, keys, qs)
         if given is None:
             return out
         gkeys, vs = _keyed_rows(given, "others_vel")
@@ -1093,6 +1076,191 @@ class SeparationFilter:
         if len(vs) != len(qs):
             raise ValueError(f"others_vel must have {len(qs)} rows, got {len(vs)}")
         return [list(v) for v in vs]
+
+
+class BarrierFilter:
+    """A control-barrier-function (CBF) safety filter with authority over the vehicle.
+
+    :class:`SeparationFilter` only shapes where the setpoint goes; with the position
+    loop's stiffness of ~4 m/s^2 per m (2.84 N/m on 0.709 kg) a push of a gust moves the
+    vehicle half a metre whatever the setpoint's approach. This filter acts on the
+    *measured* state of every pair: own position ``p`` and velocity ``v`` (an
+    alpha-beta tracker on the MOCAP positions), the other's ``q`` and ``w``, with
+
+        h = |p - q|^2 - R^2,   dh/dt = 2 (p - q).(v - w).
+
+    It enforces the second-order barrier (the position loop is a double integrator):
+    ``psi = dh/dt + alpha h >= 0`` and ``dpsi/dt + alpha psi >= 0``, i.e. along the
+    unit vector ``n`` from the other to this vehicle the relative acceleration must be
+    at least
+
+        a_min = -(|v - w|^2 + alpha dh/dt + alpha^2 h / 2) / |p - q|
+
+    (the other's acceleration taken as zero). The acceleration the position loop will
+    command from the unmodified setpoint is modelled as
+    ``a_nom = kp n.(s - p) + kd n.(v_s - v) + n.a_s``; the filter takes ``share`` of
+    the deficit ``a_min - a_nom`` and realizes it by moving the setpoint position
+    ``(share (a_min - a_nom) / kp)`` along ``n``: the restoring force the loop needs.
+    The velocity feed-forward's component along ``n`` is raised, by ``share`` of the
+    shortfall, to the first-order barrier's ``n.w - alpha h / (2 |p - q|)``, so the
+    feed-forward never asks to close faster than the barrier allows.
+
+    Both stations of a pair run it: a follower with ``share = 1``; the leader gives way
+    with a smaller share and its shift bounded by ``max_shift``. The shift rises at
+    once (safety) and falls back at most at ``release`` m/s with no velocity
+    feed-forward of its own, so the vehicle returns as a damped step, not a swing.
+
+    Far from every body (``a_nom`` above ``a_min``, the usual case: at 1 m and at rest
+    ``a_min`` is about -5.5 m/s^2 with the defaults) the setpoint passes unchanged.
+
+    Parameters
+    ----------
+    radius : float
+        The barrier's radius ``R`` (m).
+    alpha : float
+        Barrier rate (1/s), both orders.
+    share : float
+        Fraction (0, 1] of the acceleration deficit this vehicle takes.
+    max_shift : float
+        Bound on the setpoint's displacement (m).
+    kp, kd : float
+        The position loop's quasi-static stiffness (m/s^2 per m) and damping
+        (m/s^2 per m/s).
+    release : float
+        Speed (m/s) at which a shift no longer needed is taken back.
+    """
+
+    def __init__(self, radius: float = DEFAULT_MIN_DISTANCE + DEFAULT_MARGIN, *,
+                 alpha: float = 5.0, share: float = 1.0, max_shift: float = 1.0,
+                 kp: float = 4.0, kd: float = 3.35, release: float = 0.5):
+        self.radius = _check_pos(radius, "radius", "m")
+        self.alpha = _check_pos(alpha, "alpha", "1/s")
+        self.share = _check_pos(share, "share", "")
+        if self.share > 1.0:
+            raise ValueError(f"share must be in (0, 1], got {share!r}")
+        self.max_shift = _check_pos(max_shift, "max_shift", "m", strict=False)
+        self.kp = _check_pos(kp, "kp", "1/s^2")
+        self.kd = _check_pos(kd, "kd", "1/s", strict=False)
+        self.release = _check_pos(release, "release", "m/s")
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the shift and the velocity estimates."""
+        self._trk: dict = {}
+        self._t: float | None = None
+        self.shift = [0.0, 0.0, 0.0]
+        self.active = False
+
+    def apply(self, t: float, sp: Setpoint, own_pos: Sequence[float] | None,
+              others=()) -> Setpoint:
+        """The setpoint at ``t`` (s) moved out of the barrier of every other body.
+
+        ``others``: (3,), (k, 3) floats or a mapping key -> (3,), as for
+        :meth:`SeparationFilter.apply`. Without a finite ``own_pos`` the shift is
+        released as if nothing were near."""
+        keys, qs = _keyed_rows(others, "others")
+        p = _finite_pos(own_pos) if own_pos is not None else None
+        dt = 0.0 if self._t is None else min(max(t - self._t, 0.0), 0.1)
+        self._t = t
+        if p is None:
+            return self._release(sp, [0.0, 0.0, 0.0], dt, [0.0, 0.0, 0.0])
+        vs = _track_all(self._trk, t, ["own", *keys], [p, *qs])
+        v = vs[0]
+        dv = [0.0, 0.0, 0.0]
+        rows = []
+        R2 = self.radius * self.radius
+        a = self.alpha
+        for q, w in zip(qs, vs[1:]):
+            r = [p[0] - q[0], p[1] - q[1], p[2] - q[2]]
+            rho = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+            if rho < 1e-6:
+                continue
+            n = [x / rho for x in r]
+            vrel = [v[i] - w[i] for i in range(3)]
+            h = rho * rho - R2
+            hdot = 2.0 * (r[0] * vrel[0] + r[1] * vrel[1] + r[2] * vrel[2])
+            a_min = -(sum(x * x for x in vrel) + a * hdot + 0.5 * a * a * h) / rho
+            # The velocity feed-forward along n, at least the first-order barrier's.
+            vs_n = sum((sp.vel[i] + dv[i]) * n[i] for i in range(3))
+            v_req = sum(w[i] * n[i] for i in range(3)) - 0.5 * a * h / rho
+            if vs_n < v_req:
+                k = self.share * (v_req - vs_n)
+                dv = [dv[i] + k * n[i] for i in range(3)]
+            rows.append((n, a_min))
+        return self._release(sp, self._project(sp, p, v, dv, rows), dt, dv)
+
+    def _project(self, sp: Setpoint, p: Vec3, v, dv: list[float], rows: list) -> list[float]:
+        """The shift of the setpoint that meets every barrier ``(n, a_min)``: cyclic
+        projections onto their half-spaces (exact for one, and for orthogonal ones),
+        times ``share``."""
+        want = [0.0, 0.0, 0.0]
+        for _ in range(3 if len(rows) > 1 else 1):
+            moved = False
+            for n, a_min in rows:
+                s_n = sum((sp.pos[i] + want[i] - p[i]) * n[i] for i in range(3))
+                vs_n = sum((sp.vel[i] + dv[i] - v[i]) * n[i] for i in range(3))
+                a_nom = self.kp * s_n + self.kd * vs_n + sum(sp.acc[i] * n[i] for i in range(3))
+                if a_min > a_nom + 1e-9:
+                    k = (a_min - a_nom) / self.kp
+                    want = [want[i] + k * n[i] for i in range(3)]
+                    moved = True
+            if not moved:
+                break
+        return [x * self.share for x in want]
+
+    def _release(self, sp: Setpoint, want: list[float], dt: float,
+                 dv: list[float]) -> Setpoint:
+        """Bound the shift, take it back at ``release`` m/s, and apply it to ``sp``."""
+        m = math.sqrt(sum(x * x for x in want))
+        if m > self.max_shift:
+            want = [x * self.max_shift / m for x in want]
+            m = self.max_shift
+        cur = self.shift
+        if m < math.sqrt(sum(x * x for x in cur)):
+            g = [want[i] - cur[i] for i in range(3)]
+            gn = math.sqrt(sum(x * x for x in g))
+            step = self.release * dt
+            if gn > step:
+                want = [cur[i] + g[i] * step / gn for i in range(3)]
+        self.shift = want
+        if not any(want) and not any(dv):
+            self.active = False
+            return sp
+        self.active = True
+        pos = tuple(sp.pos[i] + want[i] for i in range(3))
+        vel = tuple(sp.vel[i] + dv[i] for i in range(3))
+        return sp.replace(pos=pos, vel=vel, avoiding=True)
+
+
+def _track(trk: dict, t: float, key, q: Sequence[float]) -> list[float]:
+    """One alpha-beta tracker step for body ``key`` at ``q`` (m), time ``t`` (s), in
+    ``trk``: smooths the MOCAP noise with little lag. Returns the velocity (m/s)."""
+    old = trk.get(key)
+    if old is None or not (0.0 < t - old[0] <= 0.5):
+        qh, vh = list(q), [0.0, 0.0, 0.0]
+    else:
+        dt = t - old[0]
+        (q0, q1, q2), (v0, v1, v2) = old[1], old[2]
+        r0 = q[0] - (q0 + v0 * dt)
+        r1 = q[1] - (q1 + v1 * dt)
+        r2 = q[2] - (q2 + v2 * dt)
+        qh = [q0 + (v0 * dt + 0.7 * r0), q1 + (v1 * dt + 0.7 * r1),
+              q2 + (v2 * dt + 0.7 * r2)]
+        vh = [v0 + 0.38 * r0 / dt, v1 + 0.38 * r1 / dt, v2 + 0.38 * r2 / dt]
+    trk[key] = (t, qh, vh)
+    return vh
+
+
+def _track_all(trk: dict, t: float, keys: list, qs: list) -> list[list[float]]:
+    """:func:`_track` for every body; bodies not seen this call are forgotten."""
+    old = dict(trk)
+    trk.clear()
+    out = []
+    for key, q in zip(keys, qs):
+        if key in old:
+            trk[key] = old[key]
+        out.append(_track(trk, t, key, q))
+    return out
 
 
 def _keyed_rows(x, name: str) -> tuple[list, list[Vec3]]:
