@@ -29,6 +29,31 @@ PROFILE_DIR = Path(__file__).resolve().parents[1] / "examples" / "profiles"
 FT = 0.3048                         # m per foot (MIL-F-8785C's low-altitude formulas)
 
 
+#: Named baud rates: a SiK-class telemetry radio's default, a common UART rate, a
+#: fast one (e.g. a Microhard/Doodle link on a 921600 UART), and no limit (Wi-Fi, UDP).
+BAUD_PRESETS = {"57600": 57600, "115200": 115200, "921600": 921600, "udp": 0, "wifi": 0,
+                "none": 0}
+
+
+def parse_baud(v, where: str = "baud") -> int:
+    """A baud rate: a number > 0, or 0 / "udp" / "wifi" / "none" for no limit."""
+    if isinstance(v, str):
+        key = v.strip().lower()
+        if key in BAUD_PRESETS:
+            return BAUD_PRESETS[key]
+        try:
+            v = float(key)
+        except ValueError:
+            raise ValueError(f"{where}: {v!r} is not a baud rate (a number, or "
+                             f"{', '.join(repr(k) for k in BAUD_PRESETS if not k.isdigit())})"
+                             ) from None
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+        raise ValueError(f"{where}: must be a number >= 0 (0: no limit), got {v!r}")
+    if 0 < v < 300:
+        raise ValueError(f"{where}: {v!r} baud is too slow for MAVLink (>= 300, or 0: no limit)")
+    return int(round(v))
+
+
 class ProfileError(ValueError):
     """A profile file or value that cannot be used (one line: file, key, why)."""
 
@@ -150,7 +175,7 @@ class Effects:
 # -------------------------------------------------------------------- profiles
 #: A profile's sections and keys: (default, kind). Kinds: "f" number >= 0, "b" bool,
 #: "v2"/"v3" lists of numbers >= 0, "w3" a list of 3 numbers (any sign), "baud" a
-#: baud rate (a number, or 0 / "udp" for no limit: :func:`mavform.sim.radio.parse_baud`).
+#: baud rate (a number, or 0 / "udp" for no limit: :func:`parse_baud`).
 #: ``[radio]``: the MAVLink radio of the co-simulation (:mod:`mavform.sim.radio`):
 #: latency and jitter (s), loss (probability), baud, buffer (bytes), and the ground
 #: station's clock minus the vehicle's (s, ``clock_offset``); no section: no radio.
@@ -304,8 +329,6 @@ def _value(where: str, kind: str, v):
         return float(x)
 
     if kind == "baud":
-        from mavform.sim.radio import parse_baud
-
         try:
             return parse_baud(v, where)
         except ValueError as exc:

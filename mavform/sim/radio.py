@@ -40,32 +40,11 @@ import random
 from collections import deque
 from dataclasses import dataclass
 
-#: Named baud rates: a SiK-class telemetry radio's default, a common UART rate, a
-#: fast one (e.g. a Microhard/Doodle link on a 921600 UART), and no limit (Wi-Fi, UDP).
-BAUD_PRESETS = {"57600": 57600, "115200": 115200, "921600": 921600, "udp": 0, "wifi": 0,
-                "none": 0}
+from sitl.disturbances import parse_baud
+
 BITS_PER_BYTE = 10          # 8N1 on a UART: start bit, 8 data bits, stop bit
 DEFAULT_BUFFER = 4096       # bytes the radio holds before it drops (a SiK radio: ~4 KiB)
 EPS = 1e-9                  # s: a datagram due within this of a tick is that tick's
-
-
-def parse_baud(v, where: str = "baud") -> int:
-    """A baud rate: a number > 0, or 0 / "udp" / "wifi" / "none" for no limit."""
-    if isinstance(v, str):
-        key = v.strip().lower()
-        if key in BAUD_PRESETS:
-            return BAUD_PRESETS[key]
-        try:
-            v = float(key)
-        except ValueError:
-            raise ValueError(f"{where}: {v!r} is not a baud rate (a number, or "
-                             f"{', '.join(repr(k) for k in BAUD_PRESETS if not k.isdigit())})"
-                             ) from None
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-        raise ValueError(f"{where}: must be a number >= 0 (0: no limit), got {v!r}")
-    if 0 < v < 300:
-        raise ValueError(f"{where}: {v!r} baud is too slow for MAVLink (>= 300, or 0: no limit)")
-    return int(round(v))
 
 
 @dataclass(frozen=True)
