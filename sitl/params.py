@@ -74,7 +74,8 @@ DEFINITIONS: tuple[ParamDef, ...] = (
     _d("COM_POS_FS_DELAY", INT32, 1, 1, 100, "Position checks failed this long before failsafes act (s)"),
     _d("COM_DISARM_PRFLT", REAL32, 10.0, -1.0, 1000.0, "Auto-disarm when armed without takeoff (s), <= 0 off"),
     _d("COM_DISARM_LAND", REAL32, 2.0, -1.0, 1000.0, "Auto-disarm after landing (s), <= 0 off"),
-    _d("COM_LOW_BAT_ACT", INT32, 0, 0, 3, "Low-battery action: 0 warn, 2 land, 3 return then land"),
+    _d("COM_LOW_BAT_ACT", INT32, 0, 0, 3, "Low-battery action: 0 warn, 1 return (deprecated), 2 land, "
+                                           "3 return then land"),
     _d("COM_RC_IN_MODE", INT32, 3, 0, 4, "RC input: 0 RC, 1 joystick, 2 both, 3 first seen, 4 none"),
     _d("COM_RC_OVERRIDE", INT32, 1, 0, 3, "Sticks take over: bit 0 auto modes, bit 1 offboard"),
     _d("COM_RCL_EXCEPT", INT32, 0, 0, 31, "No RC-loss failsafe in: bit 0 mission, 1 hold, 2 offboard"),

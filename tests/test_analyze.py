@@ -581,3 +581,13 @@ def test_mcap_without_the_package_is_one_clear_line(flight, capsys, tmp_path, mo
     assert rc == 1 and "pip install mcap" in err and out == ""
     assert main(["export", str(log)]) == 1
     assert "pip install mcap" in capsys.readouterr().err
+
+
+def test_pooled_std_and_the_whole_flight_readings():
+    from mavform.analysis.metrics import error_stats
+
+    rng = np.random.default_rng(0)
+    err = rng.standard_normal((200000, 3)) * (0.01, 0.02, 0.03) + (0.0, 0.0, 0.05)
+    st = error_stats(err)
+    assert st["pooled_std_m"] == pytest.approx(math.sqrt((1 + 4 + 9) / 3) * 0.01, rel=0.01)
+    assert st["std_xyz_m"][2] == pytest.approx(0.03, rel=0.01)      # the mean is not in it

@@ -18,6 +18,8 @@ from mavform.core.flightlog import VehicleLog, read_log
 from mavform.station.planning import follower_slot
 
 FLYING = ("mission",)
+#: The phases of a whole flight, takeoff to touchdown (the paper's "entire flight").
+AIRBORNE = ("takeoff", "mission", "hold", "landing")
 
 
 @dataclass
@@ -41,6 +43,10 @@ class Series:
     @property
     def flying(self) -> np.ndarray:
         return np.array([p in FLYING for p in self.phase], dtype=bool)
+
+    @property
+    def airborne(self) -> np.ndarray:
+        return np.array([p in AIRBORNE for p in self.phase], dtype=bool)
 
 
 def series_from_log(vl: VehicleLog) -> Series:
@@ -86,6 +92,8 @@ def error_stats(err: np.ndarray) -> dict:
         "std_m": float(np.std(norm)),
         "mean_xyz_m": [float(v) for v in err.mean(axis=0)],
         "std_xyz_m": [float(v) for v in err.std(axis=0)],
+        # One standard deviation pooled over the three axes: sqrt(mean of the variances).
+        "pooled_std_m": float(np.sqrt(np.mean(err.var(axis=0)))),
         "rms_xyz_m": [float(v) for v in np.sqrt((err**2).mean(axis=0))],
         "p95_m": float(np.percentile(norm, 95)),
         "max_m": float(norm.max()),
@@ -238,6 +246,7 @@ def analyse(manifest: dict, logs: list[VehicleLog], settle_s: float = 0.0) -> Fo
                                  meta.get("offset_frame", "world"), lyaw)
             err = (s.pos - want)[fl]
             entry["formation"] = error_stats(err)
+            entry["formation_flight"] = error_stats((s.pos - want)[s.airborne])
             entry["lag_s"] = lag_s(s.t[fl], s.pos[fl], lp[fl])
             zt = s.t[fl]
             late = zt >= (zt[0] + 10.0 if len(zt) else 0)
@@ -283,6 +292,14 @@ def analyse(manifest: dict, logs: list[VehicleLog], settle_s: float = 0.0) -> Fo
         "z_mean_after_10s_m": max((abs(e["z_mean_after_10s_m"]) for e in followers),
                                   default=math.nan),
         "lag_s": max((e["lag_s"] for e in followers), default=math.nan),
+        # The readings of the paper's "standard deviation of the entire flight": the
+        # pooled per-axis std over the mission, and the three statistics over the whole
+        # flight (takeoff to touchdown).
+        "follower_pooled_std_m": max((e["formation"]["pooled_std_m"] for e in followers),
+                                     default=math.nan),
+        **{f"follower_flight_{k}": max((e["formation_flight"].get(k, math.nan)
+                                        for e in followers), default=math.nan)
+           for k in ("rms_m", "std_m", "pooled_std_m")},
         "min_separation_m": min_sep if math.isfinite(min_sep) else math.nan,
     }
     return FormationResult(series, per, pairs, summary["min_separation_m"], summary,

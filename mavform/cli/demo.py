@@ -200,6 +200,9 @@ def run(args) -> int:
     paper = s.get("paper_follower_std_m")
     t.add_row("follower RMS error vs leader + offset", _fmt(s["follower_rms_m"]), "-")
     t.add_row("follower error standard deviation", _fmt(s["follower_std_m"]), _fmt(paper))
+    t.add_row("follower error std, whole flight: of the norm / pooled per axis",
+              f"{_fmt(s['follower_flight_std_m'])} / {_fmt(s['follower_flight_pooled_std_m'])}",
+              _fmt(paper))
     t.add_row("follower p95 error", _fmt(s["follower_p95_m"]), "-")
     t.add_row("follower mean z error", _fmt(s["z_mean_error_m"]), "visible offset")
     t.add_row("follower lag behind the leader", _fmt(s["lag_s"], "s"), "visible lag")
