@@ -591,3 +591,15 @@ def test_pooled_std_and_the_whole_flight_readings():
     st = error_stats(err)
     assert st["pooled_std_m"] == pytest.approx(math.sqrt((1 + 4 + 9) / 3) * 0.01, rel=0.01)
     assert st["std_xyz_m"][2] == pytest.approx(0.03, rel=0.01)      # the mean is not in it
+
+
+def test_formation_error_counts_only_while_the_leader_flies_its_mission():
+    from mavform.analysis.metrics import Series, _phase_on_grid
+
+    t = np.arange(0.0, 1.0, 0.02)
+    lead = Series("lead", "leader", t, np.zeros((50, 3)), np.zeros((50, 3)), np.zeros((50, 3)),
+                  np.zeros((50, 3)), np.zeros(50), ["arming"] * 20 + ["mission"] * 30,
+                  np.zeros(50))
+    on = _phase_on_grid(lead, t + 0.005, ("mission",))
+    assert not on[:20].any() and on[20:].all()
+    assert not _phase_on_grid(lead, np.array([5.0]), ("mission",)).any()     # stale

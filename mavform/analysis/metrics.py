@@ -80,6 +80,16 @@ def _on_grid(src: Series, t: np.ndarray) -> np.ndarray:
     return out
 
 
+def _phase_on_grid(src: Series, t: np.ndarray, phases) -> np.ndarray:
+    """True where ``src``'s phase at times ``t`` (its last sample at or before, within
+    50 ms) is one of ``phases``."""
+    if len(src.t) == 0:
+        return np.zeros(len(t), bool)
+    idx = np.clip(np.searchsorted(src.t, t + 1e-9, side="right") - 1, 0, len(src.t) - 1)
+    inside = np.array([p in phases for p in src.phase], bool)[idx]
+    return inside & (np.abs(src.t[idx] - t) <= 0.05)
+
+
 def error_stats(err: np.ndarray) -> dict:
     """Statistics of an (K, 3) error series (m)."""
     err = err[np.isfinite(err).all(axis=1)]
@@ -244,6 +254,10 @@ def analyse(manifest: dict, logs: list[VehicleLog], settle_s: float = 0.0) -> Fo
             lyaw = np.interp(s.t, lead.t, np.nan_to_num(lead.yaw)) if len(lead.t) else s.yaw
             want = follower_slot(lp, meta.get("offset", (-1, 0, 0)),
                                  meta.get("offset_frame", "world"), lyaw)
+            # The formation exists while both fly the mission: a follower airborne
+            # before its leader has taken off (a lost arming command, retried) is not
+            # behind it yet.
+            fl = fl & _phase_on_grid(lead, s.t, FLYING)
             err = (s.pos - want)[fl]
             entry["formation"] = error_stats(err)
             entry["formation_flight"] = error_stats((s.pos - want)[s.airborne])
