@@ -25,6 +25,12 @@ MAX_CONSECUTIVE_DEVIATION = 10
 GAIN_INITIAL, GAIN_FINAL = 0.05, 0.003
 
 
+def ns(t: float) -> int:
+    """A time (s) as the integer nanoseconds TIMESYNC carries (to the nearest: two
+    clocks of the same tick, summed and multiplied, differ by ~1e-17 s)."""
+    return round(t * 1e9)
+
+
 class Timesync:
     """Offset of one peer's clock (see the module docstring)."""
 
@@ -42,9 +48,12 @@ class Timesync:
         return self.samples >= CONVERGENCE_WINDOW
 
     def update(self, now: float, tc1_ns: int, ts1_ns: int) -> None:
-        """A peer's answer at local time ``now``: ``tc1`` its time, ``ts1`` our request's."""
-        rtt = now - ts1_ns * 1e-9
-        if not 0.0 <= rtt < MAX_RTT:
+        """A peer's answer at local time ``now``: ``tc1`` its time, ``ts1`` our request's.
+        The round trip in integer nanoseconds, as ``lib/timesync`` computes it (in
+        floating seconds an answer in the tick of its request came out at -1e-17 s
+        and was thrown away)."""
+        rtt_ns = ns(now) - int(ts1_ns)
+        if not 0 <= rtt_ns < MAX_RTT * 1e9:
             self.high_rtt += 1
             return
         off = (ts1_ns * 1e-9 + now) * 0.5 - tc1_ns * 1e-9

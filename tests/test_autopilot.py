@@ -1218,3 +1218,18 @@ def test_ftp_requests_are_answered_with_a_nak_at_once(rig):
     rig.send(rig.c.enc.file_transfer_protocol_encode(0, SYSID, 1, list(reset.ljust(251, b"\0"))))
     (ftp,) = rig.of(rig.poll("api"), "FILE_TRANSFER_PROTOCOL")
     assert bytes(ftp.payload)[3] == 128                        # ACK
+
+
+def test_timesync_takes_every_answer_of_the_request_tick():
+    """lib/timesync computes the round trip in integer ns: an answer in the tick of its
+    request (0 ns) counts; 500 of them converge (in float seconds ~22 % were lost)."""
+    from sitl.timesync import CONVERGENCE_WINDOW, Timesync, ns
+
+    ts = Timesync()
+    t = 0.0                     # the vehicle's clock: a sum of 1 ms steps
+    for k in range(1, 100 * CONVERGENCE_WINDOW + 1):
+        t += 0.001
+        if k % 100 == 0:        # 10 Hz; the answer in the same tick, on the world's k / 1000
+            ts.update(k / 1000, ns(t) - 350_000_000, ns(t))
+    assert ts.high_rtt == 0 and ts.converged
+    assert ts.offset == pytest.approx(0.35, abs=1e-6)

@@ -26,6 +26,7 @@ from sitl.autopilot.identity import (
 )
 from sitl.autopilot.receiver import _Link
 from sitl.geo import EARTH_RADIUS
+from sitl.timesync import ns
 
 HEARTBEAT = 0
 SYS_STATUS = 1
@@ -601,7 +602,7 @@ class Streams:
         )
 
     def _b_timesync(self, t: float):
-        return _M.MAVLink_timesync_message(0, int(t * 1e9))
+        return _M.MAVLink_timesync_message(0, ns(t))
 
     def _b_vfr_hud(self, t: float):
         st = self._status()
