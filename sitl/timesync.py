@@ -49,9 +49,9 @@ class Timesync:
 
     def update(self, now: float, tc1_ns: int, ts1_ns: int) -> None:
         """A peer's answer at local time ``now``: ``tc1`` its time, ``ts1`` our request's.
-        The round trip in integer nanoseconds, as ``lib/timesync`` computes it (in
-        floating seconds an answer in the tick of its request came out at -1e-17 s
-        and was thrown away)."""
+        The round trip in integer time, as PX4's is (``mavlink_timesync.cpp`` hands
+        ``hrt_absolute_time()``, integer us, to ``lib/timesync``): in floating seconds
+        an answer in the tick of its request came out at -1e-17 s and was dropped."""
         rtt_ns = ns(now) - int(ts1_ns)
         if not 0 <= rtt_ns < MAX_RTT * 1e9:
             self.high_rtt += 1

@@ -1221,8 +1221,8 @@ def test_ftp_requests_are_answered_with_a_nak_at_once(rig):
 
 
 def test_timesync_takes_every_answer_of_the_request_tick():
-    """lib/timesync computes the round trip in integer ns: an answer in the tick of its
-    request (0 ns) counts; 500 of them converge (in float seconds ~22 % were lost)."""
+    """PX4 computes the round trip in integer time: an answer in the tick of its request
+    (0 ns) counts; 500 of them converge (in float seconds ~21 % were lost)."""
     from sitl.timesync import CONVERGENCE_WINDOW, Timesync, ns
 
     ts = Timesync()
