@@ -155,6 +155,7 @@ class Effects:
         a["aero_on"] = int(any(self.rotor_drag) or any(self.parasitic_drag))
         a["drag"] = self.linear_drag
         a["ground_on"] = int(self.ground_effect)
+        a["ge"] = 1.0
         a["rotor_r"], a["gear_h"] = self.rotor_radius, self.gear_height
         a["kf_scale"], a["km_scale"], a["tau_scale"] = self.kf_scale, self.km_scale, self.tau_scale
         a["com"] = self.com

@@ -114,11 +114,10 @@ def aero(A, i, y, s0, s1, s2, s3, ax, ay, az):
 
 
 def ground_factor(A, i):
-    """Each rotor's ground-effect thrust factor into ``ge`` (1 without ground effect)."""
+    """Each rotor's ground-effect thrust factor into ``ge`` (left at the 1 that
+    :meth:`sitl.disturbances.Effects.apply` writes without ground effect)."""
     a = A[i]
     if not a.ground_on:
-        for r in range(4):
-            a.ge[r] = 1.0
         return
     q = (a.q[0], a.q[1], a.q[2], a.q[3])
     for r in range(4):
