@@ -228,8 +228,11 @@ def run(args) -> int:
         hint = " (another simulator running? pick other ports)" if "in use" in str(exc) else ""
         raise CliError(f"{exc}{hint}") from None
     err.print(f"[bold]mavform sitl[/]: {args.vehicles} vehicle(s), vision {args.vision}, "
-              f"speed x{args.speed:g}, seed {args.seed}"
+              f"speed x{args.speed:g}, seed {args.seed}, world {args.world.name}"
               f"{', MAVLink signing on' if args.key is not None else ''}")
+    if args.world.radio() is not None:
+        err.print(f"  the {args.world.name} profile's \\[radio] is flown by `mavform demo` only: "
+                  "over UDP the link is the real network's")
     for line in server.endpoints():
         err.print("  " + line)
     if args.vision == "external":
@@ -265,7 +268,8 @@ def run(args) -> int:
         for v in summary["vehicles"]:
             err.print(f"  sysid {v['sysid']}: {v['mode']}, {'armed' if v['armed'] else 'disarmed'}, "
                       f"{'CRASHED' if v['crashed'] else ('landed' if v['landed'] else 'in air')}, "
-                      f"at {v['pos']}, battery {v['battery'] * 100:.0f} %")
+                      f"at ({', '.join(f'{c:.2f}' for c in v['pos'])}) m, "
+                      f"battery {v['battery'] * 100:.0f} %")
         for c in summary["crashes"]:
             err.print(f"  [red]crash[/] t={c['t']} s sysid {c['sysid']}: {c['why']}")
     return 0
