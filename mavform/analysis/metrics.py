@@ -337,6 +337,8 @@ VEHICLE_METRICS = (
     ("std_x_m", "std error x", "m"),
     ("std_y_m", "std error y", "m"),
     ("std_z_m", "std error z", "m"),
+    ("pooled_std_m", "std pooled over the axes", "m"),
+    ("flight_std_m", "std of the norm, whole flight", "m"),
     ("p95_m", "p95 error (3-D)", "m"),
     ("max_m", "max error (3-D)", "m"),
     ("z_ss_m", "steady z error (after 10 s)", "m"),
@@ -380,6 +382,8 @@ def vehicle_metrics(res: FormationResult) -> dict:
             "std_m": st["std_m"] if has else nan,
             "mean_x_m": mean[0], "mean_y_m": mean[1], "mean_z_m": mean[2],
             "std_x_m": std[0], "std_y_m": std[1], "std_z_m": std[2],
+            "pooled_std_m": st["pooled_std_m"] if has else nan,
+            "flight_std_m": e.get("formation_flight", {}).get("std_m", nan) if follower else nan,
             "p95_m": st["p95_m"] if has else nan,
             "max_m": st["max_m"] if has else nan,
             "z_ss_m": e.get("z_mean_after_10s_m", nan) if follower
