@@ -33,7 +33,9 @@ def register(sub) -> None:
     p.add_argument("--vehicles", type=int, default=2, metavar="N",
                    help="vehicles in a built-in V formation (2..5); 2 is the paper's pair")
     cli.add_duration(p, "stop after S simulated seconds (default: when every vehicle has landed)")
-    p.add_argument("--integral", action="store_true", help="on-board LQR with integral action")
+    p.add_argument("--integral", action="store_true",
+                   help="on-board LQR with integral action (the lab profile flies it already: "
+                        "compare with --profile ideal)")
     p.add_argument("--mass-error", type=float, default=0.0, metavar="FRAC",
                    help="followers' real mass = model x (1 + FRAC), e.g. 0.1 (the paper's z offset)")
     cli.add_seed(p)
