@@ -658,3 +658,7 @@ def test_station_follower_mode_is_checked():
     assert StationConfig(role="follower", follower_mode="paper").follower_mode == "paper"
     with pytest.raises(ValueError, match="follower_mode must be one of filtered, paper"):
         StationConfig(role="follower", follower_mode="raw")
+    assert StationConfig(role="follower", barrier=[0.65, 4]).barrier == (0.65, 4.0)
+    for bad in ([1.0], (0.0, 4.0), ("a", 1), (0.6, float("nan"))):
+        with pytest.raises(ValueError, match="barrier must be"):
+            StationConfig(role="follower", barrier=bad)

@@ -211,6 +211,15 @@ class StationConfig:
             raise ValueError(f"takeoff_height must be > 0.2 m, got {self.takeoff_height!r}")
         if self.streams not in ("station", "default"):
             raise ValueError(f"streams must be 'station' or 'default', got {self.streams!r}")
+        if self.barrier is not None:
+            try:
+                r, a = (float(v) for v in self.barrier)
+            except (TypeError, ValueError):
+                r = a = math.nan
+            if not (math.isfinite(r) and math.isfinite(a) and r > 0 and a > 0):
+                raise ValueError("barrier must be (radius m > 0, alpha 1/s > 0) or None, "
+                                 f"got {self.barrier!r}")
+            self.barrier = (r, a)
         if self.follower_mode not in FOLLOWER_MODES:
             raise ValueError(f"follower_mode must be one of {', '.join(FOLLOWER_MODES)}, "
                              f"got {self.follower_mode!r}")
