@@ -24,8 +24,9 @@ import numpy as np
 
 from mavform.core.model import QuadParams
 
-#: Where the profiles that come with mavform are (``mavform demo --profile NAME``).
-PROFILE_DIR = Path(__file__).resolve().parents[1] / "examples" / "profiles"
+#: Where the profiles that come with mavform are (``mavform demo --profile NAME``):
+#: package data, so an installed wheel has them; ``examples/profiles`` links here.
+PROFILE_DIR = Path(__file__).resolve().parent / "profiles"
 FT = 0.3048                         # m per foot (MIL-F-8785C's low-altitude formulas)
 
 
