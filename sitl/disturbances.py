@@ -6,7 +6,7 @@ writes it into the vehicle's rows of the fleet arrays, where the step's stages u
 it (:mod:`sitl.fw.physics`, :mod:`sitl.fw.disturb`; their docstrings give each
 model's formula and source). Everything is off by default: the ``ideal`` world.
 
-A :class:`Profile` (a TOML file, ``examples/profiles/*.toml``; :func:`load_profile`)
+A :class:`Profile` (a TOML file, ``sitl/profiles/*.toml``; :func:`load_profile`)
 describes a kind of world as ranges (3 % motor scatter, 5 % mass error...), and
 :meth:`Profile.draw` turns it into one vehicle's :class:`Effects` and true
 airframe, from a seed and the vehicle's system id only, so a vehicle's draw does
