@@ -137,7 +137,7 @@ def test_the_pair_flies_from_boot_as_stock_px4_rules_demand(tmp_path):
 
 def test_many_seeds_report_a_median_and_a_band(tmp_path):
     r = subprocess.run([sys.executable, "-m", "mavform", "demo", "--plan", "hover", "--profile",
-                        "lab", "--seeds", "3", "--duration", "15", "--no-plots", "--json",
+                        "lab", "--seeds", "3", "--duration", "10", "--no-plots", "--json",
                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
@@ -159,7 +159,7 @@ def test_error_budget_switches_one_effect_on_at_a_time(tmp_path):
     from mavform.sim.demo import run_budget
     from sitl.disturbances import EFFECTS, load_profile
 
-    res = run_budget(DemoOptions(plan="hover", profile="lab", duration=12.0, out=str(tmp_path),
+    res = run_budget(DemoOptions(plan="hover", profile="lab", duration=9.0, out=str(tmp_path),
                                  workers=1), seeds=1)
     names = [r["effect"] for r in res["rows"]]
     lab = load_profile("lab")

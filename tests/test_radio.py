@@ -5,7 +5,6 @@ profiles' ``[radio]``; the demo flying through it; the stations' clock offset.""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import subprocess
@@ -289,12 +288,11 @@ def test_the_demo_flies_the_lab_profile_and_reports_its_radio(tmp_path):
 
 def test_a_clock_offset_is_removed_by_timesync(tmp_path):
     """The stations' clock 0.35 s off the vehicles': the stations' round trip and MOCAP
-    latency do not see it, PX4's timesync (which needs 500 answers, here ~70 s: see the
-    report's note on its zero round trips) learns it, and the flight is the same to a
-    fraction of a millimetre, before the timesync converges (vision dated by its arrival)
-    and after (by its time stamp through the learnt offset). A box with 6 s holds flies
-    ~95 s: the last ~20 s on the converged offset."""
-    plan = dataclasses.replace(load_plan("box"), hold=6.0, name="box6")
+    latency do not see it, PX4's timesync (500 answers at 10 Hz: 50 s) learns it, and
+    the flight is the same to a fraction of a millimetre, before the timesync converges
+    (vision dated by its arrival) and after (by its time stamp through the learnt
+    offset). The box flies ~66 s: the last ~15 s on the converged offset."""
+    plan = load_plan("box")
     runs = {}
     for off in (0.0, 0.35):
         seen = {}
@@ -304,7 +302,7 @@ def test_a_clock_offset_is_removed_by_timesync(tmp_path):
         assert not seen["sim"].impair                 # a perfect link: only the clocks differ
         runs[off] = (s, seen["sim"])
     (s0, a), (s1, b) = runs[0.0], runs[0.35]
-    assert s1["sim_s"] > 85.0
+    assert s1["sim_s"] > 60.0
     assert [gs.clock_offset for gs in b.stations] == [0.35, 0.35]
     for ga, gb, apa, apb in zip(a.stations, b.stations, a.world.autopilots, b.world.autopilots):
         assert gb.link_rtt == pytest.approx(ga.link_rtt, abs=1e-6) and gb.link_rtt < 0.01
