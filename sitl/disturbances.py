@@ -164,6 +164,7 @@ class Effects:
         a["lag_dt"] = math.nan                      # the motors' lags again, per motor
         t = fleet.turb[row]
         t["motor_noise"] = self.speed_noise
+        a["sig_noise"] = 0.0
         tb = self.turbulence
         t["on"] = int(tb is not None and any(tb.sigma))
         t["x"] = 0.0

@@ -63,10 +63,13 @@ def turbulence(T, A, I, NZ, i):
 
 
 def motor_noise(T, A, I, NZ, i, armed):
-    """Each rotor's speed noise for this tick into ``A[i].sig_noise`` (0 when disarmed)."""
+    """Each rotor's speed noise for this tick into ``A[i].sig_noise`` (0 when disarmed;
+    without noise left at the 0 that :meth:`sitl.disturbances.Effects.apply` writes)."""
     a = A[i]
     s = T[i].motor_noise
-    if s <= 0.0 or not armed:
+    if s <= 0.0:
+        return
+    if not armed:
         for r in range(4):
             a.sig_noise[r] = 0.0
         return
