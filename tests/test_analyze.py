@@ -603,3 +603,17 @@ def test_formation_error_counts_only_while_the_leader_flies_its_mission():
     on = _phase_on_grid(lead, t + 0.005, ("mission",))
     assert not on[:20].any() and on[20:].all()
     assert not _phase_on_grid(lead, np.array([5.0]), ("mission",)).any()     # stale
+
+
+def test_spread_is_the_rms_distance_from_the_mean_position():
+    """The paper's reading: a follower flying x uniformly over 1 m has a spread of
+    1/sqrt(12) m, whatever its mean position; NaN rows (lost MOCAP) are left out."""
+    from mavform.analysis.metrics import spread_m
+
+    x = np.linspace(0.0, 1.0, 100001)
+    pos = np.stack([x - 3.0, np.full_like(x, 2.0), np.full_like(x, -1.0)], axis=1)
+    assert spread_m(pos) == pytest.approx(1 / math.sqrt(12), rel=1e-4)
+    pos[::2, 1] += 0.2                            # y alternates by 0.2 m: std 0.1
+    pos[5] = np.nan
+    assert spread_m(pos) == pytest.approx(math.sqrt(1 / 12 + 0.01), rel=1e-3)
+    assert math.isnan(spread_m(np.full((3, 3), np.nan)))

@@ -110,6 +110,14 @@ def error_stats(err: np.ndarray) -> dict:
     }
 
 
+def spread_m(pos: np.ndarray) -> float:
+    """RMS distance of (K, 3) positions from their mean (m): sqrt of the trace of their
+    covariance. Of a follower's positions over a whole flight, it is our reading of the
+    paper's "standard deviation of the entire flight" (README, "How to read")."""
+    pos = pos[np.isfinite(pos).all(axis=1)]
+    return float(np.sqrt(pos.var(axis=0).sum())) if len(pos) else math.nan
+
+
 def lag_s(t: np.ndarray, follower: np.ndarray, leader: np.ndarray, max_lag: float = 2.0) -> float:
     """Delay of the follower behind the leader (s): the shift that best aligns their
     velocities (normalised cross-correlation over the three axes)."""
@@ -261,6 +269,7 @@ def analyse(manifest: dict, logs: list[VehicleLog], settle_s: float = 0.0) -> Fo
             err = (s.pos - want)[fl]
             entry["formation"] = error_stats(err)
             entry["formation_flight"] = error_stats((s.pos - want)[s.airborne])
+            entry["flight_spread_m"] = spread_m(s.pos[s.airborne])
             entry["lag_s"] = lag_s(s.t[fl], s.pos[fl], lp[fl])
             zt = s.t[fl]
             late = zt >= (zt[0] + 10.0 if len(zt) else 0)
@@ -314,6 +323,10 @@ def analyse(manifest: dict, logs: list[VehicleLog], settle_s: float = 0.0) -> Fo
         **{f"follower_flight_{k}": max((e["formation_flight"].get(k, math.nan)
                                         for e in followers), default=math.nan)
            for k in ("rms_m", "std_m", "pooled_std_m")},
+        # ... and the one that matches its magnitudes: the spread of the follower's
+        # positions (not of its error) over the whole flight.
+        "follower_flight_spread_m": max((e["flight_spread_m"] for e in followers),
+                                        default=math.nan),
         "min_separation_m": min_sep if math.isfinite(min_sep) else math.nan,
     }
     return FormationResult(series, per, pairs, summary["min_separation_m"], summary,
@@ -339,6 +352,7 @@ VEHICLE_METRICS = (
     ("std_z_m", "std error z", "m"),
     ("pooled_std_m", "std pooled over the axes", "m"),
     ("flight_std_m", "std of the norm, whole flight", "m"),
+    ("flight_spread_m", "position spread, whole flight", "m"),
     ("p95_m", "p95 error (3-D)", "m"),
     ("max_m", "max error (3-D)", "m"),
     ("z_ss_m", "steady z error (after 10 s)", "m"),
@@ -384,6 +398,7 @@ def vehicle_metrics(res: FormationResult) -> dict:
             "std_x_m": std[0], "std_y_m": std[1], "std_z_m": std[2],
             "pooled_std_m": st["pooled_std_m"] if has else nan,
             "flight_std_m": e.get("formation_flight", {}).get("std_m", nan) if follower else nan,
+            "flight_spread_m": e.get("flight_spread_m", nan) if follower else nan,
             "p95_m": st["p95_m"] if has else nan,
             "max_m": st["max_m"] if has else nan,
             "z_ss_m": e.get("z_mean_after_10s_m", nan) if follower

@@ -105,7 +105,9 @@ def _seeds_report(res: dict, args, profile) -> int:
                        ("z_mean_error_m", "follower mean z error"),
                        ("lag_s", "follower lag behind the leader"),
                        ("leader_rms_m", "leader RMS error vs its plan"),
-                       ("min_separation_m", "minimum separation")):
+                       ("min_separation_m", "minimum separation"),
+                       ("follower_flight_spread_m",
+                        "spread of the follower's positions (the paper's reading)")):
         b = s[key]
         unit = "s" if key.endswith("_s") else "m"
         t.add_row(label, *(("-",) * 3 if b is None else
@@ -205,6 +207,8 @@ def run(args) -> int:
     t.add_row("follower error std, whole flight: of the norm / pooled per axis",
               f"{_fmt(s['follower_flight_std_m'])} / {_fmt(s['follower_flight_pooled_std_m'])}",
               _fmt(paper))
+    t.add_row("spread of the follower's positions, whole flight (the paper's reading)",
+              _fmt(s["follower_flight_spread_m"]), _fmt(paper))
     t.add_row("follower p95 error", _fmt(s["follower_p95_m"]), "-")
     t.add_row("follower mean z error", _fmt(s["z_mean_error_m"]), "visible offset")
     t.add_row("follower lag behind the leader", _fmt(s["lag_s"], "s"), "visible lag")
