@@ -35,6 +35,8 @@ from mavform.bus import (
 )
 from mavform.core.frames import MocapFrame, RigidBody
 
+pytestmark = pytest.mark.realtime       # wall-clock processes: one at a time (conftest)
+
 broker = broker_fixture()
 
 

@@ -24,6 +24,8 @@ import pytest
 from procs import ROOT, Gcs, free_udp_port, python, stop
 from sitlproc import sitl
 
+pytestmark = pytest.mark.realtime       # wall-clock processes: one at a time (conftest)
+
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 

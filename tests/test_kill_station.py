@@ -23,6 +23,8 @@ from sitlproc import sitl
 
 from mavform.core.flightlog import read_events_csv, read_log, read_vehicle_csv
 
+pytestmark = pytest.mark.realtime       # wall-clock processes: one at a time (conftest)
+
 COM_OF_LOSS_T = 1.0        # the simulator's default (PX4's)
 KEY = bytes(range(100, 132))
 

@@ -21,6 +21,8 @@ from sitlproc import sitl
 
 from sitl.params import DEFINITIONS
 
+pytestmark = pytest.mark.realtime       # wall-clock processes: one at a time (conftest)
+
 MAVPROXY = shutil.which("mavproxy.py")
 
 

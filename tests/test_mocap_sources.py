@@ -31,6 +31,8 @@ from mavform.mocap import (
     to_ned,
 )
 
+pytestmark = pytest.mark.realtime       # wall-clock processes: one at a time (conftest)
+
 broker = broker_fixture()
 ROOT = Path(__file__).resolve().parents[1]
 S45 = math.sin(math.pi / 4)

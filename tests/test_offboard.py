@@ -23,6 +23,8 @@ from sitlproc import sitl
 
 pytest.importorskip("mavsdk.asyncio")
 
+pytestmark = pytest.mark.realtime       # wall-clock processes: one at a time (conftest)
+
 OFFBOARD = os.path.join(ROOT, "offboard")
 SPEED = 3.0
 

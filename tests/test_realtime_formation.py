@@ -12,6 +12,8 @@ from sitlproc import sitl
 
 from mavform.analysis.metrics import analyse_folder
 
+pytestmark = pytest.mark.realtime       # wall-clock processes: one at a time (conftest)
+
 
 def station(role, port, broker, log, *extra):
     cmd = [sys.executable, "-m", "mavform", role, "--connect", f"udpin://127.0.0.1:{port}",

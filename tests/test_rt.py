@@ -18,6 +18,8 @@ import pytest
 from mavform.core.clock import Clock, RealClock, SimClock
 from mavform.core.rt import LoopStats, RealTimeLoop
 
+pytestmark = pytest.mark.realtime       # wall-clock processes: one at a time (conftest)
+
 
 class ScriptedClock(Clock):
     """A simulated clock whose waits overshoot by scripted amounts (s)."""

@@ -221,6 +221,7 @@ def _wait(c, typ, pred=lambda m: True, timeout=10.0):
 
 
 @pytest.mark.timeout(120)
+@pytest.mark.realtime
 def test_sitl_signing_key_over_udp(tmp_path):
     keyfile = tmp_path / "key"
     keyfile.write_bytes(KEY)

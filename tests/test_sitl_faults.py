@@ -27,6 +27,8 @@ from mavform.core.model import QuadParams
 from sitl.autopilot import ned_to_geodetic
 from sitl.world import default_starts
 
+pytestmark = pytest.mark.realtime       # wall-clock processes: one at a time (conftest)
+
 NAN, INF = math.nan, math.inf
 ACCEPTED, TEMP_REJECTED = 0, 1
 PREARM = 268435456

@@ -6,6 +6,8 @@ import math
 import pytest
 from sitlproc import sitl
 
+pytestmark = pytest.mark.realtime       # wall-clock processes: one at a time (conftest)
+
 mavsdk = pytest.importorskip("mavsdk.asyncio")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402

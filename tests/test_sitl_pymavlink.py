@@ -20,6 +20,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 from sitlproc import sitl
 
+pytestmark = pytest.mark.realtime       # wall-clock processes: one at a time (conftest)
+
 NAN = math.nan
 SPEED = 4.0
 PREARM = 268435456
