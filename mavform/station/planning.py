@@ -309,8 +309,11 @@ class WaypointPlanner:
     for the waypoint's hold time, and goes on. The heading turns concurrently the
     shortest way round under ``plan.yaw_rate`` and ``plan.yaw_accel``; a segment lasts
     as long as the slower of the two. Velocity and acceleration are the analytic
-    derivatives of the position. After the last hold the setpoint stays on the last
-    waypoint with ``done = True``.
+    derivatives of the position. A plan with a trajectory
+    (:class:`~mavform.station.trajectory.Trajectory`) flies it after the last hold (its
+    last waypoint is the trajectory's start): position, velocity, acceleration, yaw and
+    yaw rate are the trajectory's and its exact derivatives. After the last hold (or
+    the trajectory's end) the setpoint stays there with ``done = True``.
 
     Parameters
     ----------
@@ -354,6 +357,13 @@ class WaypointPlanner:
             y = y + dyaw
         self._segs = segs
         self._starts = [s.t for s in segs]
+        #: The plan's trajectory (flown from the last waypoint on) and its start (s).
+        self.trajectory = plan.trajectory
+        self.trajectory_t = t
+        if self.trajectory is not None:
+            t += self.trajectory.duration
+            end = self.trajectory.end
+            p, y = end.pos, end.yaw
         self.duration = t
         self._end = (p, y)
 
@@ -362,6 +372,9 @@ class WaypointPlanner:
             p, y = self._end
             return Setpoint(p, yaw=rotations.wrap_pi(y), done=True, hold=True)
         tau = max(tau, 0.0)
+        if self.trajectory is not None and tau >= self.trajectory_t:
+            q = self.trajectory.at(tau - self.trajectory_t)
+            return Setpoint(q.pos, q.vel, q.acc, rotations.wrap_pi(q.yaw), q.yaw_rate)
         k = bisect.bisect_right(self._starts, tau) - 1
         seg = self._segs[max(k, 0)]
         ts = tau - seg.t

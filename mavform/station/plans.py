@@ -28,6 +28,28 @@ file, the key and what is wrong (``box.toml: waypoint[3].speed: must be > 0 m/s,
     min = [-1.5, -1.5, -3.0]
     max = [2.5, 2.5, 0.0]
 
+    [trajectory]                # optional: a continuous trajectory (examples/figure8.toml)
+    csv = "figure8.csv"         # Crazyswarm's piecewise-polynomial CSV, relative to here
+    origin = [0.5, 0.5, -1.0]   # NED m: where the file's (0, 0, 0) goes (default: the
+                                # capture volume's centre, 1 m up)
+    timescale = 1.0             # > 0; 2 flies it twice as slowly
+    repeat = 1                  # laps
+    # or a shape (examples/circle.toml, helix.toml):
+    # shape = "circle"          # "circle", "figure8" or "helix"
+    # center = [0.5, 0.5, -1.0] # NED m (the figure-8's crossing; the helix's start height)
+    # radius = 0.5              # m, circle and helix
+    # size = [0.6, 2.4]         # m, the figure-8's extent along x and y
+    # speed = 0.5               # m/s peak path speed; or period = 8.0 (s per lap)
+    # laps = 2
+    # climb = 0.25              # m per lap, helix (> 0 climbs)
+    # yaw = "fixed"             # "fixed" (plan.yaw), a number (deg), "path" (along the
+    #                           # velocity); or yaw_target = [x, y, z]; at most plan.yaw_rate
+
+With a ``[trajectory]``, the leader flies its waypoints (none needed), then to the
+trajectory's start at rest (a hold of ``plan.hold``, 1 s by default there), then the
+trajectory, and the plan ends where the trajectory ends. A plan spec ending in
+``.csv`` (``mavform demo --plan figure8.csv``) is such a plan with the defaults.
+
 **Fleet file** (who flies, who follows whom; ``examples/fleet-v5.toml``)::
 
     [fleet]
@@ -237,6 +259,9 @@ class Plan(_Limits):
     description : str
     source : str
         Where the plan came from (file path or ``<builtin:box>``), for messages.
+    trajectory : mavform.station.trajectory.Trajectory or None
+        Flown after the last waypoint (which is then its start), NED, plan time from
+        the trajectory's start.
     """
 
     waypoints: tuple[Waypoint, ...]
@@ -251,8 +276,15 @@ class Plan(_Limits):
     capture_volume: Box | None = None
     description: str = ""
     source: str = "<plan>"
+    trajectory: Any = None
 
     def __post_init__(self) -> None:
+        if self.trajectory is not None:
+            from mavform.station.trajectory import Trajectory
+
+            if not isinstance(self.trajectory, Trajectory):
+                raise ValueError(f"{self.source}: trajectory: expected a Trajectory, got "
+                                 f"{type(self.trajectory).__name__}")
         wps = tuple(self.waypoints)
         if not wps:
             raise ValueError(f"{self.source}: waypoint: a plan needs at least one waypoint")
@@ -356,14 +388,30 @@ def load_plan(spec: str | Path, base: str | Path | None = None) -> Plan:
         raise ValueError(
             f"{s}: not a built-in plan ({', '.join(sorted(BUILTIN_PLANS))}) and no such file"
         )
-    return plan_from_dict(_read_toml(path, "plan"), source=str(path))
+    if path.suffix.lower() == ".csv":
+        return plan_from_dict({"plan": {"name": path.stem},
+                               "trajectory": {"csv": path.name}},
+                              source=str(path), base=path.parent)
+    return plan_from_dict(_read_toml(path, "plan"), source=str(path), base=path.parent)
 
 
-def plan_from_dict(d: Mapping[str, Any], source: str = "<plan>") -> Plan:
-    """Build a :class:`Plan` from the parsed TOML of a plan file (see module doc)."""
+def trajectory_origin(volume: Box = CAPTURE_VOLUME) -> Vec3:
+    """Where a trajectory file's (0, 0, 0) goes by default: the capture volume's
+    horizontal centre, 1 m above its floor (NED m)."""
+    return ((volume.lo[0] + volume.hi[0]) / 2, (volume.lo[1] + volume.hi[1]) / 2,
+            volume.hi[2] - 1.0)
+
+
+def plan_from_dict(d: Mapping[str, Any], source: str = "<plan>",
+                   base: str | Path | None = None) -> Plan:
+    """Build a :class:`Plan` from the parsed TOML of a plan file (see module doc).
+
+    ``base``: the directory a ``[trajectory] csv`` path is relative to (the plan
+    file's)."""
     if not isinstance(d, Mapping):
         raise ValueError(f"{source}: expected a table at the top level")
-    _check_keys(d, ("plan", "waypoint", "geofence", "capture_volume"), "", source)
+    _check_keys(d, ("plan", "waypoint", "geofence", "capture_volume", "trajectory"), "",
+                source)
     head, kw = _head_table(d, "plan", ("name", "description", "speed", "hold", "yaw", "accel",
                                        "yaw_rate", "yaw_accel"), source)
     if "speed" in head:
@@ -380,7 +428,8 @@ def plan_from_dict(d: Mapping[str, Any], source: str = "<plan>") -> Plan:
         kw["yaw_accel"] = math.radians(
             _positive(head["yaw_accel"], "plan.yaw_accel", source, "deg/s^2"))
     wps = []
-    for where, w in _table_array(d, "waypoint", "plan", source):
+    for where, w in (_table_array(d, "waypoint", "plan", source)
+                     if "waypoint" in d or "trajectory" not in d else ()):
         _check_keys(w, ("pos", "speed", "hold", "yaw"), where, source)
         if "pos" not in w:
             raise ValueError(f"{source}: {where}.pos: missing (NED position in m, [x, y, z])")
@@ -396,7 +445,109 @@ def plan_from_dict(d: Mapping[str, Any], source: str = "<plan>") -> Plan:
     )
     if kw["geofence"] is not None and kw["capture_volume"] is not None:
         _check_fence_in_volume(kw["geofence"], kw["capture_volume"], source)
+    if "trajectory" in d:
+        probe = Plan(waypoints=(Waypoint((0.0, 0.0, 0.0)),), source=source, **kw)
+        traj = _trajectory(d["trajectory"], probe, source, base)
+        kw["trajectory"] = traj
+        p0 = traj.start
+        wps.append(Waypoint(p0.pos, hold=head.get("hold", 1.0), yaw=p0.yaw))
     return Plan(waypoints=tuple(wps), source=source, **kw)
+
+
+_TRAJECTORY_KEYS = ("csv", "origin", "timescale", "repeat", "shape", "center", "radius", "size",
+                    "speed", "period", "laps", "climb", "yaw", "yaw_target")
+_CSV_KEYS = ("csv", "origin", "timescale", "repeat")
+
+
+def _trajectory(t: Any, plan: Plan, source: str, base: str | Path | None):
+    """The :class:`~mavform.station.trajectory.Trajectory` of a ``[trajectory]`` table."""
+    from mavform.station import trajectory as tj
+
+    if not isinstance(t, Mapping):
+        raise ValueError(f"{source}: trajectory: must be a table ([trajectory])")
+    _check_keys(t, _TRAJECTORY_KEYS, "trajectory", source)
+    if ("csv" in t) == ("shape" in t):
+        raise ValueError(f"{source}: trajectory: give one of csv (a Crazyswarm file) and "
+                         f"shape ({', '.join(tj.SHAPES)})")
+    if "csv" in t:
+        for key in t:
+            if key not in _CSV_KEYS:
+                raise ValueError(f"{source}: trajectory.{key}: not with csv (the file gives "
+                                 f"the path and its yaw; keys: {', '.join(_CSV_KEYS)})")
+        path = Path(_string(t["csv"], "trajectory.csv", source))
+        if base is not None and not path.is_absolute():
+            path = Path(base) / path
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise ValueError(f"{path}: cannot read trajectory file ({exc.strerror})") from None
+        except UnicodeDecodeError:
+            raise ValueError(f"{path}: not UTF-8 text") from None
+        raw = tj.parse_csv(text, source=str(path))
+        origin = (_vec3(t["origin"], "trajectory.origin", source) if "origin" in t
+                  else trajectory_origin(plan.volume))
+        timescale = (_positive(t["timescale"], "trajectory.timescale", source, "")
+                     if "timescale" in t else 1.0)
+        repeat = _integer(t["repeat"], "trajectory.repeat", source) if "repeat" in t else 1
+        if repeat < 1:
+            raise ValueError(f"{source}: trajectory.repeat: must be >= 1 lap, got {repeat}")
+        traj = raw.transformed(origin, timescale, repeat)
+        traj.source = str(path)
+        return traj
+    for key in ("origin", "timescale", "repeat"):
+        if key in t:
+            raise ValueError(f"{source}: trajectory.{key}: only with csv (a shape has center "
+                             f"and speed or period)")
+    kind = _string(t["shape"], "trajectory.shape", source)
+    if kind not in tj.SHAPES:
+        near = difflib.get_close_matches(kind, tj.SHAPES, n=1)
+        raise ValueError(f"{source}: trajectory.shape: must be one of {', '.join(tj.SHAPES)}, "
+                         f"got {kind!r}" + (f" (did you mean '{near[0]}'?)" if near else ""))
+    if "center" not in t:
+        raise ValueError(f"{source}: trajectory.center: missing (NED m, [x, y, z])")
+    kw: dict[str, Any] = {"center": _vec3(t["center"], "trajectory.center", source)}
+    if kind in ("circle", "helix"):
+        if "size" in t:
+            raise ValueError(f"{source}: trajectory.size: a {kind} has a radius")
+        kw["radius"] = _positive(t.get("radius", 0.5), "trajectory.radius", source, "m")
+    else:
+        if "radius" in t:
+            raise ValueError(f"{source}: trajectory.radius: a figure8 has a size = [x, y]")
+        sz = t.get("size", [0.6, 2.4])
+        if not isinstance(sz, list) or len(sz) != 2:
+            raise ValueError(f"{source}: trajectory.size: must be 2 numbers [x, y] (m), "
+                             f"got {sz!r}")
+        kw["size"] = tuple(_positive(v, f"trajectory.size[{i}]", source, "m")
+                           for i, v in enumerate(sz))
+    if "climb" in t:
+        if kind != "helix":
+            raise ValueError(f"{source}: trajectory.climb: only a helix climbs")
+        kw["climb"] = _number(t["climb"], "trajectory.climb", source)
+    if ("speed" in t) == ("period" in t):
+        raise ValueError(f"{source}: trajectory: give one of speed (m/s) and period (s)")
+    speed = _positive(t["speed"], "trajectory.speed", source, "m/s") if "speed" in t else None
+    period = _positive(t["period"], "trajectory.period", source, "s") if "period" in t else None
+    laps = _positive(t.get("laps", 1), "trajectory.laps", source, "")
+    yaw: float | str = plan.yaw
+    if "yaw" in t:
+        y = t["yaw"]
+        if isinstance(y, str):
+            if y not in tj.YAW_MODES:
+                raise ValueError(f"{source}: trajectory.yaw: must be \"fixed\", \"path\" or "
+                                 f"a heading in degrees, got {y!r}")
+            yaw = "path" if y == "path" else plan.yaw
+        else:
+            yaw = math.radians(_number(y, "trajectory.yaw", source))
+    target = None
+    if "yaw_target" in t:
+        if "yaw" in t:
+            raise ValueError(f"{source}: trajectory.yaw_target: not with trajectory.yaw")
+        target = _vec3(t["yaw_target"], "trajectory.yaw_target", source)
+    traj = tj.shape_trajectory(tj.Shape(kind, **kw), speed=speed, period=period, laps=laps,
+                               accel=plan.accel, yaw=yaw, yaw_target=target,
+                               yaw_rate=plan.yaw_rate)
+    traj.source = f"{source}: trajectory ({kind})"
+    return traj
 
 
 # --------------------------------------------------------------------------- fleets

@@ -1,0 +1,486 @@
+"""Trajectories: piecewise polynomials of time, evaluated with their exact derivatives.
+
+A :class:`Trajectory` is position (NED m) and yaw (rad) as piecewise polynomials of
+time (s): piece ``i`` lasts ``durations[i]`` and its coefficients ``coeffs[i]`` (4, K)
+are in ascending powers of the time since the piece's start, for x, y, z and yaw.
+It is the one representation of every continuous reference in mavform: Crazyswarm's
+CSV files (:func:`parse_csv`, :func:`write_csv`), the parametric shapes of a plan
+(:func:`shape_trajectory`: circle, figure-8, helix) and minimum-snap trajectories
+through waypoints (:func:`minsnap_trajectory`). The leader's planner
+(:class:`mavform.station.planning.WaypointPlanner`), the preflight check and the CSV
+writer all read it through :meth:`Trajectory.at` / :meth:`Trajectory.sample`
+(scipy's :class:`~scipy.interpolate.PPoly`), so the feed-forward velocity and
+acceleration are the exact derivatives of the position.
+
+Functional core: no clock; time is an argument. :func:`parse_csv` takes the file's
+text (the plan loader reads the file).
+
+**Crazyswarm's frame.** Crazyswarm's trajectories are in its world frame: x forward,
+y left, z up (yaw counter-clockwise seen from above, from x towards y). mavform flies
+NED as :mod:`mavform.core.frames` defines it: x north/forward, y east/right, z down
+(yaw clockwise seen from above, from x towards y). The conversion is the "z-up" world
+matrix of :data:`mavform.mocap.sources.AXES`, ``C = diag(1, -1, -1)`` (a half turn
+about x: ``N = x, E = -y, D = -z``), applied to every position coefficient, and
+``yaw_NED = -yaw_zup`` (the half turn about x mirrors headings in the horizontal
+plane). ``C`` is its own inverse, so :func:`write_csv` applies the same conversion
+back. A trajectory read from a file is then placed at ``origin`` (NED m): its (0, 0, 0)
+goes there.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import BPoly, PPoly
+
+#: Crazyswarm's CSV columns: the piece's duration, then 8 coefficients per axis.
+DEGREE = 7
+AXES4 = ("x", "y", "z", "yaw")
+CSV_COLUMNS = ("Duration",) + tuple(f"{a}^{k}" for a in AXES4 for k in range(DEGREE + 1))
+#: Largest position jump (m) allowed between the end of a piece and the next one's start.
+MAX_JUMP = 0.01
+
+
+def _zup_matrix() -> np.ndarray:
+    from mavform.mocap.sources import AXES
+
+    return np.asarray(AXES["z-up"], dtype=float)
+
+
+@dataclass(frozen=True)
+class TrajectoryPoint:
+    """The trajectory at one instant: ``pos``, ``vel``, ``acc`` (3,) NED (m, m/s, m/s^2),
+    ``yaw`` (rad, unwrapped) and ``yaw_rate`` (rad/s)."""
+
+    pos: tuple
+    vel: tuple
+    acc: tuple
+    yaw: float
+    yaw_rate: float
+
+
+class Trajectory:
+    """A piecewise-polynomial trajectory in NED.
+
+    Parameters
+    ----------
+    durations : (m,) floats
+        Duration of each piece (s), > 0.
+    coeffs : (m, 4, K) floats
+        Coefficients of x, y, z (m) and yaw (rad) of each piece, ascending powers of
+        the time since the piece's start (s); K <= 8 (Crazyswarm's 7th order).
+    source : str
+        Where it came from, for messages (a file name, ``shape circle``).
+    rows : (m,) ints, optional
+        The CSV row (1-based, the header not counted) each piece came from; default
+        1..m. A repeated trajectory's pieces keep their rows.
+    """
+
+    def __init__(self, durations: Sequence[float], coeffs, source: str = "<trajectory>",
+                 rows: Sequence[int] | None = None):
+        d = np.asarray(durations, dtype=float).reshape(-1)
+        c = np.asarray(coeffs, dtype=float)
+        if c.ndim != 3 or c.shape[0] != len(d) or c.shape[1] != 4 or not 1 <= c.shape[2] <= 8:
+            raise ValueError(f"{source}: coefficients must be (pieces, 4, <=8), got {c.shape}")
+        if len(d) == 0:
+            raise ValueError(f"{source}: a trajectory needs at least one piece")
+        if not (np.all(np.isfinite(d)) and np.all(d > 0)):
+            raise ValueError(f"{source}: piece durations must be finite and > 0 s")
+        if not np.all(np.isfinite(c)):
+            raise ValueError(f"{source}: coefficients must be finite")
+        if c.shape[2] < DEGREE + 1:
+            c = np.concatenate([c, np.zeros((len(d), 4, DEGREE + 1 - c.shape[2]))], axis=2)
+        self.durations = d
+        self.coeffs = c
+        self.source = source
+        self.rows = np.arange(1, len(d) + 1) if rows is None else np.asarray(rows, dtype=int)
+        #: What a piece is called in messages: ``row`` (of a CSV file) or ``piece``.
+        self.unit = "row"
+        self.breaks = np.concatenate([[0.0], np.cumsum(d)])
+        self.duration = float(self.breaks[-1])
+        # PPoly: c[k, i, axis] multiplies (t - breaks[i]) ** (K - 1 - k).
+        self._pp = PPoly(np.transpose(c[:, :, ::-1], (2, 0, 1)), self.breaks, extrapolate=True)
+        self._dpp = self._pp.derivative(1)
+        self._ddpp = self._pp.derivative(2)
+
+    # ------------------------------------------------------------------ evaluation
+
+    def _clip(self, t):
+        return np.clip(t, 0.0, self.duration)
+
+    def at(self, t: float) -> TrajectoryPoint:
+        """The trajectory at ``t`` (s since its start; held at its ends outside
+        ``[0, duration]``: position and yaw of the end, velocity and acceleration 0)."""
+        tc = min(max(float(t), 0.0), self.duration)
+        p = self._pp(tc)
+        if t < 0.0 or t > self.duration:
+            v = a = np.zeros(4)
+        else:
+            v, a = self._dpp(tc), self._ddpp(tc)
+        return TrajectoryPoint((float(p[0]), float(p[1]), float(p[2])),
+                               (float(v[0]), float(v[1]), float(v[2])),
+                               (float(a[0]), float(a[1]), float(a[2])), float(p[3]), float(v[3]))
+
+    def sample(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position-and-yaw, their first and second derivatives at times ``t`` (n,) s
+        within ``[0, duration]``: three (n, 4) arrays (x, y, z, yaw)."""
+        tc = self._clip(np.asarray(t, dtype=float))
+        return self._pp(tc), self._dpp(tc), self._ddpp(tc)
+
+    def piece_at(self, t: float) -> int:
+        """Index of the piece flown at ``t`` (s)."""
+        return int(np.clip(np.searchsorted(self.breaks, t, side="right") - 1, 0,
+                           len(self.durations) - 1))
+
+    def where(self, t: float) -> str:
+        """``row R`` (or ``piece R``) of the piece at ``t`` (s), for messages."""
+        return f"{self.unit} {int(self.rows[self.piece_at(t)])}"
+
+    @property
+    def start(self) -> TrajectoryPoint:
+        return self.at(0.0)
+
+    @property
+    def end(self) -> TrajectoryPoint:
+        return self.at(self.duration)
+
+    # ------------------------------------------------------------------ transforms
+
+    def transformed(self, origin: Sequence[float] = (0.0, 0.0, 0.0), timescale: float = 1.0,
+                    repeat: int = 1) -> Trajectory:
+        """This trajectory moved by ``origin`` (NED m), ``timescale`` times slower (> 0),
+        flown ``repeat`` times in a row (>= 1; each lap must end where the next starts
+        within :data:`MAX_JUMP`)."""
+        if not (math.isfinite(timescale) and timescale > 0):
+            raise ValueError(f"{self.source}: timescale must be > 0, got {timescale!r}")
+        if isinstance(repeat, bool) or int(repeat) != repeat or repeat < 1:
+            raise ValueError(f"{self.source}: repeat must be an integer >= 1, got {repeat!r}")
+        repeat = int(repeat)
+        c = self.coeffs.copy()
+        c[:, :3, 0] += np.asarray(origin, dtype=float)
+        c = c / timescale ** np.arange(DEGREE + 1)
+        d = self.durations * timescale
+        if repeat > 1:
+            jump = float(np.linalg.norm(np.asarray(self.end.pos) - np.asarray(self.start.pos)))
+            if jump > MAX_JUMP:
+                raise ValueError(
+                    f"{self.source}: repeat = {repeat}: the trajectory ends {jump * 100:.1f} cm "
+                    f"from where it starts (> {MAX_JUMP * 100:g} cm), so laps do not join")
+        out = Trajectory(np.tile(d, repeat), np.tile(c, (repeat, 1, 1)), self.source,
+                         rows=np.tile(self.rows, repeat))
+        out.unit = self.unit
+        return out
+
+    def jumps(self) -> np.ndarray:
+        """Position jump (m) from the end of each piece to the start of the next, (m-1,)."""
+        ends = np.einsum("iak,ik->ia", self.coeffs[:-1, :3, :],
+                         self.durations[:-1, None] ** np.arange(DEGREE + 1))
+        return np.linalg.norm(self.coeffs[1:, :3, 0] - ends, axis=1)
+
+
+# ------------------------------------------------------------------ Crazyswarm CSV
+
+
+def parse_csv(text: str, source: str = "<csv>") -> Trajectory:
+    """A trajectory from the text of a Crazyswarm piecewise-polynomial CSV file.
+
+    ``Duration,x^0,...,x^7,y^0,...,y^7,z^0,...,z^7,yaw^0,...,yaw^7`` (the header line is
+    optional), one row per piece, coefficients in ascending powers of the time since the
+    piece's start, Crazyswarm's z-up frame (converted to NED: module doc). Rows are
+    numbered from 1 after the header.
+
+    Raises
+    ------
+    ValueError
+        One line naming the file, the row and the column: a wrong number of columns, a
+        field that is not a finite number, a duration <= 0, or a position jump of more
+        than 1 cm between consecutive pieces.
+    """
+    lines = [(n, ln.strip()) for n, ln in enumerate(text.splitlines(), start=1)]
+    lines = [(n, ln) for n, ln in lines if ln and not ln.startswith("#")]
+    if not lines:
+        raise ValueError(f"{source}: no trajectory pieces (an empty file)")
+    ncol = len(CSV_COLUMNS)
+    first = [f.strip() for f in lines[0][1].split(",")]
+    if first and first[0].lower() == "duration":
+        if len(first) != ncol:
+            raise ValueError(f"{source}: header: {len(first)} columns, expected {ncol} "
+                             f"(Duration, x^0..x^7, y^0..y^7, z^0..z^7, yaw^0..yaw^7)")
+        lines = lines[1:]
+    if not lines:
+        raise ValueError(f"{source}: no trajectory pieces after the header")
+    rows = np.empty((len(lines), ncol))
+    for r, (_, ln) in enumerate(lines, start=1):
+        fields = [f.strip() for f in ln.split(",")]
+        if len(fields) != ncol:
+            col = (f"column {ncol + 1} ({fields[ncol]!r})" if len(fields) > ncol
+                   else f"column {len(fields) + 1} ({CSV_COLUMNS[len(fields)]})")
+            raise ValueError(f"{source}: row {r}, {col}: {len(fields)} columns, expected {ncol} "
+                             f"(Duration, x^0..x^7, y^0..y^7, z^0..z^7, yaw^0..yaw^7)")
+        for c, f in enumerate(fields):
+            try:
+                x = float(f)
+            except ValueError:
+                x = math.nan
+            if not math.isfinite(x):
+                raise ValueError(f"{source}: row {r}, column {c + 1} ({CSV_COLUMNS[c]}): "
+                                 f"not a finite number: {f!r}")
+            rows[r - 1, c] = x
+        if rows[r - 1, 0] <= 0:
+            raise ValueError(f"{source}: row {r}, column 1 (Duration): must be > 0 s, "
+                             f"got {fields[0]}")
+    coeffs = rows[:, 1:].reshape(len(rows), 4, DEGREE + 1)
+    C = _zup_matrix()
+    coeffs[:, :3, :] = np.einsum("ab,ibk->iak", C, coeffs[:, :3, :])
+    coeffs[:, 3, :] *= -1.0
+    traj = Trajectory(rows[:, 0], coeffs, source)
+    jumps = traj.jumps()
+    if len(jumps) and jumps.max() > MAX_JUMP:
+        r = int(np.argmax(jumps)) + 2
+        raise ValueError(f"{source}: row {r}, columns x^0..z^0: the position jumps "
+                         f"{jumps.max() * 100:.1f} cm from the end of row {r - 1} "
+                         f"(> {MAX_JUMP * 100:g} cm)")
+    return traj
+
+
+def csv_text(traj: Trajectory) -> str:
+    """The Crazyswarm CSV of ``traj`` (header and one row per piece, z-up frame: the
+    inverse of :func:`parse_csv`)."""
+    C = _zup_matrix()
+    c = traj.coeffs.copy()
+    c[:, :3, :] = np.einsum("ab,ibk->iak", C.T, c[:, :3, :])
+    c[:, 3, :] *= -1.0
+    out = [",".join(CSV_COLUMNS)]
+    for d, row in zip(traj.durations, c.reshape(len(c), -1)):
+        out.append(",".join(repr(float(x)) for x in (d, *row)))
+    return "\n".join(out) + "\n"
+
+
+def write_csv(traj: Trajectory, path) -> None:
+    """Write :func:`csv_text` of ``traj`` to ``path``."""
+    from pathlib import Path
+
+    Path(path).write_text(csv_text(traj))
+
+
+# ------------------------------------------------------------------ fitting
+
+
+def hermite(t: Sequence[float], derivs, orders: Sequence[int] = (4, 4, 4, 2)) -> Trajectory:
+    """The piecewise polynomial through knots ``t`` (n,) s with the given derivatives
+    at each knot: ``derivs`` (n, 4, r), ``derivs[k, axis, j]`` the j-th derivative of
+    axis (x, y, z, yaw) at ``t[k]``, of which the first ``orders[axis]`` (<= 4) are
+    matched: pieces of degree ``2 orders - 1`` <= 7 (scipy's
+    :meth:`BPoly.from_derivatives`), continuous in the matched derivatives.
+    """
+    t = np.asarray(t, dtype=float)
+    D = np.asarray(derivs, dtype=float)
+    coeffs = np.zeros((len(t) - 1, 4, DEGREE + 1))
+    for ax in range(4):
+        bp = BPoly.from_derivatives(t, D[:, ax, :orders[ax]])
+        pp = PPoly.from_bernstein_basis(bp)
+        c = pp.c[::-1, :].T                        # (pieces, K) ascending
+        coeffs[:, ax, :c.shape[1]] = c
+    return Trajectory(np.diff(t), coeffs, "<hermite>")
+
+
+# ------------------------------------------------------------------ shapes
+
+SHAPES = ("circle", "figure8", "helix")
+YAW_MODES = ("fixed", "path")
+
+
+def _ramp(x):
+    """Smootherstep and its first three derivatives at ``x`` in [0, 1]."""
+    x = np.clip(x, 0.0, 1.0)
+    return (x ** 3 * (10 - 15 * x + 6 * x * x), 30 * x * x * (1 - x) ** 2,
+            60 * x * (1 - x) * (1 - 2 * x), 60 * (1 - 6 * x + 6 * x * x))
+
+
+@dataclass(frozen=True)
+class Shape:
+    """A parametric closed curve ``p(theta)`` (NED m), one lap per 2 pi of theta.
+
+    Attributes
+    ----------
+    kind : {"circle", "figure8", "helix"}
+    center : (3,) floats
+        NED m: the circle's centre; the figure-8's crossing; the helix's first lap's
+        centre (its start height).
+    radius : float
+        m (circle, helix).
+    size : (2,) floats
+        The figure-8's full extent along x and along y (m); its lobes lie along the
+        longer one (a Lissajous curve 1:2).
+    climb : float
+        Helix: height gained per lap (m; > 0 climbs, i.e. z decreases).
+    """
+
+    kind: str
+    center: tuple
+    radius: float = 0.5
+    size: tuple = (0.6, 2.4)
+    climb: float = 0.0
+
+    def derivs(self, th):
+        """p and its first three derivatives with respect to theta at ``th`` (n,):
+        four (n, 3) arrays."""
+        th = np.asarray(th, dtype=float)
+        s, c = np.sin(th), np.cos(th)
+        z = np.zeros_like(th)
+        cx, cy, cz = self.center
+        if self.kind in ("circle", "helix"):
+            r = self.radius
+            k = self.climb / (2 * math.pi) if self.kind == "helix" else 0.0
+            p = np.stack([cx + r * c, cy + r * s, cz - k * th], axis=1)
+            d1 = np.stack([-r * s, r * c, z - k], axis=1)
+            d2 = np.stack([-r * c, -r * s, z], axis=1)
+            d3 = np.stack([r * s, -r * c, z], axis=1)
+            return p, d1, d2, d3
+        a, b = self.size[0] / 2, self.size[1] / 2
+        s2, c2 = np.sin(2 * th), np.cos(2 * th)
+        if b >= a:      # lobes along y: y = b sin(th), x = a sin(2 th)
+            lx = (a * s2, 2 * a * c2, -4 * a * s2, -8 * a * c2)
+            ly = (b * s, b * c, -b * s, -b * c)
+        else:
+            lx = (a * s, a * c, -a * s, -a * c)
+            ly = (b * s2, 2 * b * c2, -4 * b * s2, -8 * b * c2)
+        off = (cx, cy, cz)
+        return tuple(np.stack([lx[j] + (off[0] if j == 0 else 0.0),
+                               ly[j] + (off[1] if j == 0 else 0.0),
+                               z + (off[2] if j == 0 else 0.0)], axis=1) for j in range(4))
+
+    def peak_rate(self) -> float:
+        """max |dp/dtheta| (m/rad) over a lap."""
+        _, d1, _, _ = self.derivs(np.linspace(0, 2 * math.pi, 2001))
+        return float(np.max(np.linalg.norm(d1, axis=1)))
+
+
+def shape_trajectory(shape: Shape, *, speed: float | None = None, period: float | None = None,
+                     laps: float = 1.0, accel: float = 1.0, yaw: float | str = 0.0,
+                     yaw_target: Sequence[float] | None = None, yaw_rate: float = math.pi / 4,
+                     knot: float = 0.1) -> Trajectory:
+    """The trajectory of ``laps`` laps of ``shape``, from rest to rest.
+
+    The phase theta(t) accelerates from rest to its cruise rate (``speed``: the peak
+    path speed in m/s, or ``period``: s per lap at cruise), cruises and slows to rest,
+    its rate ramping as a smootherstep over ``T = 3.75 v / accel`` (the tangential
+    acceleration peaks at ``accel / 2``, m/s^2; the jerk stays continuous). The
+    curve is fitted with 7th-order pieces every ``knot`` s through the exact position,
+    velocity, acceleration and jerk (:func:`hermite`).
+
+    Yaw (rad): ``yaw`` a number (a fixed heading), or ``"path"`` (along the curve's
+    tangent, defined at rest too); ``yaw_target`` (NED m): facing that point (its
+    horizontal position). The heading and its exact rate are fitted as cubic pieces; a
+    heading that must turn faster than ``yaw_rate`` (rad/s) is refused (ValueError).
+    """
+    if shape.kind not in SHAPES:
+        raise ValueError(f"shape must be one of {', '.join(SHAPES)}, got {shape.kind!r}")
+    if (speed is None) == (period is None):
+        raise ValueError("give one of speed (m/s) and period (s)")
+    w = (speed / shape.peak_rate()) if speed is not None else 2 * math.pi / period
+    vpeak = w * shape.peak_rate()
+    Tr = max(3.75 * vpeak / accel, 0.5)
+    total = 2 * math.pi * laps
+    Tc = total / w - Tr
+    if Tc < 0:
+        # Too short to reach the cruise rate: a lower one, with no cruise.
+        w = math.sqrt(total * accel / (3.75 * shape.peak_rate()))
+        Tr, Tc = total / w, 0.0
+    T = 2 * Tr + Tc
+    n = max(int(math.ceil(T / knot)), 2)
+    t = np.linspace(0.0, T, n + 1)
+    # theta and its derivatives.
+    th = np.zeros((4, len(t)))
+    up = t < Tr
+    down = t > Tr + Tc
+    mid = ~(up | down)
+    s0, s1, s2, s3 = _ramp(t / Tr)
+    th[0, up] = w * Tr * _int_ramp(t[up] / Tr)
+    th[1, up], th[2, up], th[3, up] = w * s0[up], w * s1[up] / Tr, w * s2[up] / Tr ** 2
+    th[0, mid] = w * Tr / 2 + w * (t[mid] - Tr)
+    th[1, mid] = w
+    u = (T - t[down]) / Tr
+    r0, r1, r2, _ = _ramp(u)
+    th[0, down] = total - w * Tr * _int_ramp(u)
+    th[1, down], th[2, down], th[3, down] = w * r0, -w * r1 / Tr, w * r2 / Tr ** 2
+    p, d1, d2, d3 = shape.derivs(th[0])
+    t1, t2, t3 = th[1][:, None], th[2][:, None], th[3][:, None]
+    vel = d1 * t1
+    acc = d2 * t1 ** 2 + d1 * t2
+    jerk = d3 * t1 ** 3 + 3 * d2 * t1 * t2 + d1 * t3
+    D = np.zeros((len(t), 4, 4))
+    D[:, :3, 0], D[:, :3, 1], D[:, :3, 2], D[:, :3, 3] = p, vel, acc, jerk
+    D[:, 3, :2] = _yaw_profile(t, p, d1, d2 * t1, vel, yaw, yaw_target, yaw_rate)
+    traj = hermite(t, D)
+    traj.source = f"shape {shape.kind}"
+    traj.unit = "piece"
+    return traj
+
+
+def _int_ramp(x):
+    """Integral of the smootherstep from 0 to ``x``."""
+    return x ** 4 * (2.5 - 3 * x + x * x)
+
+
+def _yaw_profile(t, p, tangent, dtangent, vel, yaw, target, rate):
+    """(n, 2): heading (rad, unwrapped) and its exact rate (rad/s) at times ``t``.
+
+    ``tangent`` and ``dtangent`` (n, 3): the curve's tangent and its time derivative;
+    ``vel`` (n, 3) the velocity. Raises ValueError if the heading must turn faster than
+    ``rate`` (rad/s)."""
+    n = len(t)
+    if target is None and not isinstance(yaw, str):
+        return np.stack([np.full(n, float(yaw)), np.zeros(n)], axis=1)
+    if target is not None:
+        x, y = target[0] - p[:, 0], target[1] - p[:, 1]
+        dx, dy = -vel[:, 0], -vel[:, 1]
+        what = f"facing ({target[0]:g}, {target[1]:g}, {target[2]:g})"
+    else:
+        x, y, dx, dy = tangent[:, 0], tangent[:, 1], dtangent[:, 0], dtangent[:, 1]
+        what = "along the path"
+    r2 = x * x + y * y
+    if np.any(r2 < 1e-6):
+        k = int(np.argmax(r2 < 1e-6))
+        raise ValueError(f"yaw {what}: undefined at t={t[k]:.2f} s (the heading's direction "
+                         f"vanishes)")
+    psi = np.unwrap(np.arctan2(y, x))
+    dpsi = (x * dy - y * dx) / r2
+    k = int(np.argmax(np.abs(dpsi)))
+    if abs(dpsi[k]) > rate * (1 + 1e-6):
+        raise ValueError(f"yaw {what} turns at {math.degrees(abs(dpsi[k])):.0f} deg/s at "
+                         f"t={t[k]:.2f} s, above the yaw rate limit "
+                         f"{math.degrees(rate):.0f} deg/s (plan.yaw_rate): fly slower or raise "
+                         f"it")
+    return np.stack([psi, dpsi], axis=1)
+
+
+# ------------------------------------------------------------------ minimum snap
+
+
+def minsnap_trajectory(points: Sequence[Sequence[float]], times: Sequence[float],
+                       yaw: Sequence[float] | None = None) -> Trajectory:
+    """The minimum-snap trajectory (7th order, continuous to the jerk) through
+    ``points`` (n, 3) NED m at ``times`` (n,) s, from rest to rest
+    (the ``minsnap-trajectories`` package, Bry & Roy's closed form). ``yaw`` (n,) rad,
+    optional, is planned the same way (default 0)."""
+    import minsnap_trajectories as ms
+
+    P = np.asarray(points, dtype=float)
+    tt = np.asarray(times, dtype=float)
+    if P.ndim != 2 or P.shape[1] != 3 or len(P) < 2:
+        raise ValueError(f"minsnap: need at least 2 points of 3 numbers, got shape {P.shape}")
+    if len(tt) != len(P) or not np.all(np.diff(tt) > 0):
+        raise ValueError("minsnap: times must be one per point and strictly increasing")
+    Y = np.zeros(len(P)) if yaw is None else np.asarray(yaw, dtype=float)
+    X = np.concatenate([P, Y[:, None]], axis=1)
+    refs = [ms.Waypoint(float(tt[i] - tt[0]), X[i]) for i in range(len(P))]
+    tr = ms.generate_trajectory(refs, degree=DEGREE, idx_minimized_orders=4,
+                                num_continuous_orders=4)
+    # tr.coefficients[i, k, axis]: ascending powers of the time since the piece's start.
+    out = Trajectory(tr.durations, np.transpose(tr.coefficients, (0, 2, 1)), "<minsnap>")
+    out.unit = "piece"
+    return out

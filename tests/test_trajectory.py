@@ -1,0 +1,176 @@
+"""Trajectories: exact derivatives, Crazyswarm's CSV (frame, round trip, bad files),
+shapes, and the leader's planner flying them."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mavform.station import trajectory as tj
+from mavform.station.planning import WaypointPlanner
+from mavform.station.plans import load_plan
+
+
+def _row(d, x=(), y=(), z=(), yaw=()):
+    def pad(c):
+        return list(c) + [0.0] * (8 - len(c))
+
+    return [d, *pad(x), *pad(y), *pad(z), *pad(yaw)]
+
+
+def _csv(rows, header=True):
+    lines = [",".join(tj.CSV_COLUMNS)] if header else []
+    lines += [",".join(str(v) for v in r) for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+#: Two pieces in Crazyswarm's z-up frame: 1 m up, moving +x then +y (left), yawing left.
+TWO = [_row(1.0, x=(0.0, 0.0, 3.0, -2.0), y=(0.0,), z=(1.0,), yaw=(0.0, 0.5)),
+       _row(1.0, x=(1.0,), y=(0.0, 0.0, 3.0, -2.0), z=(1.0,), yaw=(0.5, 0.5))]
+
+
+def test_csv_is_converted_from_z_up_to_ned():
+    traj = tj.parse_csv(_csv(TWO), "two.csv")
+    assert traj.duration == pytest.approx(2.0)
+    end = traj.at(2.0)
+    # x forward stays x; y left is -y (west); z up is -z; yaw to the left is negative.
+    assert end.pos == pytest.approx((1.0, -1.0, -1.0))
+    assert end.yaw == pytest.approx(-1.0)
+    mid = traj.at(0.5)
+    assert mid.vel == pytest.approx((1.5, 0.0, 0.0))
+    assert traj.at(1.5).vel == pytest.approx((0.0, -1.5, 0.0))
+    assert mid.yaw_rate == pytest.approx(-0.5)
+
+
+def test_derivatives_are_exact():
+    traj = tj.shape_trajectory(tj.Shape("figure8", (0.5, 0.5, -1.0), size=(0.6, 2.4)),
+                               speed=1.0, laps=1, yaw="path", yaw_rate=2.0)
+    t = np.linspace(0.0, traj.duration, 4001)
+    p, v, a = traj.sample(t)
+    h = 1e-5
+    pp, _, _ = traj.sample(t[1:-1] + h)
+    pm, _, _ = traj.sample(t[1:-1] - h)
+    np.testing.assert_allclose((pp - pm)[:, :3] / (2 * h), v[1:-1, :3], atol=1e-6)
+    _, vp, _ = traj.sample(t[1:-1] + h)
+    _, vm, _ = traj.sample(t[1:-1] - h)
+    np.testing.assert_allclose((vp - vm)[:, :3] / (2 * h), a[1:-1, :3], atol=1e-5)
+    # The point evaluation is the same evaluator.
+    q = traj.at(3.3)
+    i = int(np.searchsorted(t, 3.3))
+    assert q.pos == pytest.approx(tuple(traj.sample([3.3])[0][0, :3]))
+    assert i > 0
+
+
+def test_csv_round_trip_and_transform(tmp_path):
+    traj = tj.parse_csv(_csv(TWO), "two.csv")
+    back = tj.parse_csv(tj.csv_text(traj), "back.csv")
+    np.testing.assert_array_equal(back.coeffs, traj.coeffs)
+    np.testing.assert_array_equal(back.durations, traj.durations)
+    slow = traj.transformed(origin=(0.5, 0.5, -1.0), timescale=2.0)
+    assert slow.duration == pytest.approx(4.0)
+    assert slow.at(1.0).pos == pytest.approx(np.add(traj.at(0.5).pos, (0.5, 0.5, -1.0)))
+    assert slow.at(1.0).vel == pytest.approx(np.multiply(traj.at(0.5).vel, 0.5))
+    with pytest.raises(ValueError, match="ends 141.4 cm from where it starts"):
+        traj.transformed(repeat=2)
+
+
+@pytest.mark.parametrize("edit, where", [
+    (lambda r: r[1].pop(), r"bad.csv: row 2, column 33 \(yaw\^7\): 32 columns, expected 33"),
+    (lambda r: r[0].__setitem__(5, "nan"), r"bad.csv: row 1, column 6 \(x\^4\): not a finite"),
+    (lambda r: r[1].__setitem__(0, 0.0), r"bad.csv: row 2, column 1 \(Duration\): must be > 0"),
+    (lambda r: r[1].__setitem__(1, 1.02),
+     r"bad.csv: row 2, columns x\^0..z\^0: the position jumps 2.0 cm from the end of row 1"),
+])
+def test_bad_csv_is_one_line_naming_row_and_column(tmp_path, edit, where):
+    rows = [list(r) for r in TWO]
+    edit(rows)
+    with pytest.raises(ValueError, match=where) as e:
+        tj.parse_csv(_csv(rows), "bad.csv")
+    assert "\n" not in str(e.value)
+
+
+def test_planner_flies_a_csv_plan(tmp_path):
+    (tmp_path / "two.csv").write_text(_csv(TWO))
+    plan = load_plan(str(tmp_path / "two.csv"))
+    traj = plan.trajectory
+    # The default origin: the capture volume's centre, 1 m up.
+    assert traj.start.pos == pytest.approx((0.5, 0.5, -2.0))
+    wp = WaypointPlanner(plan, start=(0.5, 0.5, -1.0), start_yaw=0.0, t0=10.0)
+    t1 = 10.0 + wp.trajectory_t
+    before = wp.step(t1 - 1e-6)
+    assert before.pos == pytest.approx(traj.start.pos, abs=1e-6) and before.hold
+    sp = wp.step(t1 + 1.5)
+    q = traj.at(1.5)
+    assert sp.pos == pytest.approx(q.pos) and sp.vel == pytest.approx(q.vel)
+    assert sp.acc == pytest.approx(q.acc) and sp.yaw == pytest.approx(q.yaw)
+    assert not sp.done
+    end = wp.step(10.0 + wp.duration + 1.0)
+    assert end.done and end.pos == pytest.approx(traj.end.pos)
+
+
+def test_plan_toml_csv_relative_with_origin_timescale_repeat(tmp_path):
+    loop = [_row(1.0, x=(0.0, 0.0, 3.0, -2.0)), _row(1.0, x=(1.0, 0.0, -3.0, 2.0))]
+    (tmp_path / "loop.csv").write_text(_csv(loop))
+    (tmp_path / "p.toml").write_text(
+        '[trajectory]\ncsv = "loop.csv"\norigin = [0.0, 0.0, -1.5]\ntimescale = 2\n'
+        'repeat = 3\n')
+    plan = load_plan(str(tmp_path / "p.toml"))
+    assert plan.trajectory.duration == pytest.approx(12.0)
+    assert plan.trajectory.at(6.0).pos == pytest.approx((1.0, 0.0, -1.5))
+    assert plan.waypoints[-1].pos == pytest.approx((0.0, 0.0, -1.5))
+
+
+@pytest.mark.parametrize("text, what", [
+    ('[trajectory]\ncsv = "nope.csv"\n', "nope.csv: cannot read trajectory file"),
+    ('[trajectory]\nshape = "circel"\ncenter = [0, 0, -1]\nspeed = 0.5\n',
+     "trajectory.shape: must be one of circle, figure8, helix, got 'circel' (did you mean"),
+    ('[trajectory]\nshape = "circle"\ncenter = [0, 0, -1]\n',
+     "trajectory: give one of speed (m/s) and period (s)"),
+    ('[trajectory]\nshape = "circle"\ncenter = [0, 0, -1]\nspeed = 0.5\nrepeat = 2\n',
+     "trajectory.repeat: only with csv"),
+    ('[trajectory]\ncsv = "x.csv"\ntimescale = 0\n', "trajectory.timescale: must be > 0"),
+])
+def test_bad_trajectory_table_is_one_line(tmp_path, text, what):
+    (tmp_path / "x.csv").write_text(_csv(TWO))
+    (tmp_path / "p.toml").write_text(text)
+    with pytest.raises(ValueError) as e:
+        load_plan(str(tmp_path / "p.toml"))
+    assert what in str(e.value) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("kind, kw", [("circle", {"radius": 0.5}),
+                                      ("helix", {"radius": 0.5, "climb": 0.3}),
+                                      ("figure8", {"size": (0.6, 2.4)})])
+def test_shapes_start_and_stop_at_rest_and_cruise_at_speed(kind, kw):
+    traj = tj.shape_trajectory(tj.Shape(kind, (0.5, 0.5, -1.0), **kw), speed=0.5, laps=2)
+    t = np.linspace(0.0, traj.duration, 5001)
+    _, v, a = traj.sample(t)
+    speed = np.linalg.norm(v[:, :3], axis=1)
+    assert speed[0] < 1e-9 and speed[-1] < 1e-9
+    assert np.linalg.norm(a[0, :3]) < 1e-6           # no step in acceleration at the start
+    assert speed.max() == pytest.approx(0.5, rel=1e-3)
+    assert np.linalg.norm(np.subtract(traj.end.pos, traj.start.pos)) == pytest.approx(
+        0.6 if kind == "helix" else 0.0, abs=1e-6)
+
+
+def test_yaw_along_the_path_and_facing_a_point():
+    circle = tj.Shape("circle", (0.0, 0.0, -1.0), radius=1.0)
+    path = tj.shape_trajectory(circle, speed=0.5, laps=1, yaw="path")
+    q = path.at(path.duration / 2)
+    # The heading is the velocity's direction.
+    assert math.atan2(q.vel[1], q.vel[0]) == pytest.approx(
+        math.remainder(q.yaw, 2 * math.pi), abs=1e-3)
+    face = tj.shape_trajectory(circle, speed=0.5, laps=1, yaw_target=(0.0, 0.0, -1.0))
+    for s in (0.2, 0.5, 0.8):
+        q = face.at(face.duration * s)
+        want = math.atan2(-q.pos[1], -q.pos[0])
+        assert math.remainder(q.yaw - want, 2 * math.pi) == pytest.approx(0.0, abs=1e-3)
+    _, v, _ = path.sample(np.linspace(0, path.duration, 2001))
+    assert v[0, 3] == pytest.approx(0.0, abs=1e-9) and v[-1, 3] == pytest.approx(0.0, abs=1e-9)
+    assert np.abs(v[:, 3]).max() == pytest.approx(0.5, rel=1e-3)     # v / r
+    with pytest.raises(ValueError, match="yaw along the path turns at 143 deg/s at t=.* above "
+                                         "the yaw rate limit 45 deg/s"):
+        tj.shape_trajectory(tj.Shape("circle", (0.0, 0.0, -1.0), radius=0.2), speed=0.5,
+                            laps=1, yaw="path", yaw_rate=math.radians(45))
