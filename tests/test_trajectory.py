@@ -174,3 +174,45 @@ def test_yaw_along_the_path_and_facing_a_point():
                                          "the yaw rate limit 45 deg/s"):
         tj.shape_trajectory(tj.Shape("circle", (0.0, 0.0, -1.0), radius=0.2), speed=0.5,
                             laps=1, yaw="path", yaw_rate=math.radians(45))
+
+
+# ---------------------------------------------------------------------- feasibility
+
+
+def test_infeasible_trajectories_are_refused_naming_row_and_time(tmp_path):
+    from mavform.station.planning import trajectory_problems
+
+    ok = tj.parse_csv(_csv(TWO), "two.csv")
+    # TWO: 1.5 m/s peak, 6 m/s^2 at its start: beyond the station; 3 times slower it flies.
+    assert trajectory_problems(ok.transformed(timescale=3.0)) == []
+    msgs = trajectory_problems(ok)
+    assert msgs[0].startswith("two.csv: row 1, t=0.50 s into the trajectory: horizontal speed "
+                              "1.50 m/s > 1.00 m/s (MPC_XY_VEL_MAX)")
+    steep = [_row(1.0, z=(1.0,)), _row(1.0, x=(0.0, 0.0, 4.0), z=(1.0,))]
+    hard = tj.parse_csv(_csv(steep), "steep.csv").transformed(timescale=1.0)
+    text = "\n".join(trajectory_problems(hard))
+    assert "steep.csv: row 2, t=1.00 s into the trajectory: horizontal acceleration 8.00 " \
+           "m/s^2 > 1.00 m/s^2 (MPC_ACC_HOR)" in text
+    assert "tilt for the horizontal acceleration 39.20 deg > 35.00 deg (MPC_TILTMAX_AIR)" in text
+    up = tj.parse_csv(_csv([_row(1.0, z=(1.0, 0.0, 15.0))]), "up.csv")
+    assert any("thrust 28.23 N > 22.67 N" in m and "(the motors' maximum" in m
+               for m in trajectory_problems(up))
+
+
+def test_preflight_refuses_a_plan_before_anything_flies(tmp_path):
+    from mavform.sim.demo import DemoOptions, run_demo
+    from mavform.station.planning import preflight_check
+
+    steep = [_row(1.0), _row(1.0, x=(0.0, 0.0, 4.0))]
+    (tmp_path / "steep.csv").write_text(_csv(steep))
+    plan = load_plan(str(tmp_path / "steep.csv"))
+    assert "row 2" in preflight_check(plan, offsets=())[0]
+    with pytest.raises(ValueError, match=r"preflight check failed: .*steep.csv: row 2, t="):
+        run_demo(DemoOptions(plan=str(tmp_path / "steep.csv"), out=str(tmp_path / "o")))
+    assert not (tmp_path / "o").exists()
+    (tmp_path / "big.toml").write_text(
+        '[trajectory]\nshape = "circle"\ncenter = [0.5, 0.5, -1.0]\nradius = 2.1\n'
+        'speed = 0.5\n')
+    big = load_plan(str(tmp_path / "big.toml"))
+    assert any(m.startswith("leader leaves the capture volume at t=")
+               for m in preflight_check(big, offsets=()))

@@ -48,6 +48,7 @@ A hold lasts ``hold_time`` and then lands; nothing resumes the plan except a fle
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -57,6 +58,10 @@ from mavform.core import rotations
 from mavform.core.frames import MocapFrame, RigidBody
 from mavform.core.px4modes import mode_name as px4_mode_name
 from mavform.flight.shaping import ReferenceShaper, ShapingLimits
+
+#: The limits a ground station shapes its setpoints with (``StationConfig.shaping``):
+#: what a leader's plan may ask of its vehicle (the preflight check's limits).
+STATION_SHAPING = ShapingLimits(vel_xy=1.0, vel_up=0.7, vel_down=0.7, acc_xy=1.0)
 
 PHASES = ("connect", "preflight", "arming", "takeoff", "mission", "hold", "landing", "pilot",
           "done", "aborted")
@@ -189,8 +194,7 @@ class StationConfig:
     max_link_rtt: float = 0.15
     vision_rate: float = 50.0
     origin: tuple = ml.DEFAULT_ORIGIN
-    shaping: ShapingLimits = field(default_factory=lambda: ShapingLimits(vel_xy=1.0, vel_up=0.7,
-                                                                          vel_down=0.7, acc_xy=1.0))
+    shaping: ShapingLimits = field(default_factory=lambda: dataclasses.replace(STATION_SHAPING))
 
     def __post_init__(self) -> None:
         if self.role not in ("leader", "follower"):

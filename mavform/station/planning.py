@@ -69,6 +69,7 @@ __all__ = [
     "follower_slot",
     "preflight_check",
     "preflight_fleet",
+    "trajectory_problems",
 ]
 
 
@@ -1426,10 +1427,73 @@ def _norm_offsets(offsets, frame: str) -> list[tuple[str, Vec3, str]]:
     return [(f"follower {i + 1}", _vec3(r, "offset"), frame) for i, r in enumerate(a.tolist())]
 
 
+def trajectory_problems(traj, limits=None, model=None, dt: float = 0.01) -> list[str]:
+    """What a vehicle cannot fly of trajectory ``traj``: one line per kind of problem,
+    at its worst, naming the piece (the CSV row) and the time; empty if none.
+
+    Checked every ``dt`` (s) and at every piece's ends, against ``limits``
+    (:class:`~mavform.flight.shaping.ShapingLimits`, default the ground station's
+    :data:`~mavform.station.groundstation.STATION_SHAPING`: its shaper would cut
+    anything beyond them) and the airframe ``model``
+    (:class:`~mavform.core.model.QuadParams`, default the paper's):
+
+    * horizontal speed <= ``vel_xy`` (MPC_XY_VEL_MAX), climb <= ``vel_up``
+      (MPC_Z_VEL_MAX_UP), descent <= ``vel_down`` (MPC_Z_VEL_MAX_DN);
+    * horizontal acceleration <= ``acc_xy`` (MPC_ACC_HOR), and the tilt it needs,
+      ``atan(|a_xy| / (g - a_z))``, <= ``tilt_max`` (MPC_TILTMAX_AIR); upward
+      acceleration <= ``acc_up`` (MPC_ACC_UP_MAX), downward <= ``acc_down``
+      (MPC_ACC_DOWN_MAX);
+    * the thrust it needs, ``m |a - g e_z|`` (N, NED), within the motors' range
+      ``4 kF sigma^2`` at the lowest and highest motor command.
+    """
+    from mavform.core.model import QuadParams
+    from mavform.station.groundstation import STATION_SHAPING
+
+    lim = limits or STATION_SHAPING
+    mdl = model or QuadParams()
+    t = np.union1d(np.arange(0.0, traj.duration, dt), traj.breaks)
+    _, v, a = traj.sample(t)
+    g = mdl.g
+    vxy = np.hypot(v[:, 0], v[:, 1])
+    axy = np.hypot(a[:, 0], a[:, 1])
+    tilt = np.arctan2(axy, g - a[:, 2])
+    thrust = mdl.m * np.sqrt(axy ** 2 + (g - a[:, 2]) ** 2)
+    t_lo = 4.0 * mdl.kF * mdl.sigma_min ** 2
+    t_hi = mdl.max_thrust
+    checks = (
+        (vxy, lim.vel_xy, "horizontal speed", "m/s", "MPC_XY_VEL_MAX"),
+        (-v[:, 2], lim.vel_up, "climb rate", "m/s", "MPC_Z_VEL_MAX_UP"),
+        (v[:, 2], lim.vel_down, "descent rate", "m/s", "MPC_Z_VEL_MAX_DN"),
+        (axy, lim.acc_xy, "horizontal acceleration", "m/s^2", "MPC_ACC_HOR"),
+        (np.degrees(tilt), math.degrees(lim.tilt_max), "tilt for the horizontal acceleration",
+         "deg", "MPC_TILTMAX_AIR"),
+        (-a[:, 2], lim.acc_up, "upward acceleration", "m/s^2", "MPC_ACC_UP_MAX"),
+        (a[:, 2], lim.acc_down, "downward acceleration", "m/s^2", "MPC_ACC_DOWN_MAX"),
+        (thrust, t_hi, "thrust", "N", "the motors' maximum at full command"),
+        (-thrust, -t_lo, "thrust (low)", "N", "the motors' minimum"),
+    )
+    out = []
+    for val, top, what, unit, name in checks:
+        over = val - top
+        k = int(np.argmax(over))
+        if over[k] > 1e-6 * max(abs(top), 1.0):
+            x, y = (abs(val[k]), abs(top)) if what != "thrust (low)" else (-val[k], -top)
+            rel = "<" if what == "thrust (low)" else ">"
+            out.append(f"{traj.source}: {traj.where(t[k])}, t={t[k]:.2f} s into the trajectory: "
+                       f"{what.replace(' (low)', '')} {x:.2f} {unit} {rel} {y:.2f} {unit} "
+                       f"({name}); the vehicle cannot fly it (slow it down: timescale)")
+    return out
+
+
+def _plan_problems(plan: Plan, limits, model) -> list[str]:
+    return [] if plan.trajectory is None else trajectory_problems(plan.trajectory, limits, model)
+
+
 def preflight_check(plan: Plan, offsets=((-1.0, 0.0, 0.0),), capture_volume: Box | None = None,
                     geofence: Box | None = None, *, start: Sequence[float] | None = None,
                     offset_frame: str = "world", min_distance: float = DEFAULT_MIN_DISTANCE,
-                    margin: float = 0.0, dt: float = 0.02) -> list[str]:
+                    margin: float = 0.0, dt: float = 0.02, limits=None,
+                    model=None) -> list[str]:
     """Problems with flying ``plan`` with followers at ``offsets``; empty if none.
 
     Checks every waypoint against the geofence and capture volume, then the leader's
@@ -1437,7 +1501,8 @@ def preflight_check(plan: Plan, offsets=((-1.0, 0.0, 0.0),), capture_volume: Box
     offset, rotated by the leader's yaw for ``offset_frame="heading"``), sampled every
     ``dt`` along the whole flight, against the capture volume and the geofence (both
     shrunk by ``margin``), and the distance between every pair of vehicles against
-    ``min_distance``.
+    ``min_distance``. A plan's trajectory is flown in that path, and checked against
+    the vehicle's limits too (:func:`trajectory_problems` with ``limits`` and ``model``).
 
     Parameters
     ----------
@@ -1460,7 +1525,7 @@ def preflight_check(plan: Plan, offsets=((-1.0, 0.0, 0.0),), capture_volume: Box
     """
     vol = capture_volume or plan.volume
     fence = geofence or plan.fence
-    problems: list[str] = []
+    problems: list[str] = _plan_problems(plan, limits, model)
     for i, wp in enumerate(plan.waypoints):
         for box, what in ((fence, "geofence"), (vol, "capture volume")):
             v = box.violations(wp.pos)
@@ -1492,13 +1557,15 @@ def _paths_check(t: np.ndarray, paths: list[tuple[str, np.ndarray]], vol: Box, f
     return problems
 
 
-def preflight_fleet(fleet: Fleet, plan: Plan | None = None, dt: float = 0.02) -> list[str]:
+def preflight_fleet(fleet: Fleet, plan: Plan | None = None, dt: float = 0.02, limits=None,
+                    model=None) -> list[str]:
     """:func:`preflight_check` for a whole fleet: chains, heading offsets and every pair.
 
     Each leader flies its plan (``plan`` overrides every leader's) from its start; each
     follower's path is the path of the vehicle it follows plus its offset. All paths
     are checked against the fleet's capture volume and geofence, and every pair of
-    vehicles against the fleet's ``min_distance``; start positions too.
+    vehicles against the fleet's ``min_distance``; start positions too; and each
+    leader's trajectory against the vehicle's limits (:func:`trajectory_problems`).
     """
     vol, fence = fleet.volume, fleet.fence
     problems: list[str] = []
@@ -1509,6 +1576,7 @@ def preflight_fleet(fleet: Fleet, plan: Plan | None = None, dt: float = 0.02) ->
             if p is None:
                 problems.append(f"{fleet.source}: vehicle '{v.name}': leader has no plan")
                 continue
+            problems += _plan_problems(p, limits, model)
             for i, wp in enumerate(p.waypoints):
                 viol = fence.violations(wp.pos)
                 if viol:
