@@ -3,6 +3,7 @@ shapes, and the leader's planner flying them."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -169,7 +170,7 @@ def test_yaw_along_the_path_and_facing_a_point():
         assert math.remainder(q.yaw - want, 2 * math.pi) == pytest.approx(0.0, abs=1e-3)
     _, v, _ = path.sample(np.linspace(0, path.duration, 2001))
     assert v[0, 3] == pytest.approx(0.0, abs=1e-9) and v[-1, 3] == pytest.approx(0.0, abs=1e-9)
-    assert np.abs(v[:, 3]).max() == pytest.approx(0.5, rel=1e-3)     # v / r
+    assert np.abs(v[:, 3]).max() == pytest.approx(0.5, rel=1e-2)     # v / r (cubic pieces)
     with pytest.raises(ValueError, match="yaw along the path turns at 143 deg/s at t=.* above "
                                          "the yaw rate limit 45 deg/s"):
         tj.shape_trajectory(tj.Shape("circle", (0.0, 0.0, -1.0), radius=0.2), speed=0.5,
@@ -216,3 +217,56 @@ def test_preflight_refuses_a_plan_before_anything_flies(tmp_path):
     big = load_plan(str(tmp_path / "big.toml"))
     assert any(m.startswith("leader leaves the capture volume at t=")
                for m in preflight_check(big, offsets=()))
+
+
+# ---------------------------------------------------------------------- minimum snap
+
+
+def test_minsnap_through_waypoints_writes_crazyswarm_csv(tmp_path, capsys):
+    from mavform.cli import main
+
+    (tmp_path / "w.toml").write_text(
+        "[minsnap]\npoints = [[0, 0, 0], [0.5, 0.5, 0], [0, 1, -0.3], [0, 0, 0]]\n"
+        "times = [0, 2, 4, 7]\nyaw = [0, 45, 90, 0]\n")
+    out = tmp_path / "t.csv"
+    assert main(["plan", "--minsnap", str(tmp_path / "w.toml"), "--out", str(out),
+                 "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["pieces"] == 3 and summary["problems"] == []
+    back = tj.parse_csv(out.read_text(), "t.csv")
+    assert out.read_text().splitlines()[0] == ",".join(tj.CSV_COLUMNS)
+    for t, p, y in ((0, (0, 0, 0), 0), (2, (0.5, 0.5, 0), 45), (4, (0, 1, -0.3), 90)):
+        q = back.at(t)
+        assert q.pos == pytest.approx(p, abs=1e-9) and q.yaw == pytest.approx(math.radians(y))
+    assert back.at(0.0).vel == pytest.approx((0, 0, 0), abs=1e-9)
+    assert back.at(7.0).vel == pytest.approx((0, 0, 0), abs=1e-9)
+    # Continuous through the jerk at the joins; in the file, z is up (Crazyswarm's).
+    _, v, a = back.sample([2 - 1e-7, 2 + 1e-7])
+    assert np.abs(np.diff(a[:, :3], axis=0)).max() < 1e-4
+    row3 = [float(x) for x in out.read_text().splitlines()[3].split(",")]
+    assert row3[17] == pytest.approx(0.3)            # z^0 of the third piece: 0.3 m up
+
+
+def test_minsnap_with_a_speed_and_bad_files(tmp_path, capsys):
+    from mavform.cli import main
+
+    (tmp_path / "w.toml").write_text("[minsnap]\npoints = [[0, 0, 0], [1, 0, 0], [1, 1, 0]]\n"
+                                     "speed = 0.5\n")
+    traj = load_minsnap_file(tmp_path / "w.toml")
+    assert traj.duration == pytest.approx(4.0)
+    (tmp_path / "b.toml").write_text("[minsnap]\npoints = [[0, 0, 0], [1, 0, 0]]\n"
+                                     "times = [0, 0]\n")
+    assert main(["plan", "--minsnap", str(tmp_path / "b.toml"), "--out",
+                 str(tmp_path / "b.csv")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("b.toml: minsnap.times[1]: must be > times[0] (0 s), got 0")
+    assert "\n" not in err
+    with pytest.raises(SystemExit):
+        main(["plan", "--help"])
+    assert "--minsnap WAYPOINTS.toml" in capsys.readouterr().out
+
+
+def load_minsnap_file(path):
+    from mavform.station.plans import load_minsnap
+
+    return load_minsnap(path)

@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "mavform.cli.sitl",
     "mavform.cli.mocap",
     "mavform.cli.demo",
+    "mavform.cli.plan",
     "mavform.cli.analyze",
     "mavform.cli.station",
     "mavform.cli.companion",

@@ -550,6 +550,77 @@ def _trajectory(t: Any, plan: Plan, source: str, base: str | Path | None):
     return traj
 
 
+def load_minsnap(path: str | Path):
+    """The minimum-snap trajectory of a waypoints file (``mavform plan --minsnap``).
+
+    ::
+
+        [minsnap]
+        points = [[0.0, 0.0, 0.0], [0.5, 0.5, 0.0], [0.0, 1.0, -0.3]]  # NED m, relative
+                                    # to the trajectory's origin (z down: -0.3 is 30 cm up)
+        speed = 0.5                 # m/s, mean speed: each leg's time is its length / speed
+        # times = [0.0, 2.0, 4.0]   # s, or the time at each point (instead of speed)
+        # yaw = [0.0, 45.0, 90.0]   # deg at each point, optional (default 0)
+
+    The trajectory starts and ends at rest; pieces are 7th order, one per leg
+    (:func:`mavform.station.trajectory.minsnap_trajectory`).
+
+    Raises
+    ------
+    ValueError
+        One line naming the file and the key.
+    """
+    from mavform.station import trajectory as tj
+
+    path = Path(path)
+    source = str(path)
+    d = _read_toml(path, "waypoints")
+    _check_keys(d, ("minsnap",), "", source)
+    if "minsnap" not in d or not isinstance(d["minsnap"], Mapping):
+        raise ValueError(f"{source}: minsnap: missing; the file needs a [minsnap] table with "
+                         f"points and speed or times")
+    m = d["minsnap"]
+    _check_keys(m, ("points", "speed", "times", "yaw"), "minsnap", source)
+    raw = m.get("points")
+    if not isinstance(raw, list) or len(raw) < 2:
+        raise ValueError(f"{source}: minsnap.points: must be at least 2 points [x, y, z] "
+                         f"(NED m), got {raw!r}")
+    pts = [_vec3(p, f"minsnap.points[{i}]", source) for i, p in enumerate(raw)]
+    if ("speed" in m) == ("times" in m):
+        raise ValueError(f"{source}: minsnap: give one of speed (m/s) and times (s)")
+    if "speed" in m:
+        speed = _positive(m["speed"], "minsnap.speed", source, "m/s")
+        legs = [math.dist(a, b) for a, b in zip(pts, pts[1:])]
+        for i, leg in enumerate(legs):
+            if leg < 1e-6:
+                raise ValueError(f"{source}: minsnap.points[{i + 1}]: the same point as "
+                                 f"points[{i}]; with a speed, consecutive points must differ")
+        times = [0.0]
+        for leg in legs:
+            times.append(times[-1] + leg / speed)
+    else:
+        raw_t = m["times"]
+        if not isinstance(raw_t, list) or len(raw_t) != len(pts):
+            raise ValueError(f"{source}: minsnap.times: must be {len(pts)} numbers (s), one "
+                             f"per point, got {raw_t!r}")
+        times = [_number(v, f"minsnap.times[{i}]", source) for i, v in enumerate(raw_t)]
+        for i in range(1, len(times)):
+            if not times[i] > times[i - 1]:
+                raise ValueError(f"{source}: minsnap.times[{i}]: must be > times[{i - 1}] "
+                                 f"({times[i - 1]:g} s), got {times[i]:g}")
+    yaw = None
+    if "yaw" in m:
+        raw_y = m["yaw"]
+        if not isinstance(raw_y, list) or len(raw_y) != len(pts):
+            raise ValueError(f"{source}: minsnap.yaw: must be {len(pts)} numbers (deg), one "
+                             f"per point, got {raw_y!r}")
+        yaw = [math.radians(_number(v, f"minsnap.yaw[{i}]", source))
+               for i, v in enumerate(raw_y)]
+    traj = tj.minsnap_trajectory(pts, times, yaw)
+    traj.source = source
+    return traj
+
+
 # --------------------------------------------------------------------------- fleets
 
 ROLES = ("leader", "follower")

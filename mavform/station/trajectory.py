@@ -362,7 +362,7 @@ class Shape:
 def shape_trajectory(shape: Shape, *, speed: float | None = None, period: float | None = None,
                      laps: float = 1.0, accel: float = 1.0, yaw: float | str = 0.0,
                      yaw_target: Sequence[float] | None = None, yaw_rate: float = math.pi / 4,
-                     knot: float = 0.1) -> Trajectory:
+                     knot: float = 0.5) -> Trajectory:
     """The trajectory of ``laps`` laps of ``shape``, from rest to rest.
 
     The phase theta(t) accelerates from rest to its cruise rate (``speed``: the peak
