@@ -223,6 +223,41 @@ def mocap_quality(t: np.ndarray, mocap_t: np.ndarray, own_ok: np.ndarray | None 
     return out
 
 
+def speeds(t: np.ndarray, pos: np.ndarray, desired: np.ndarray, mask: np.ndarray,
+           window: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """(reference speed, speed) (m/s) at times ``t`` (s): the central differences over
+    ``window`` s of ``desired`` and ``pos`` (K, 3) m; NaN outside ``mask``."""
+    n = len(t)
+    ref = np.full(n, np.nan)
+    spd = np.full(n, np.nan)
+    if n < 3 or not mask.any():
+        return ref, spd
+    dt = float(np.median(np.diff(t)))
+    k = max(int(round(window / (2 * dt))), 1)
+    i = np.arange(k, n - k)
+    span = (t[i + k] - t[i - k])[:, None]
+    ref[i] = np.linalg.norm((desired[i + k] - desired[i - k]) / span, axis=1)
+    spd[i] = np.linalg.norm((pos[i + k] - pos[i - k]) / span, axis=1)
+    inside = np.zeros(n, bool)
+    inside[i] = mask[i] & mask[i - k] & mask[i + k]
+    ref[~inside] = np.nan
+    spd[~inside] = np.nan
+    return ref, spd
+
+
+def speed_stats(t: np.ndarray, pos: np.ndarray, desired: np.ndarray, mask: np.ndarray,
+                moving: float = 0.1) -> dict:
+    """How a vehicle's speed keeps up with its reference's (:func:`speeds`):
+    ``ratio_min``, the least ratio of the speed to the reference speed where the
+    reference moves faster than ``moving`` m/s (NaN if it never does: a hover), and
+    ``ref_max_mps``, the reference's peak speed (m/s)."""
+    ref, spd = speeds(t, pos, desired, mask)
+    go = np.isfinite(ref) & np.isfinite(spd) & (np.nan_to_num(ref) > moving)
+    if not go.any():
+        return {"ratio_min": math.nan, "ref_max_mps": math.nan}
+    return {"ratio_min": float(np.min(spd[go] / ref[go])), "ref_max_mps": float(ref[go].max())}
+
+
 @dataclass
 class FormationResult:
     series: dict
@@ -248,6 +283,8 @@ def analyse(manifest: dict, logs: list[VehicleLog], settle_s: float = 0.0) -> Fo
         # Own tracking: position vs what the planner wanted.
         entry["tracking"] = error_stats((s.pos - s.desired)[fl])
         entry["tracking_z_after_10s_m"] = _z_after(s.t[fl], (s.pos - s.desired)[fl])
+        if entry["role"] == "leader":
+            entry["speed"] = speed_stats(s.t, s.pos, s.desired, fl)
         if entry["role"] == "follower" and meta.get("leader") in series:
             lead = series[meta["leader"]]
             lp = _on_grid(lead, s.t)
@@ -301,6 +338,9 @@ def analyse(manifest: dict, logs: list[VehicleLog], settle_s: float = 0.0) -> Fo
         "follower_std_m": max((e["formation"]["std_m"] for e in followers), default=math.nan),
         "follower_p95_m": max((e["formation"]["p95_m"] for e in followers), default=math.nan),
         "leader_rms_m": max((e["tracking"]["rms_m"] for e in leaders), default=math.nan),
+        "leader_speed_ratio_min": min((e["speed"]["ratio_min"] for e in leaders
+                                       if math.isfinite(e["speed"]["ratio_min"])),
+                                      default=math.nan),
         "z_mean_error_m": max((abs(e["formation"]["mean_xyz_m"][2]) for e in followers),
                               default=math.nan),
         "z_mean_after_10s_m": max((abs(e["z_mean_after_10s_m"]) for e in followers),

@@ -206,6 +206,7 @@ SUMMARY_ROWS = (
     ("z_mean_after_10s_m", "follower |mean z error| after 10 s", "m"),
     ("lag_s", "follower lag behind the leader", "s"),
     ("leader_rms_m", "leader RMS error vs its plan", "m"),
+    ("leader_speed_ratio_min", "leader's least speed / reference speed (moving)", "ratio"),
     ("min_separation_m", "minimum separation", "m"),
 )
 

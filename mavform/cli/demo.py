@@ -209,6 +209,9 @@ def run(args) -> int:
     t.add_row("follower mean z error", _fmt(s["z_mean_error_m"]), "visible offset")
     t.add_row("follower lag behind the leader", _fmt(s["lag_s"], "s"), "visible lag")
     t.add_row("leader RMS error vs its plan", _fmt(s["leader_rms_m"]), "-")
+    ratio = s.get("leader_speed_ratio_min")
+    t.add_row("leader's least speed / reference speed (moving)",
+              "-" if ratio is None or ratio != ratio else f"{ratio:.2f}", "-")
     t.add_row("minimum separation", _fmt(s["min_separation_m"]), "-")
     t.add_row("collisions", str(s["collisions"]), "-")
     t.add_row("simulated / wall time", f"{s['sim_s']:.1f} s / {s['wall_s']:.1f} s "

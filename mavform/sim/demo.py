@@ -256,7 +256,7 @@ def run_demo(opts: DemoOptions, progress: Callable[[float, float], None] | None 
 
 #: The figures a multi-seed demo reports as a median and a 5-95 % band.
 SEED_FIGURES = ("follower_rms_m", "follower_std_m", "follower_p95_m", "z_mean_error_m", "lag_s",
-                "leader_rms_m", "min_separation_m")
+                "leader_rms_m", "leader_speed_ratio_min", "min_separation_m")
 
 
 def run_seeds(opts: DemoOptions, seeds: int,
