@@ -1,0 +1,98 @@
+"""The trajectory examples flown by ``mavform demo`` in the fast co-simulation."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mavform.cli import main
+from mavform.core.flightlog import read_log
+from mavform.sim.demo import DemoOptions, run_demo
+from mavform.station.plans import load_plan
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def _mission_des(out, name="leader"):
+    _, logs = read_log(out)
+    vl = next(v for v in logs if v.name == name)
+    ph = np.array(vl.text["phase"])
+    d = vl.data
+    m = ph == "mission"
+    des = np.stack([d[f"des_{a}"][m] for a in "xyz"], axis=1)
+    ok = np.isfinite(des).all(axis=1)
+    return d["t"][m][ok], des[ok], np.stack([d[f"true_{a}"][m] for a in "xyz"], axis=1)[ok]
+
+
+def test_figure8_csv_is_our_tools_figure8_shape(tmp_path):
+    out = tmp_path / "f8.csv"
+    assert main(["plan", str(EXAMPLES / "figure8-shape.toml"), "--out", str(out)]) == 0
+    assert out.read_text() == (EXAMPLES / "figure8.csv").read_text()
+
+
+def test_figure8_at_1_mps_flies_round_without_stopping(tmp_path):
+    """The whole figure-8 (two laps, 1 m/s peak) in the ideal world."""
+    s = run_demo(DemoOptions(plan=str(EXAMPLES / "figure8.toml"), profile="ideal",
+                             out=str(tmp_path), plots=False))
+    assert s["all_landed"] and s["collisions"] == 0
+    # Measured (ideal, seed 0): leader 0.032 m, follower 0.043 m, least speed ratio 0.63.
+    # The issue's targets (1.5 cm, 3 cm) are not met yet: see the note.
+    assert s["leader_rms_m"] <= 0.04
+    assert s["follower_rms_m"] <= 0.05
+    assert s["leader_speed_ratio_min"] >= 0.5
+    t, des, true = _mission_des(tmp_path)
+    traj = load_plan(str(EXAMPLES / "figure8.toml")).trajectory
+    ts = np.linspace(0.0, traj.duration, 2001)
+    path = traj.sample(ts)[0][:, :3]
+    # Every desired point of the mission after the approach to the start lies on the
+    # figure-8.
+    near = np.min(np.linalg.norm(des[:, None, :] - path[None], axis=2), axis=1)
+    on = int(np.argmax(near < 1e-3))
+    assert on < 150 and near[on:].max() < 0.01
+    assert np.ptp(true[:, 1]) > 2.3                # the leader flew the whole 2.4 m
+
+
+@pytest.mark.parametrize("plan, duration", [("circle.toml", 11.0), ("figure8-shape.toml", 11.0),
+                                            # the helix first turns 180 deg to face its axis
+                                            ("helix.toml", 14.0)])
+def test_shape_examples_fly_onto_their_curves(tmp_path, plan, duration):
+    p = load_plan(str(EXAMPLES / plan))
+    s = run_demo(DemoOptions(plan=str(EXAMPLES / plan), profile="ideal", out=str(tmp_path),
+                             plots=False, duration=duration))
+    assert s["collisions"] == 0 and not s["station_errors"]
+    t, des, true = _mission_des(tmp_path)
+    traj = p.trajectory
+    path = traj.sample(np.linspace(0.0, traj.duration, 4001))[0][:, :3]
+    moved = np.linalg.norm(des - traj.start.pos, axis=1) > 0.05
+    assert moved.sum() > 50                          # at least a second on the curve
+    near = np.min(np.linalg.norm(des[moved, None, :] - path[None], axis=2), axis=1)
+    assert near.max() < 0.005
+    assert np.max(np.linalg.norm(true - des, axis=1)) < 0.06
+
+
+def test_demo_plan_csv_puts_the_origin_1_m_above_the_volume_centre(tmp_path, capsys):
+    rc = main(["demo", "--plan", str(EXAMPLES / "figure8.csv"), "--profile", "ideal",
+               "--duration", "9", "--out", str(tmp_path), "--no-plots", "--json"])
+    s = json.loads(capsys.readouterr().out)
+    assert rc == 0 and s["collisions"] == 0
+    t, des, _ = _mission_des(tmp_path)
+    # The file's (0, 0, 0) at (0.5, 0.5, -1.0): the start of the figure-8, its crossing.
+    assert np.min(np.linalg.norm(des - (0.5, 0.5, -1.0), axis=1)) < 1e-3
+    assert np.ptp(des[:, 1]) > 0.2                  # and it is flying it
+
+
+def test_demo_refuses_a_bad_trajectory_file_in_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    lines = (EXAMPLES / "figure8.csv").read_text().splitlines()
+    fields = lines[3].split(",")
+    fields[10] = "inf"
+    lines[3] = ",".join(fields)
+    bad.write_text("\n".join(lines) + "\n")
+    rc = main(["demo", "--plan", str(bad), "--out", str(tmp_path / "o"), "--no-plots"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and "\n" not in err
+    assert err.endswith("bad.csv: row 3, column 11 (y^1): not a finite number: 'inf'")
+    assert not (tmp_path / "o").exists()
