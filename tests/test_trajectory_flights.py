@@ -60,9 +60,14 @@ def test_figure8_at_1_mps_flies_round_without_stopping(tmp_path):
                                             ("helix.toml", 14.0)])
 def test_shape_examples_fly_onto_their_curves(tmp_path, plan, duration):
     p = load_plan(str(EXAMPLES / plan))
+    figures = plan == "circle.toml"
     s = run_demo(DemoOptions(plan=str(EXAMPLES / plan), profile="ideal", out=str(tmp_path),
-                             plots=False, duration=duration))
+                             plots=figures, duration=duration))
     assert s["collisions"] == 0 and not s["station_errors"]
+    if figures:      # a curve gets the path and speed figures
+        names = {Path(f).name for f in s["figures"]}
+        assert {"leader-path-vs-reference.png", "leader-speed.png",
+                "follower-path-vs-reference.png", "follower-speed.png"} <= names
     t, des, true = _mission_des(tmp_path)
     traj = p.trajectory
     path = traj.sample(np.linspace(0.0, traj.duration, 4001))[0][:, :3]
@@ -96,3 +101,4 @@ def test_demo_refuses_a_bad_trajectory_file_in_one_line(tmp_path, capsys):
     assert rc == 1 and "\n" not in err
     assert err.endswith("bad.csv: row 3, column 11 (y^1): not a finite number: 'inf'")
     assert not (tmp_path / "o").exists()
+

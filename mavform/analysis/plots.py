@@ -11,6 +11,11 @@ name across flights):
     error per axis vs time (Fig. 3 and 5),
 ``<vehicle>-position-vs-desired.png``
     position and reference per axis vs time (Fig. 6);
+``<vehicle>-path-vs-reference.png``, ``<vehicle>-speed.png``
+    for a vehicle whose reference travels (spans more than 0.3 m horizontally: a
+    curve, a box; not a hover): the path and its reference in the top view, and the
+    speed along the path with the reference's (:func:`mavform.analysis.metrics.speeds`)
+    vs time;
 
 and for the whole fleet ``tracks.png`` (top view and 3-D view of every track) and
 ``separation.png`` (distance between each pair over time; for more than 15 pairs,
@@ -34,6 +39,7 @@ from mavform.analysis.metrics import (
     _on_grid,
     mission_start,
     reference_error,
+    speeds,
 )
 
 AXES = ("x", "y", "z")
@@ -46,7 +52,11 @@ FIGSIZE = {
     "position-vs-desired": (8, 6),
     "tracks": (11, 5),
     "separation": (8, 4),
+    "path-vs-reference": (6, 6),
+    "speed": (8, 4),
 }
+#: A reference spanning more than this (m) horizontally gets the path and speed figures.
+TRAVELS = 0.3
 DPI = 110
 LINESTYLES = ("-", "--", ":", "-.")
 MAX_PAIR_LINES = 15
@@ -121,6 +131,7 @@ def write_flight_figures(flights: Sequence[tuple[str, FormationResult]], out, dp
         _error_vs_time(sink, v)
         _squared_error_histogram(sink, v)
         _position_vs_desired(sink, v)
+        _path_and_speed(sink, v)
     _tracks(sink, flights)
     if any(len(res.series) > 1 for _, res in flights):
         _separation(sink, flights, t0, min_separation)
@@ -251,6 +262,45 @@ def _position_vs_desired(sink: _Sink, v: _VehicleRuns) -> None:
     axs[0].set_title(f"{v.head}: position vs {v.against}")
     axs[-1].set_xlabel("time since mission start (s)")
     sink.save(fig, f"{v.name}-position-vs-desired.png")
+
+
+def _path_and_speed(sink: _Sink, v: _VehicleRuns) -> None:
+    """The top view of the path vs its reference, and the speed along the path vs the
+    reference's, for a vehicle whose reference travels (:data:`TRAVELS`)."""
+    sp = []
+    for r in v.runs:
+        ok = np.isfinite(r[4]).all(axis=1) & np.isfinite(r[5]).all(axis=1)
+        sp.append((r, ok, *speeds(r[2], r[4], r[5], ok)))
+    if not any(ok.any() and np.ptp(r[5][ok, :2], axis=0).max() > TRAVELS
+               for r, ok, _, _ in sp):
+        return
+    fig, ax = sink.plt.subplots(figsize=FIGSIZE["path-vs-reference"], layout="constrained")
+    for r, ok, _, _ in sp:
+        c = f"C{r[0] % 10}"
+        pre = f"{v.label(r)}: " if v.multi else ""
+        ax.plot(r[5][ok, 1], r[5][ok, 0], "--", color="k" if not v.multi else c, lw=1.0,
+                label=f"{pre}{v.against}")
+        ax.plot(r[4][ok, 1], r[4][ok, 0], color=c, lw=1.0, label=f"{pre}{v.name}")
+    ax.set_xlabel("y east (m)")
+    ax.set_ylabel("x north (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    sink.legend(ax, 2 * len(sp))
+    ax.set_title(f"{v.head}: path vs {v.against} (top view)")
+    sink.save(fig, f"{v.name}-path-vs-reference.png")
+    fig, ax = sink.plt.subplots(figsize=FIGSIZE["speed"], layout="constrained")
+    for r, _, ref, spd in sp:
+        c = f"C{r[0] % 10}"
+        pre = f"{v.label(r)}: " if v.multi else ""
+        ax.plot(r[2], ref, "--", color="k" if not v.multi else c, lw=1.0,
+                label=f"{pre}{v.against}")
+        ax.plot(r[2], spd, color=c, lw=1.0, label=f"{pre}{v.name}")
+    ax.set_xlabel("time since mission start (s)")
+    ax.set_ylabel("speed along the path (m/s)")
+    ax.grid(alpha=0.3)
+    sink.legend(ax, 2 * len(sp))
+    ax.set_title(f"{v.head}: speed vs {v.against}'s")
+    sink.save(fig, f"{v.name}-speed.png")
 
 
 def _tracks(sink: _Sink, flights) -> None:
