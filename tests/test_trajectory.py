@@ -132,6 +132,8 @@ def test_plan_toml_csv_relative_with_origin_timescale_repeat(tmp_path):
     ('[trajectory]\nshape = "circle"\ncenter = [0, 0, -1]\nspeed = 0.5\nrepeat = 2\n',
      "trajectory.repeat: only with csv"),
     ('[trajectory]\ncsv = "x.csv"\ntimescale = 0\n', "trajectory.timescale: must be > 0"),
+    ('[trajectory]\nshape = "circle"\ncenter = [0, 0, -1]\nradius = 0.2\nspeed = 0.5\n'
+     'yaw = "path"\n', "p.toml: trajectory.yaw: yaw along the path turns at 143 deg/s at t="),
 ])
 def test_bad_trajectory_table_is_one_line(tmp_path, text, what):
     (tmp_path / "x.csv").write_text(_csv(TWO))

@@ -543,9 +543,13 @@ def _trajectory(t: Any, plan: Plan, source: str, base: str | Path | None):
         if "yaw" in t:
             raise ValueError(f"{source}: trajectory.yaw_target: not with trajectory.yaw")
         target = _vec3(t["yaw_target"], "trajectory.yaw_target", source)
-    traj = tj.shape_trajectory(tj.Shape(kind, **kw), speed=speed, period=period, laps=laps,
-                               accel=plan.accel, yaw=yaw, yaw_target=target,
-                               yaw_rate=plan.yaw_rate)
+    try:
+        traj = tj.shape_trajectory(tj.Shape(kind, **kw), speed=speed, period=period,
+                                   laps=laps, accel=plan.accel, yaw=yaw, yaw_target=target,
+                                   yaw_rate=plan.yaw_rate)
+    except ValueError as exc:
+        key = "yaw_target" if target is not None else "yaw"
+        raise ValueError(f"{source}: trajectory.{key}: {exc}") from None
     traj.source = f"{source}: trajectory ({kind})"
     return traj
 
