@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -62,7 +63,7 @@ def run(args) -> int:
         traj = plan.trajectory.transformed(origin=tuple(-v for v in origin))
         traj.source = plan.trajectory.source
     try:
-        tj.write_csv(traj, args.out)
+        Path(args.out).write_text(tj.csv_text(traj))
     except OSError as exc:
         raise CliError(f"cannot write {args.out}: {exc.strerror}") from None
     problems = trajectory_problems(traj)

@@ -4,16 +4,18 @@ A :class:`Trajectory` is position (NED m) and yaw (rad) as piecewise polynomials
 time (s): piece ``i`` lasts ``durations[i]`` and its coefficients ``coeffs[i]`` (4, K)
 are in ascending powers of the time since the piece's start, for x, y, z and yaw.
 It is the one representation of every continuous reference in mavform: Crazyswarm's
-CSV files (:func:`parse_csv`, :func:`write_csv`), the parametric shapes of a plan
+CSV files (:func:`parse_csv`, :func:`csv_text`), the parametric shapes of a plan
 (:func:`shape_trajectory`: circle, figure-8, helix) and minimum-snap trajectories
 through waypoints (:func:`minsnap_trajectory`). The leader's planner
-(:class:`mavform.station.planning.WaypointPlanner`), the preflight check and the CSV
-writer all read it through :meth:`Trajectory.at` / :meth:`Trajectory.sample`
-(scipy's :class:`~scipy.interpolate.PPoly`), so the feed-forward velocity and
-acceleration are the exact derivatives of the position.
+(:class:`mavform.station.planning.WaypointPlanner`) and the preflight check evaluate it
+through :meth:`Trajectory.at` / :meth:`Trajectory.sample` (one scipy
+:class:`~scipy.interpolate.PPoly` and its derivatives), so the feed-forward velocity
+and acceleration are the exact derivatives of the position; the CSV writer writes its
+coefficients.
 
-Functional core: no clock; time is an argument. :func:`parse_csv` takes the file's
-text (the plan loader reads the file).
+Functional core: no clock and no files; time is an argument, :func:`parse_csv` takes
+a file's text and :func:`csv_text` returns one (the plan loader and ``mavform plan``
+read and write the files).
 
 **Crazyswarm's frame.** Crazyswarm's trajectories are in its world frame: x forward,
 y left, z up (yaw counter-clockwise seen from above, from x towards y). mavform flies
@@ -21,8 +23,8 @@ NED as :mod:`mavform.core.frames` defines it: x north/forward, y east/right, z d
 (yaw clockwise seen from above, from x towards y). The conversion is the "z-up" world
 matrix of :data:`mavform.mocap.sources.AXES`, ``C = diag(1, -1, -1)`` (a half turn
 about x: ``N = x, E = -y, D = -z``), applied to every position coefficient, and
-``yaw_NED = -yaw_zup`` (the half turn about x mirrors headings in the horizontal
-plane). ``C`` is its own inverse, so :func:`write_csv` applies the same conversion
+``yaw_NED = -yaw_zup`` (the half turn about x reverses the sense of turning about
+the vertical). ``C`` is its own inverse, so :func:`csv_text` applies the same conversion
 back. A trajectory read from a file is then placed at ``origin`` (NED m): its (0, 0, 0)
 goes there.
 """
@@ -257,13 +259,6 @@ def csv_text(traj: Trajectory) -> str:
     for d, row in zip(traj.durations, c.reshape(len(c), -1)):
         out.append(",".join(repr(float(x)) for x in (d, *row)))
     return "\n".join(out) + "\n"
-
-
-def write_csv(traj: Trajectory, path) -> None:
-    """Write :func:`csv_text` of ``traj`` to ``path``."""
-    from pathlib import Path
-
-    Path(path).write_text(csv_text(traj))
 
 
 # ------------------------------------------------------------------ fitting
