@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +13,8 @@ import pytest
 from mavform.station import trajectory as tj
 from mavform.station.planning import WaypointPlanner
 from mavform.station.plans import load_plan
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 
 def _row(d, x=(), y=(), z=(), yaw=()):
@@ -272,3 +275,18 @@ def load_minsnap_file(path):
     from mavform.station.plans import load_minsnap
 
     return load_minsnap(path)
+
+
+def test_yaw_current_keeps_the_heading_of_the_start(tmp_path):
+    (tmp_path / "c.toml").write_text(
+        '[trajectory]\nshape = "circle"\ncenter = [0.5, 0.5, -1.0]\nradius = 0.5\n'
+        'speed = 0.5\nyaw = "current"\n')
+    plan = load_plan(str(tmp_path / "c.toml"))
+    wp = WaypointPlanner(plan, start=(1.0, 0.5, -1.0), start_yaw=1.0, t0=0.0)
+    for t in np.linspace(0.0, wp.duration + 1.0, 57):
+        sp = wp.step(float(t))
+        assert sp.yaw == pytest.approx(1.0) and sp.yaw_rate == pytest.approx(0.0)
+    fixed = WaypointPlanner(load_plan(str(EXAMPLES / "circle.toml")), start=(1.1, 0.5, -1.0),
+                            start_yaw=1.0, t0=0.0)
+    assert fixed.step(fixed.trajectory_t).yaw != pytest.approx(1.0)    # "path" turns
+

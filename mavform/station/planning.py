@@ -313,7 +313,8 @@ class WaypointPlanner:
     derivatives of the position. A plan with a trajectory
     (:class:`~mavform.station.trajectory.Trajectory`) flies it after the last hold (its
     last waypoint is the trajectory's start): position, velocity, acceleration, yaw and
-    yaw rate are the trajectory's and its exact derivatives. After the last hold (or
+    yaw rate are the trajectory's and its exact derivatives (its yaw plus the start
+    heading for a relative yaw, ``yaw = "current"``). After the last hold (or
     the trajectory's end) the setpoint stays there with ``done = True``.
 
     Parameters
@@ -341,13 +342,21 @@ class WaypointPlanner:
         self.t0 = None if t0 is None else float(t0)
         segs: list[_Segment] = []
         t = 0.0
+        traj = plan.trajectory
+        # A trajectory with a relative yaw ("current") keeps the heading of the start:
+        # its start (the last waypoint, with no yaw of its own) turns back to it.
+        relative = traj is not None and traj.relative_yaw
+        self._yaw_shift = y if relative else 0.0
+        last = len(plan.waypoints) - 1
         for i, wp in enumerate(plan.waypoints):
             q = wp.pos
             dx, dy, dz = q[0] - p[0], q[1] - p[1], q[2] - p[2]
             d = math.sqrt(dx * dx + dy * dy + dz * dz)
             u = (dx / d, dy / d, dz / d) if d > 1e-12 else ZERO3
             ramp = _Ramp(d if d > 1e-12 else 0.0, plan.speed_of(i), plan.accel)
-            dyaw = rotations.wrap_pi(plan.yaw_of(i) - y)
+            want = self._yaw_shift if relative and i == last and wp.yaw is None \
+                else plan.yaw_of(i)
+            dyaw = rotations.wrap_pi(want - y)
             yramp = _Ramp(abs(dyaw), plan.yaw_rate, plan.yaw_accel)
             move = max(ramp.dur, yramp.dur)
             hold = plan.hold_of(i)
@@ -364,7 +373,7 @@ class WaypointPlanner:
         if self.trajectory is not None:
             t += self.trajectory.duration
             end = self.trajectory.end
-            p, y = end.pos, end.yaw
+            p, y = end.pos, end.yaw + self._yaw_shift
         self.duration = t
         self._end = (p, y)
 
@@ -375,7 +384,8 @@ class WaypointPlanner:
         tau = max(tau, 0.0)
         if self.trajectory is not None and tau >= self.trajectory_t:
             q = self.trajectory.at(tau - self.trajectory_t)
-            return Setpoint(q.pos, q.vel, q.acc, rotations.wrap_pi(q.yaw), q.yaw_rate)
+            return Setpoint(q.pos, q.vel, q.acc, rotations.wrap_pi(q.yaw + self._yaw_shift),
+                            q.yaw_rate)
         k = bisect.bisect_right(self._starts, tau) - 1
         seg = self._segs[max(k, 0)]
         ts = tau - seg.t

@@ -42,7 +42,8 @@ file, the key and what is wrong (``box.toml: waypoint[3].speed: must be > 0 m/s,
     # speed = 0.5               # m/s peak path speed; or period = 8.0 (s per lap)
     # laps = 2
     # climb = 0.25              # m per lap, helix (> 0 climbs)
-    # yaw = "fixed"             # "fixed" (plan.yaw), a number (deg), "path" (along the
+    # yaw = "fixed"             # "fixed" (plan.yaw), a number (deg), "current" (the
+    #                           # heading at the plan's start), "path" (along the
     #                           # velocity); or yaw_target = [x, y, z]; at most plan.yaw_rate
 
 With a ``[trajectory]``, the leader flies its waypoints (none needed), then to the
@@ -450,7 +451,8 @@ def plan_from_dict(d: Mapping[str, Any], source: str = "<plan>",
         traj = _trajectory(d["trajectory"], probe, source, base)
         kw["trajectory"] = traj
         p0 = traj.start
-        wps.append(Waypoint(p0.pos, hold=head.get("hold", 1.0), yaw=p0.yaw))
+        wps.append(Waypoint(p0.pos, hold=head.get("hold", 1.0),
+                            yaw=None if traj.relative_yaw else p0.yaw))
     return Plan(waypoints=tuple(wps), source=source, **kw)
 
 
@@ -533,9 +535,9 @@ def _trajectory(t: Any, plan: Plan, source: str, base: str | Path | None):
         y = t["yaw"]
         if isinstance(y, str):
             if y not in tj.YAW_MODES:
-                raise ValueError(f"{source}: trajectory.yaw: must be \"fixed\", \"path\" or "
-                                 f"a heading in degrees, got {y!r}")
-            yaw = "path" if y == "path" else plan.yaw
+                raise ValueError(f"{source}: trajectory.yaw: must be \"fixed\", \"current\", "
+                                 f"\"path\" or a heading in degrees, got {y!r}")
+            yaw = {"path": "path", "current": 0.0}.get(y, plan.yaw)
         else:
             yaw = math.radians(_number(y, "trajectory.yaw", source))
     target = None
@@ -551,6 +553,7 @@ def _trajectory(t: Any, plan: Plan, source: str, base: str | Path | None):
         key = "yaw_target" if target is not None else "yaw"
         raise ValueError(f"{source}: trajectory.{key}: {exc}") from None
     traj.source = f"{source}: trajectory ({kind})"
+    traj.relative_yaw = t.get("yaw") == "current"
     return traj
 
 

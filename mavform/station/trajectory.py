@@ -101,6 +101,9 @@ class Trajectory:
         self.rows = np.arange(1, len(d) + 1) if rows is None else np.asarray(rows, dtype=int)
         #: What a piece is called in messages: ``row`` (of a CSV file) or ``piece``.
         self.unit = "row"
+        #: The yaw is relative to the heading the vehicle has when its plan starts
+        #: (a shape's ``yaw = "current"``); the planner adds that heading.
+        self.relative_yaw = False
         self.breaks = np.concatenate([[0.0], np.cumsum(d)])
         self.duration = float(self.breaks[-1])
         # PPoly: c[k, i, axis] multiplies (t - breaks[i]) ** (K - 1 - k).
@@ -173,7 +176,7 @@ class Trajectory:
                     f"from where it starts (> {MAX_JUMP * 100:g} cm), so laps do not join")
         out = Trajectory(np.tile(d, repeat), np.tile(c, (repeat, 1, 1)), self.source,
                          rows=np.tile(self.rows, repeat))
-        out.unit = self.unit
+        out.unit, out.relative_yaw = self.unit, self.relative_yaw
         return out
 
     def jumps(self) -> np.ndarray:
@@ -285,7 +288,7 @@ def hermite(t: Sequence[float], derivs, orders: Sequence[int] = (4, 4, 4, 2)) ->
 # ------------------------------------------------------------------ shapes
 
 SHAPES = ("circle", "figure8", "helix")
-YAW_MODES = ("fixed", "path")
+YAW_MODES = ("fixed", "current", "path")
 
 
 def _ramp(x):
