@@ -509,7 +509,7 @@ def expected_topics(log: Path) -> dict:
 
     manifest, logs = read_log(log)
     res = analyse(manifest, logs)
-    out = {"/tf": 1}
+    out = {"/tf": 1, "/world/scene": 1}
     for v in logs:
         d = v.data
         for prefix, topic in (("own", "mocap"), ("true", "true"), ("des", "desired"),
@@ -517,6 +517,9 @@ def expected_topics(log: Path) -> dict:
             n = int(np.isfinite(np.stack([d[f"{prefix}_{a}"] for a in "xyz"], 1)).all(1).sum())
             if n:
                 out[f"/{v.name}/{topic}"] = n
+            if prefix == "own":
+                out["/tf"] += n                    # the vehicle's frame at each MOCAP pose
+        out[f"/{v.name}/scene"] = len(v)
         out[f"/{v.name}/status"] = len(v)
         out[f"/{v.name}/events"] = (log / f"{v.name}-events.csv").read_text().count("\n") - 1
         err = reference_error(res, v.name)[1]
@@ -525,6 +528,10 @@ def expected_topics(log: Path) -> dict:
 
 
 def read_mcap(path: Path):
+    """``(counts, first, schemas, summary)``: messages per topic, the first message of
+    each topic as ``(log_time, decoded)``, ``(schema name, schema encoding, message
+    encoding)`` per topic and the file's summary, read with the ``mcap`` library."""
+    from foxdecode import decode
     from mcap.reader import make_reader
 
     counts, first, schemas = {}, {}, {}
@@ -533,13 +540,16 @@ def read_mcap(path: Path):
         for schema, channel, msg in reader.iter_messages(log_time_order=True):
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             schemas[channel.topic] = (schema.name, schema.encoding, channel.message_encoding)
-            first.setdefault(channel.topic, (msg.log_time, json.loads(msg.data)))
+            if channel.topic not in first:
+                first[channel.topic] = (msg.log_time, decode(
+                    schema.name, channel.message_encoding, schema.data, msg.data))
         summary = reader.get_summary()
     return counts, first, schemas, summary
 
 
 def test_mcap_export_reads_back(flight, capsys, tmp_path):
     pytest.importorskip("mcap")
+    pytest.importorskip("google.protobuf")
     _, log = flight
     path = tmp_path / "flight.mcap"
     rc, out, err = run_cli(capsys, log, "--no-plots", "--json", "--mcap", path)
@@ -549,23 +559,36 @@ def test_mcap_export_reads_back(flight, capsys, tmp_path):
     assert counts == want
     assert json.loads(out)["mcap"]["topics"] == want
     assert {c.topic for c in summary.channels.values()} == set(want)
-    assert schemas["/follower/mocap"] == ("foxglove.PoseInFrame", "jsonschema", "json")
+    # The SDK's own schemas (protobuf), ours as JSON with a JSON schema.
+    assert schemas["/follower/scene"] == ("foxglove.SceneUpdate", "protobuf", "protobuf")
+    assert schemas["/world/scene"][0] == "foxglove.SceneUpdate"
+    assert schemas["/follower/mocap"] == ("foxglove.PoseInFrame", "protobuf", "protobuf")
     assert schemas["/follower/events"][0] == "foxglove.Log"
-    assert schemas["/tf"][0] == "foxglove.FrameTransform"
-    assert schemas["/follower/error"][0] == "mavform.TrackingError"
+    assert schemas["/tf"][0] == "foxglove.FrameTransforms"
+    assert schemas["/follower/error"] == ("mavform.TrackingError", "jsonschema", "json")
+    assert schemas["/follower/status"] == ("mavform.Status", "jsonschema", "json")
     # Times and values are the log's.
     _, logs = read_log(log)
     fol = next(v for v in logs if v.name == "follower")
     t_ns, msg = first["/follower/mocap"]
     i = int(np.flatnonzero(np.isfinite(fol["own_x"]))[0])
     assert t_ns == round(fol["t"][i] * 1e9)
-    assert msg["timestamp"] == {"sec": t_ns // 10**9, "nsec": t_ns % 10**9}
-    assert msg["pose"]["position"]["x"] == pytest.approx(fol["own_x"][i])
-    assert msg["frame_id"] == "mocap_ned"
+    assert (msg.timestamp.seconds, msg.timestamp.nanos) == (t_ns // 10**9, t_ns % 10**9)
+    assert msg.pose.position.x == pytest.approx(fol["own_x"][i])
+    assert msg.frame_id == "mocap_ned"
+    t_ns, scene = first["/follower/scene"]
+    body = next(e for e in scene.entities if e.id == "follower")
+    assert body.arrows[0].pose.position.y == pytest.approx(fol["own_y"][i])
+    assert len(body.arrows) == 3 and len(body.cylinders) == 4
+    t_ns, room = first["/world/scene"]
+    assert {e.id for e in room.entities} == {"capture_volume", "geofence"}
+    fence = next(e for e in room.entities if e.id == "geofence")
+    manifest = json.loads((log / "manifest.json").read_text())
+    assert json.loads(fence.metadata[0].value) == manifest["geofence"]["min"]
     t_ns, st = first["/follower/status"]
     assert st["phase"] == fol.text["phase"][0] and st["mocap_lat_s"] == pytest.approx(0.01)
     _, ev = first["/follower/events"]
-    assert ev["message"].startswith("phase: ") and ev["line"] == 2
+    assert ev.message.startswith("phase: ") and ev.line == 2
 
     # `mavform export` writes the same file.
     path2 = tmp_path / "export.mcap"
@@ -573,14 +596,13 @@ def test_mcap_export_reads_back(flight, capsys, tmp_path):
     assert read_mcap(path2)[0] == want
 
 
-def test_mcap_without_the_package_is_one_clear_line(flight, capsys, tmp_path, monkeypatch):
+def test_mcap_without_the_sdk_is_one_clear_line(flight, capsys, tmp_path, monkeypatch):
     _, log = flight
-    monkeypatch.setitem(sys.modules, "mcap", None)
-    monkeypatch.setitem(sys.modules, "mcap.writer", None)
+    monkeypatch.setitem(sys.modules, "foxglove", None)
     rc, out, err = run_cli(capsys, log, "--no-plots", "--mcap", tmp_path / "x.mcap")
-    assert rc == 1 and "pip install mcap" in err and out == ""
+    assert rc == 1 and "pip install foxglove-sdk" in err and out == ""
     assert main(["export", str(log)]) == 1
-    assert "pip install mcap" in capsys.readouterr().err
+    assert "pip install foxglove-sdk" in capsys.readouterr().err
 
 
 def test_pooled_std_and_the_whole_flight_readings():

@@ -58,10 +58,9 @@ def register(sub) -> None:
         sub, "export", func=run_export,
         help="export a flight log to MCAP (open it in Foxglove)",
         description=(
-            "Write one flight as an MCAP file of JSON messages: per vehicle its MOCAP and "
-            "true pose, desired point, setpoint, error, status (phase, mode, latency) and "
-            "events, Foxglove-ready (foxglove.PoseInFrame, foxglove.Log, /tf). Needs the "
-            "optional mcap package (pip install mcap)."))
+            "Write one flight as an MCAP file through the Foxglove SDK, with the live "
+            "view's topics (docs/live.md): per vehicle its 3-D scene, poses, tracking "
+            "error, status (phase, mode, latency) and events; /tf and the room."))
     e.add_argument("-o", "--out", metavar="FILE", help="the .mcap file (default LOG/flight.mcap)")
     _add_logs(e, "+", "flight-log folder (several only with --join)")
 

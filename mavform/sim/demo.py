@@ -189,6 +189,7 @@ def run_demo(opts: DemoOptions, progress: Callable[[float, float], None] | None 
         "faults": [str(s) for s in specs], "signing": key is not None,
         "radio": dataclasses.asdict(radio) if radio is not None else None,
         "integral": opts.integral, "mass_error": opts.mass_error,
+        "geofence": fleet.fence.to_dict(), "capture_volume": fleet.volume.to_dict(),
         "mocap": {"rate_hz": world.cfg.mocap.rate_hz, "latency_s": world.cfg.mocap.latency,
                   "pos_noise_m": world.cfg.mocap.pos_noise},
         "vehicles": [
