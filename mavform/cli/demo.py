@@ -53,6 +53,9 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, metavar="N",
                    help="processes for the co-simulation (default: one per idle CPU, at most "
                         "one per vehicle); the flight is identical whatever N")
+    from mavform.view import live
+
+    live.add_arguments(p, pace=True)
     p.add_argument("--json", action="store_true", help="print only one JSON object on stdout")
 
 
@@ -151,7 +154,21 @@ def run(args) -> int:
         raise CliError(f"--workers must be >= 1, got {args.workers}", 2)
     if args.seeds < 1:
         raise CliError(f"--seeds must be >= 1, got {args.seeds}", 2)
+    observe = view = None
+    if args.live is not None:
+        if args.seeds > 1 or args.budget:
+            raise CliError("--live streams one flight: not with --seeds or --budget", 2)
+        if not args.live_pace >= 0:
+            raise CliError(f"--live-pace must be >= 0, got {args.live_pace}", 2)
+        from mavform.view.live import cosim_observer, open_live
+
+        # The stations' logs are streamed as they are written: one process.
+        opts.workers = 1
     err = Console(stderr=True)
+    if args.live is not None:
+        view = open_live(args, "mavform demo")
+        observe = cosim_observer(view, args.live_pace, folder=args.out)
+        err.print(f"live view on {view.url} (Foxglove: Open connection, Foxglove WebSocket)")
     from mavform.core import jit
     from sitl import fw
 
@@ -184,9 +201,12 @@ def run(args) -> int:
 
                 return _seeds_report(run_seeds(opts, args.seeds, progress=progress), args,
                                      profile)
-            s = run_demo(opts, progress=lambda t, lim: progress(0, t, lim))
+            s = run_demo(opts, progress=lambda t, lim: progress(0, t, lim), observe=observe)
         except OSError as exc:
             raise CliError(f"{exc.filename or args.out}: {exc.strerror}") from None
+        finally:
+            if view is not None:
+                view.close()
     rc = 0 if s["collisions"] == 0 and not s["station_errors"] else 1
     if args.json:
         print(json.dumps(s, default=float))

@@ -55,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--geofence", metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
                    help="a geofence box (NED m) for every vehicle; a breach triggers GF_ACTION "
                         "(GF_MAX_HOR_DIST / GF_MAX_VER_DIST work too, with --param)")
+    from mavform.view import live
+
+    live.add_arguments(p)
     p.add_argument("--json", action="store_true", help="print the exit summary as JSON on stdout")
 
 
@@ -188,6 +191,9 @@ def run(args) -> int:
     from sitl.server import PortInUse, Ports, Server
 
     err = Console(stderr=True)
+    from mavform.view.live import open_live, sitl_frames
+
+    view = open_live(args, "mavform sitl")
     from sitl import fw
 
     # Compile (first run) or load the 1 kHz step now, before the real-time loop.
@@ -220,11 +226,19 @@ def run(args) -> int:
             raise CliError(f"bus {args.bus}: {exc}") from None
         on_frames = _mocap_publisher(bus, lambda t: server.unix_time_of(t),
                                      injector.filter_frame if injector is not None else None)
+    if view is not None:
+        from mavform.station.plans import CAPTURE_VOLUME
+
+        view.room(CAPTURE_VOLUME, None)
+        on_frames = sitl_frames(view, world, lambda t: server.unix_time_of(t), inner=on_frames)
+        err.print(f"live view on {view.url} (Foxglove: Open connection, Foxglove WebSocket)")
     try:
         server = Server(world, ports, speed=args.speed, on_frames=on_frames)
     except PortInUse as exc:
         if bus is not None:
             bus.close()
+        if view is not None:
+            view.close()
         hint = " (another simulator running? pick other ports)" if "in use" in str(exc) else ""
         raise CliError(f"{exc}{hint}") from None
     err.print(f"[bold]mavform sitl[/]: {args.vehicles} vehicle(s), vision {args.vision}, "
@@ -253,6 +267,8 @@ def run(args) -> int:
         server.close()
         if bus is not None:
             bus.close()
+        if view is not None:
+            view.close()
     wall = time.monotonic() - wall0
     summary = world.summary()
     summary.update({"wall_s": wall, "udp": server.stats})
