@@ -95,7 +95,7 @@ def micro(n: int = 20000) -> dict:
 
 
 def live(output: str, duration: float, extra: list[str]) -> dict:
-    from sitlproc import sitl
+    from mavform.testing.sitl import sitl
 
     with sitl(1, speed=1.0) as s:
         cmd = [sys.executable, "-m", "mavform", "companion", "--connect",

@@ -33,7 +33,7 @@ TARGET_DRIFT = 0.001          # fraction of wall time, over 10 minutes (issue 3)
 
 def _free_base(n: int) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-    from sitlproc import _free_block
+    from mavform.testing.sitl import _free_block
 
     return _free_block(n)
 

@@ -4,7 +4,7 @@
     python benchmarks/bench_soak.py --minutes 2     # a shorter soak
     python benchmarks/bench_soak.py --json --out soak-log
 
-Real processes, as users run them: an MQTT broker (tests/broker.py: mosquitto or
+Real processes, as users run them: an MQTT broker (mavform.testing.broker: mosquitto or
 amqtt), ``mavform sitl`` (two MOCAP-only vehicles, MOCAP at 50 Hz on the bus, the API
 link at PX4's ONBOARD rates and the GCS link at the SITL's 50 Hz NORMAL rates, read
 by a listener here), ``mavform leader`` flying the box lap after lap and ``mavform
@@ -38,8 +38,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from broker import Broker
-from sitlproc import _free_block
+from mavform.testing.broker import Broker
+from mavform.testing.sitl import _free_block
 
 GROWTH_TARGET_MB = 5.0
 BOX = ((0.0, 0.0, -1.0), (1.0, 0.0, -1.0), (1.0, 1.0, -1.0), (0.0, 1.0, -1.0),

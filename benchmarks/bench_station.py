@@ -154,10 +154,9 @@ def _free_udp_port() -> int:
 
 def measure(duration: float = 20.0, rate_hz: float = 50.0) -> dict:
     """Run broker, station and fake MOCAP/vehicle for ``duration`` s; the figures."""
-    from broker import Broker
-
     from mavform.bus import MqttBus
     from mavform.core.frames import MocapFrame, RigidBody
+    from mavform.testing.broker import Broker
 
     port = _free_udp_port()
     with Broker() as broker, tempfile.TemporaryDirectory() as tmp:

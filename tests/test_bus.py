@@ -11,7 +11,6 @@ import time
 
 import numpy as np
 import pytest
-from broker import Broker, available_impls, broker_fixture, free_port
 
 from mavform.bus import (
     ALL_KINDS,
@@ -34,6 +33,7 @@ from mavform.bus import (
     parse_mqtt_url,
 )
 from mavform.core.frames import MocapFrame, RigidBody
+from mavform.testing.broker import Broker, available_impls, broker_fixture, free_port
 
 broker = broker_fixture()
 

@@ -19,10 +19,11 @@ import sys
 import threading
 import time
 
-import procs
 import pytest
-from procs import ROOT, Gcs, free_udp_port, python, stop
-from sitlproc import sitl
+
+from mavform.testing import procs
+from mavform.testing.procs import Gcs, free_udp_port, python, stop
+from mavform.testing.sitl import sitl
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
@@ -38,6 +39,8 @@ from mavform.companion.controller import (
 )
 from mavform.core.rotations import euler_from_quat
 from mavform.flight.control import GainSet, LQRController, Reference, design_gains
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository
 
 HOLD = (0.5, -1.0, -1.0)          # vehicle 0 starts at (0.5, -1, 0)
 
@@ -326,9 +329,8 @@ def test_ctrl_c_puts_the_vehicle_in_hold():
 def test_follow_a_vehicle_on_the_bus_then_fleet_land_all():
     """The formation path for stock PX4: the reference is another vehicle's state on
     the bus (+ offset), the output body rates; a fleet land_all lands the vehicle."""
-    from broker import Broker
-
     from mavform.bus import FleetCommand, MqttBus, VehicleState
+    from mavform.testing.broker import Broker
 
     lead_a, lead_b = (1.5, -1.0, -1.0), (1.5, -0.5, -1.0)
     offset = (-1.0, 0.0, 0.0)

@@ -17,11 +17,11 @@ import time
 from pathlib import Path
 
 import pytest
-from broker import Broker
-from procs import Gcs, python, stop, wait_for
-from sitlproc import sitl
 
 from mavform.core.flightlog import read_events_csv, read_log, read_vehicle_csv
+from mavform.testing.broker import Broker
+from mavform.testing.procs import Gcs, python, stop, wait_for
+from mavform.testing.sitl import sitl
 
 COM_OF_LOSS_T = 1.0        # the simulator's default (PX4's)
 KEY = bytes(range(100, 132))

@@ -10,10 +10,10 @@ import socket
 
 import pytest
 from foxdecode import connect, entity, receive
-from procs import finish, free_udp_block, python
 
 from mavform.cli import main
 from mavform.core.flightlog import read_log
+from mavform.testing.procs import finish, free_udp_block, python
 
 pytest.importorskip("websockets")
 pytest.importorskip("google.protobuf")

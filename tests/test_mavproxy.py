@@ -17,8 +17,8 @@ import threading
 import time
 
 import pytest
-from sitlproc import sitl
 
+from mavform.testing.sitl import sitl
 from sitl.params import DEFINITIONS
 
 MAVPROXY = shutil.which("mavproxy.py")

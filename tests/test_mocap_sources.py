@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from broker import broker_fixture, free_port
 
 from mavform.bus import Kind, MqttBus
 from mavform.core.frames import MocapFrame, RigidBody
@@ -30,6 +29,7 @@ from mavform.mocap import (
     read_frame_log,
     to_ned,
 )
+from mavform.testing.broker import broker_fixture, free_port
 
 broker = broker_fixture()
 ROOT = Path(__file__).resolve().parents[1]

@@ -18,8 +18,11 @@ import threading
 import time
 
 import pytest
-from procs import ROOT, Gcs, finish, python, stop
-from sitlproc import sitl
+
+from mavform.testing.procs import Gcs, finish, python, stop
+from mavform.testing.sitl import sitl
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository
 
 pytest.importorskip("mavsdk.asyncio")
 
@@ -125,10 +128,9 @@ def test_follow_leader_two_vehicles():
 def test_mocap_forward_gives_the_vehicle_its_position():
     """MOCAP frames on the bus (MQTT) -> the script -> VISION_POSITION_ESTIMATE: a
     vehicle with no other position source gets the pose; losing MOCAP is reported."""
-    from broker import Broker
-
     from mavform.bus import MqttBus
     from mavform.core.frames import MocapFrame, RigidBody
+    from mavform.testing.broker import Broker
 
     pose = (0.5, -1.0, 0.0)     # where vehicle 0 really stands
     yaw = 0.3
@@ -229,7 +231,7 @@ def test_mocap_only_flight_through_the_forwarder(signed, tmp_path):
     sends it: the simulator publishes its MOCAP on the bus, the forwarder takes body 1
     to the vehicle over the GCS link, takeoff_hover.py flies over the API link. Signed:
     both scripts go through their signing relays (50 Hz vision, commands, telemetry)."""
-    from broker import Broker
+    from mavform.testing.broker import Broker
 
     sign = ()
     if signed:

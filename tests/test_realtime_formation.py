@@ -7,10 +7,10 @@ import subprocess
 import sys
 
 import pytest
-from broker import Broker
-from sitlproc import sitl
 
 from mavform.analysis.metrics import analyse_folder
+from mavform.testing.broker import Broker
+from mavform.testing.sitl import sitl
 
 
 def station(role, port, broker, log, *extra):

@@ -19,9 +19,9 @@ import time
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
-from sitlproc import sitl
 
 from mavform import link as ml
+from mavform.testing.sitl import sitl
 from sitl.world import World, WorldConfig
 
 KEY = bytes(range(32))

@@ -19,11 +19,11 @@ import time
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as M
-from sitlproc import _free_block, sitl
 from test_sitl_pymavlink import Link, Stream
 from test_world import LAND, LOITER, OFFBOARD, Rig, vision_stream
 
 from mavform.core.model import QuadParams
+from mavform.testing.sitl import _free_block, sitl
 from sitl.autopilot import ned_to_geodetic
 from sitl.world import default_starts
 

@@ -4,7 +4,8 @@ import asyncio
 import math
 
 import pytest
-from sitlproc import sitl
+
+from mavform.testing.sitl import sitl
 
 mavsdk = pytest.importorskip("mavsdk.asyncio")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402

@@ -15,10 +15,11 @@ import threading
 import time
 
 import pytest
-from procs import MavListener
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
-from sitlproc import sitl
+
+from mavform.testing.procs import MavListener
+from mavform.testing.sitl import sitl
 
 NAN = math.nan
 SPEED = 4.0

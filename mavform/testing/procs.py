@@ -1,4 +1,4 @@
-"""Real processes and MAVLink listeners for end-to-end tests, shared by the test files.
+"""Real processes and MAVLink listeners for end-to-end tests (mavform's and its users').
 
 * :func:`spawn` starts a command (unbuffered Python, pipes, text), :func:`finish`
   waits for it (killing it and failing the test after a timeout), :func:`stop` ends
@@ -24,14 +24,24 @@ import time
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+#: The folder holding the ``mavform`` and ``sitl`` packages this process imported; child
+#: processes get it first on PYTHONPATH, so they run the same code from any folder.
+PACKAGES = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 # ----------------------------------------------------------------- processes
-def spawn(cmd, cwd: str | None = ROOT, **kw) -> subprocess.Popen:
+def child_env(**extra: str) -> dict:
+    """This process's environment for a child: Python unbuffered, :data:`PACKAGES` first
+    on PYTHONPATH, plus ``extra``."""
+    path = os.environ.get("PYTHONPATH", "")
+    return {**os.environ, "PYTHONUNBUFFERED": "1",
+            "PYTHONPATH": PACKAGES + (os.pathsep + path if path else ""), **extra}
+
+
+def spawn(cmd, cwd: str | None = None, **kw) -> subprocess.Popen:
     """``cmd`` as a child process with stdout/stderr pipes (text), Python unbuffered."""
     return subprocess.Popen(list(cmd), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=cwd, env={**os.environ, "PYTHONUNBUFFERED": "1"}, **kw)
+                            cwd=cwd, env=child_env(), **kw)
 
 
 def python(*args: str, **kw) -> subprocess.Popen:
@@ -86,6 +96,13 @@ def wait_for(pred, timeout: float, step: float = 0.05):
 
 
 # --------------------------------------------------------------------- ports
+def free_tcp_port() -> int:
+    """A TCP port free on 127.0.0.1 right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sk:
+        sk.bind(("127.0.0.1", 0))
+        return sk.getsockname()[1]
+
+
 def free_udp_port() -> int:
     """A UDP port free on 127.0.0.1 right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sk:

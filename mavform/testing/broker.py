@@ -10,11 +10,11 @@ The broker runs as a subprocess listening on 127.0.0.1 only, on a free port::
 
 or as a pytest fixture::
 
-    from tests.broker import broker_fixture
+    from mavform.testing.broker import broker_fixture
     broker = broker_fixture()                 # function-scoped fixture "broker"
     mqtt_server = broker_fixture("module")    # one broker for a module
 
-This is a plain helper module, not a conftest.
+A plain helper module (the pytest plugin, :mod:`mavform.testing.plugin`, uses it).
 """
 
 from __future__ import annotations
@@ -29,14 +29,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from mavform.testing.procs import free_tcp_port as free_port  # noqa: F401 (re-exported)
+
 HOST = "127.0.0.1"
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((HOST, 0))
-        return s.getsockname()[1]
 
 
 def mosquitto_path() -> str | None:
