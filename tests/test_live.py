@@ -145,3 +145,41 @@ def test_live_default_binds_loopback_only():
     assert parse_address(":9000") == ("127.0.0.1", 9000)
     assert parse_address("0.0.0.0:9001") == ("0.0.0.0", 9001)
 
+
+
+async def test_a_station_streams_what_it_knows(tmp_path):
+    """``mavform follower --live``: its own vehicle (the rows of its flight log) and the
+    other body from MOCAP (the leader's, ``/body1/scene``), at the station's 50 Hz."""
+    import asyncio
+
+    from mavform.core.flightlog import read_log
+    from mavform.testing import formation
+
+    port = free_tcp_port()
+    got: dict[str, list] = {"/follower/scene": [], "/body1/scene": []}
+    with formation(log=tmp_path / "flight", start=False) as f:
+        f.start_station("follower", "follower", 2, "--live", f"127.0.0.1:{port}")
+        ws = await connect(f"ws://127.0.0.1:{port}")
+        try:
+            await asyncio.wait_for(receive(ws, set(got), lambda topic, ns, wall, msg:
+                                           got[topic].append((ns, wall, msg)), timeout=3), 10)
+        finally:
+            await ws.close()
+    rates = {t: rate([w for _, w, _ in m]) for t, m in got.items()}
+    print(f"\nstation live rates (Hz, wall clock): {rates}")
+    assert min(rates.values()) >= 10.0, rates
+    lead = entity(got["/body1/scene"][-1][2], "body1").arrows[0].pose.position
+    assert (lead.x, lead.y) == pytest.approx((0.5, 0.5), abs=0.05)       # the leader's start
+    _, logs = read_log(tmp_path / "flight")
+    fol = logs[0]
+    row_of = {round(t * 1e6): i for i, t in enumerate(fol["t"])}
+    matched = 0
+    for ns, _, upd in got["/follower/scene"]:
+        i = row_of.get(round(ns / 1e3))
+        if i is None:
+            continue                              # not yet flushed when the station stopped
+        p = entity(upd, "follower").arrows[0].pose.position
+        assert (p.x, p.y, p.z) == pytest.approx((fol["own_x"][i], fol["own_y"][i],
+                                                 fol["own_z"][i]), abs=2e-6)
+        matched += 1
+    assert matched > 0.8 * len(got["/follower/scene"])

@@ -86,6 +86,9 @@ def add_arguments(p: argparse.ArgumentParser, role: str) -> None:
     p.add_argument("--quiet", action="store_true",
                    help="no live status on the terminal (failsafes are still printed)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at exit")
+    from mavform.view import live
+
+    live.add_arguments(p)
     if role == "leader":
         p.add_argument("--plan", default="box", help="hover, box or a plan file (TOML)")
         return
@@ -221,7 +224,19 @@ class _StationLoop:
             "name": cfg.name, "role": cfg.role, "sysid": cfg.sysid, "body": cfg.own_body,
             "leader": cfg.leader_name, "offset": list(cfg.offset), "offset_frame": cfg.offset_frame,
             "csv": f"{cfg.name}.csv", "events": f"{cfg.name}-events.csv"}]})
+        from mavform.view.live import open_live, station_bodies
+
+        # --live: the station streams what it knows (its vehicle, the other bodies).
+        self.view = open_live(args, f"mavform {cfg.role} {cfg.name}")
+        if self.view is not None:
+            self.view.room(None, cfg.geofence)
+            self.log = self.view.tee(cfg.name, self.log, kind="formation" if
+                                     cfg.role == "follower" else "tracking")
         self.gs = GroundStation(cfg, conn.mav, log=self.log)
+        if self.view is not None:
+            self.log.also = station_bodies(self.gs)
+            err.print(f"live view on {self.view.url} (Foxglove: Open connection, "
+                      "Foxglove WebSocket)")
         self.orders = CommandTracker()
         self.shown = 0                    # events already printed
         self.cycles = self.late = 0
@@ -266,6 +281,8 @@ class _StationLoop:
             self.log.close()
             self.bus.close()
             self.conn.close()
+            if self.view is not None:
+                self.view.close()
         return rc
 
     def _mavlink_in(self, now: float) -> None:

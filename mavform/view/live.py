@@ -204,6 +204,23 @@ def cosim_observer(view: LiveView, pace: float, folder=None):
     return observe
 
 
+def station_bodies(gs, timeout: float | None = None, name: str = "body{}"):
+    """``also(t)`` for :meth:`LiveView.tee` of a ground station ``gs``: the other rigid
+    bodies it tracks from MOCAP (named ``body<id>``, grey when stale), each row."""
+    timeout = gs.cfg.other_timeout if timeout is None else timeout
+
+    def also(t):
+        out = []
+        for bid, tr in gs.others.items():
+            if all(math.isfinite(c) for c in tr.pos):
+                out.append(Sample(t=t, name=name.format(bid), pos=tuple(tr.pos),
+                                  q=tuple(tr.quat), tracked=tr.fresh(t, timeout),
+                                  label="MOCAP"))
+        return out
+
+    return also
+
+
 def sitl_frames(view: LiveView, world, clock: Callable[[float], float],
                 inner: Callable | None = None, name: str = "vehicle{}"):
     """An ``on_frames`` callback for :class:`sitl.server.Server`: at each MOCAP frame
