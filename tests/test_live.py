@@ -183,3 +183,39 @@ async def test_a_station_streams_what_it_knows(tmp_path):
                                                  fol["own_z"][i]), abs=2e-6)
         matched += 1
     assert matched > 0.8 * len(got["/follower/scene"])
+
+
+def test_the_shipped_layout_shows_the_topics_we_publish():
+    """examples/foxglove-layout.json is the SDK-built layout of the paper's pair, and every
+    topic and field it shows is one the builder publishes."""
+    import dataclasses
+    import json
+    from pathlib import Path
+
+    from mavform.view.layout import layout_json
+    from mavform.view.scene import VEHICLE_TOPICS, WORLD_SCENE, Status, TrackingError
+
+    path = Path(__file__).resolve().parent.parent / "examples" / "foxglove-layout.json"
+    assert path.read_text() == layout_json(("leader", "follower"))
+    d = json.loads(path.read_text())
+    panels = {}
+
+    def walk(c):
+        if c.get("type") == "split":
+            for it in c["items"]:
+                walk(it["content"])
+        else:
+            panels[c["panelType"]] = c["config"]
+
+    walk(d["content"])
+    assert set(panels) == {"ThreeDee", "Plot", "StateTransitions", "Log"}
+    assert set(panels["ThreeDee"]["topics"]) == {WORLD_SCENE, "/leader/scene", "/follower/scene"}
+    fields = {"error": {f.name for f in dataclasses.fields(TrackingError)},
+              "status": {f.name for f in dataclasses.fields(Status)}}
+    paths = [s["value"] for s in panels["Plot"]["paths"]]
+    assert "/follower/error.norm" in paths
+    for cfg in (panels["Plot"], panels["StateTransitions"]):
+        for s in cfg["paths"]:
+            topic, _, fld = s["value"].partition(".")
+            _, vehicle, kind = topic.split("/")
+            assert kind in VEHICLE_TOPICS and fld in fields[kind], s["value"]

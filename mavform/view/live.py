@@ -225,7 +225,7 @@ def sitl_frames(view: LiveView, world, clock: Callable[[float], float],
                 inner: Callable | None = None, name: str = "vehicle{}"):
     """An ``on_frames`` callback for :class:`sitl.server.Server`: at each MOCAP frame
     every vehicle's true pose (named ``vehicle<sysid>``, label its mode), and the
-    simulator's new events as logs; ``clock`` maps simulated to UNIX seconds;
+    simulator's new events (crashes) as logs; ``clock`` maps simulated to UNIX seconds;
     ``inner`` (e.g. the bus publisher) gets the frames first."""
     seen = [0]
 
@@ -239,7 +239,8 @@ def sitl_frames(view: LiveView, world, clock: Callable[[float], float],
             view.sample(Sample(t=t, name=name.format(v.sysid),
                                pos=tuple(float(c) for c in v.quad.pos), q=q, label=label))
         for te, sysid, _, text in world.events[seen[0]:]:
-            view.event(name.format(sysid), clock(te), "vehicle", text)
+            view.event(name.format(sysid), clock(te),
+                       "crash" if text.startswith("Crash") else "vehicle", text)
         seen[0] = len(world.events)
 
     return on_frames
