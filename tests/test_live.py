@@ -79,8 +79,8 @@ async def test_sitl_streams_every_vehicle(tmp_path):
     base = free_udp_block(4)
     proc = python("-m", "mavform", "sitl", "-n", "2", "--duration", "3", "--no-gcs",
                   "--api-port", str(base), "--api-local-port", str(base + 2),
-                  "--live", f"127.0.0.1:{port}")
-    got: dict[str, list] = {"/vehicle1/scene": [], "/vehicle2/scene": []}
+                  "--geofence=-2,-2,-3,3,3,0", "--live", f"127.0.0.1:{port}")
+    got: dict[str, list] = {"/vehicle1/scene": [], "/vehicle2/scene": [], "/world/scene": []}
     try:
         ws = await connect(f"ws://127.0.0.1:{port}")
         await receive(ws, set(got), lambda topic, ns, wall, msg: got[topic].append((wall, msg)),
@@ -88,6 +88,8 @@ async def test_sitl_streams_every_vehicle(tmp_path):
     finally:
         rc, _, e = finish(proc, timeout=60)
     assert rc == 0, e[-2000:]
+    room = got.pop("/world/scene")
+    assert room and [e.id for e in room[-1][1].entities] == ["geofence"]
     for topic, msgs in got.items():
         assert len(msgs) > 20 and rate([w for w, _ in msgs]) >= 10.0, (topic, len(msgs))
         name = topic.split("/")[1]

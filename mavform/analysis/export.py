@@ -3,9 +3,10 @@
 One flight becomes one ``.mcap`` file whose topics are the live view's (the messages
 are built by :mod:`mavform.view.scene`, the one builder of both; topics listed there
 and in ``docs/live.md``): per vehicle its scene, poses, tracking error, status and
-events, plus ``/tf`` and the room (``/world/scene``) once at the first sample. Message
-times are the log's ``t`` (s, as nanoseconds: simulator logs start near 0, i.e. 1970
-in Foxglove's clock; real flights carry UNIX time). The tracking error is the
+events, plus ``/tf`` and the room (``/world/scene``: the manifest's capture volume and
+geofence) once at the first sample. Message times are the log's ``t`` (s, as
+nanoseconds: simulator logs start near 0, i.e. 1970 in Foxglove's clock; real flights
+carry UNIX time). The tracking error is the
 analysis's (:func:`mavform.analysis.metrics.reference_error`: leader + offset for a
 follower, the own desired point for a leader).
 """
@@ -33,20 +34,21 @@ def _need_mcap():
 
 
 def room(manifest: dict):
-    """``(capture volume, geofence)`` of a flight: the manifest's (``capture_volume`` /
-    ``geofence``: ``{"min": [x, y, z], "max": [...]}``), else mavform's defaults."""
-    from mavform.station.plans import CAPTURE_VOLUME, DEFAULT_GEOFENCE, Box
+    """``(capture volume, geofence)`` of a flight from its manifest (``capture_volume`` /
+    ``geofence``: ``{"min": [x, y, z], "max": [...]}``, NED m); None where it has none
+    or a malformed one (nothing is drawn rather than a box the flight did not use)."""
+    from mavform.station.plans import Box
 
-    def box(key, default):
+    def box(key):
         d = manifest.get(key)
         if isinstance(d, dict) and "min" in d and "max" in d:
             try:
                 return Box(tuple(d["min"]), tuple(d["max"]))
             except (TypeError, ValueError):
-                return default
-        return default
+                return None
+        return None
 
-    return box("capture_volume", CAPTURE_VOLUME), box("geofence", DEFAULT_GEOFENCE)
+    return box("capture_volume"), box("geofence")
 
 
 def _rows(vl: VehicleLog):

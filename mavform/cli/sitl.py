@@ -227,9 +227,10 @@ def run(args) -> int:
         on_frames = _mocap_publisher(bus, lambda t: server.unix_time_of(t),
                                      injector.filter_frame if injector is not None else None)
     if view is not None:
-        from mavform.station.plans import CAPTURE_VOLUME
+        if args.fence is not None:
+            from mavform.station.plans import Box
 
-        view.room(CAPTURE_VOLUME, None)
+            view.room(None, Box(*zip(*args.fence)))
         on_frames = sitl_frames(view, world, lambda t: server.unix_time_of(t), inner=on_frames)
         err.print(f"live view on {view.url} (Foxglove: Open connection, Foxglove WebSocket)")
     try:

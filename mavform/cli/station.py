@@ -223,7 +223,8 @@ class _StationLoop:
         write_manifest(self.folder, {"source": "real", "vehicles": [{
             "name": cfg.name, "role": cfg.role, "sysid": cfg.sysid, "body": cfg.own_body,
             "leader": cfg.leader_name, "offset": list(cfg.offset), "offset_frame": cfg.offset_frame,
-            "csv": f"{cfg.name}.csv", "events": f"{cfg.name}-events.csv"}]})
+            "csv": f"{cfg.name}.csv", "events": f"{cfg.name}-events.csv"}],
+            **({"geofence": cfg.geofence.to_dict()} if cfg.geofence is not None else {})})
         from mavform.view.live import open_live, station_bodies
 
         # --live: the station streams what it knows (its vehicle, the other bodies).

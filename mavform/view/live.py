@@ -151,7 +151,15 @@ class _TeeLog:
             self.log.event(t, kind, text)
         self.view.event(self.name, t, kind, text)
 
-    def __getattr__(self, attr):           # flush, close, rows, path, ...
+    def flush(self) -> None:
+        if self.log is not None:
+            self.log.flush()
+
+    def close(self) -> None:
+        if self.log is not None:
+            self.log.close()
+
+    def __getattr__(self, attr):           # rows, path, ... of the real writer
         return getattr(self.log, attr)
 
 
