@@ -53,6 +53,7 @@ def test_the_docs_example_passes_in_a_fresh_project(pytester):
 
 @pytest.mark.timeout(60)
 def test_a_failing_test_carries_the_simulators_output(pytester):
+    """Also: options are checked, and the formation fixture's parts are up."""
     pytester.makepyfile(test_fails='''
 import pytest
 
@@ -66,10 +67,17 @@ def test_fails(mavform_sitl):
 @pytest.mark.mavform(vehicle=3)
 def test_typo(mavform_sitl):
     pass
+
+@pytest.mark.mavform(start=False)
+def test_formation_parts(mavform_formation):
+    f = mavform_formation
+    assert f.broker.url.startswith("mqtt://127.0.0.1:") and f.broker.running
+    assert len(f.sim.vehicles) == 2 and f.stations == {}
+    assert "vision external" in f.sim.log()
 ''')
     res = pytester.runpytest_subprocess(*plugin_args(), "-p", "no:cacheprovider", timeout=50)
     out = res.stdout.str()
-    res.assert_outcomes(failed=1, errors=1)
+    res.assert_outcomes(passed=1, failed=1, errors=1)
     assert "on purpose" in out
     assert "mavform sitl output" in out and "mavform sitl: 2 vehicle(s), vision external" in out
     assert "unknown option(s) ['vehicle']" in out
