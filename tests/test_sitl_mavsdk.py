@@ -4,7 +4,8 @@ import asyncio
 import math
 
 import pytest
-from sitlproc import sitl
+
+from mavform.testing.sitl import sitl
 
 pytestmark = pytest.mark.realtime       # wall-clock processes: one at a time (conftest)
 
