@@ -34,8 +34,7 @@ from sitl.fw.physics import AIRFRAME
 from sitl.fw.state import NOISE_WIDTH
 
 NAN = float("nan")
-#: Time tolerance (s) for schedule and latency comparisons (float round-off of t).
-T_EPS = 1e-9
+T_EPS = fsense.T_EPS
 #: The paper's capture volume: x, y in [-1.5, 2.5] m, z in [-3, 0] m (NED).
 PAPER_VOLUME = ((-1.5, 2.5), (-1.5, 2.5), (-3.0, 0.0))
 

@@ -20,7 +20,7 @@ from sitl.api import Severity
 from sitl.autopilot import Autopilot
 from sitl.commander.vehicle import Vehicle, VehicleConfig, step_vehicles
 from sitl.fw.state import Fleet
-from sitl.sensors import MocapImperfections, MocapSystem
+from sitl.sensors import PAPER_VOLUME, MocapImperfections, MocapSystem
 
 #: Rotor-disc radius of the paper's airframe class (8" props on 0.1725 m arms), m.
 VEHICLE_RADIUS = 0.1725 + 0.1016
@@ -66,8 +66,6 @@ def pair_candidates(af, iu, min_separation: float, lim: float) -> list[tuple[int
     return list(zip(i_[idx].tolist(), j_[idx].tolist()))
 
 
-#: MOCAP capture volume of PAPER.md (x, y, z ranges, NED m).
-PAPER_VOLUME = ((-1.5, 2.5), (-1.5, 2.5), (-3.0, 0.0))
 
 
 def default_starts(n: int) -> list[tuple[float, float, float]]:

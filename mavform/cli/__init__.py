@@ -4,7 +4,7 @@ Each sub-command lives in its own module that provides ``register(subparsers)``,
 which makes its parser with :func:`add_command` (giving the ``func`` that runs it).
 Options several sub-commands share are declared here once (``add_seed``,
 ``add_duration``, ``add_inject``, ``add_signing_key``), each with the check of its
-value (``check_duration``, ``parse_faults``, ``signing_key``). Errors the user can
+value (an argparse type, ``parse_faults``, ``signing_key``). Errors the user can
 fix (bad flags, bad files, unreachable peers) are raised as :class:`CliError` or
 ``ValueError`` and printed as one line, with a non-zero exit and no traceback.
 """
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
 
 from mavform import __version__
@@ -59,9 +60,29 @@ def ints(text: str) -> list[int]:
 # -- here; the help a command passes says what the option does there.
 
 
+def _seed(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0 (numpy seeds are), got {n}")
+    return n
+
+
+def _seconds(text: str) -> float:
+    try:
+        s = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not 0 < s < math.inf:
+        raise argparse.ArgumentTypeError(f"must be a finite number of seconds > 0, got {text}")
+    return s
+
+
 def add_seed(p: argparse.ArgumentParser) -> None:
-    """``--seed N``: the simulator's noise."""
-    p.add_argument("--seed", type=int, default=0, help="seed of every noise source")
+    """``--seed N``: the simulator's noise (N >= 0, refused otherwise by argparse)."""
+    p.add_argument("--seed", type=_seed, default=0, help="seed of every noise source")
 
 
 def add_profile(p: argparse.ArgumentParser, default: str = "ideal") -> None:
@@ -85,13 +106,8 @@ def world_profile(name):
 
 
 def add_duration(p: argparse.ArgumentParser, help: str) -> None:
-    """``--duration S``, none by default; :func:`check_duration` refuses S <= 0."""
-    p.add_argument("--duration", type=float, metavar="S", help=help)
-
-
-def check_duration(seconds: float | None) -> None:
-    if seconds is not None and not seconds > 0:
-        raise CliError(f"--duration must be > 0 s, got {seconds}", 2)
+    """``--duration S``, none by default; argparse refuses S <= 0, NaN and inf."""
+    p.add_argument("--duration", type=_seconds, metavar="S", help=help)
 
 
 def add_inject(p: argparse.ArgumentParser, help: str) -> None:

@@ -143,7 +143,6 @@ def run(args) -> int:
 
     from mavform.sim.demo import DemoOptions, run_demo
 
-    cli.check_duration(args.duration)
     cli.parse_faults(args.inject)            # refused here; run_demo parses them again
     key = cli.signing_key(args.signing_key)
     profile = cli.world_profile(args.profile)

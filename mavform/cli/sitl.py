@@ -102,7 +102,6 @@ def check_args(args) -> dict:
         raise CliError(f"--vehicles must be in 1..250, got {args.vehicles}", 2)
     if not 0 < args.speed < math.inf:
         raise CliError(f"--speed must be a finite number > 0, got {args.speed}", 2)
-    cli.check_duration(args.duration)
     if not -0.5 < args.mass_error < 1.0:
         raise CliError(f"--mass-error must be in (-0.5, 1), got {args.mass_error}", 2)
     args.world = cli.world_profile(getattr(args, "profile", None))

@@ -84,6 +84,7 @@ import numpy as np
 from mavform.bus import InProcessBus
 from mavform.sim.cosim import CoSim, Trace
 from sitl.commander.vehicle import step_vehicles
+from sitl.fw.sense import T_EPS
 from sitl.fw.state import Fleet
 from sitl.world import NUMPY_PAIRS, pair_candidates, tick_before
 
@@ -101,8 +102,6 @@ SPIN_S = 50e-6
 #: vehicles (50 per worker) 6.3 s per 2 simulated seconds without, 8.1 s with.
 SHARED_MEMORY = True
 SPIN_BOARD_S = 500e-6
-#: Time tolerance of the MOCAP schedule (as sitl.sensors.T_EPS).
-T_EPS = 1e-9
 _PROTO = pickle.HIGHEST_PROTOCOL
 
 #: The commander's state outside the fleet arrays, reported back from the shards.

@@ -26,6 +26,8 @@ JIT = ("vibration", "imu_sample", "sensor_capture", "sensor_tick", "sensor_relea
 #: :data:`sitl.fw.disturb.DRAWS`).
 DRAWS_PER_TICK = 19 + disturb.DRAWS
 PEND = 8                  # captured samples awaiting release
+#: Time tolerance (s) of schedule and latency comparisons (float round-off of t): the
+#: one of the simulator (the MOCAP schedule, the parallel shards' capture instants).
 T_EPS = 1e-9
 
 V3 = ("f8", 3)
