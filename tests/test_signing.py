@@ -434,3 +434,19 @@ def test_actuator_setpoints_only_when_signed(key, reaches):
     v = r.w.vehicles[0]
     assert bool(v.fleet.cmd["has_act"][v.row]) is reaches
     assert r.ap.signing_refused == (0 if reaches else 1)
+
+
+def test_a_mavlink1_frame_is_refused_as_unsigned_naming_its_message_and_sender():
+    """MAVLink 1 has no signature: with signing on it is refused, and the text names the
+    v1 header's message id and sender (not bytes read at MAVLink 2's offsets)."""
+    from pymavlink.dialects.v10 import common as M1
+
+    r = Rig()
+    r.run(0.5)
+    enc = M1.MAVLink(None, srcSystem=247, srcComponent=190)
+    r.w.deliver(0, "api", M1.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+                .pack(enc), ("127.0.0.1", 14540))
+    r.run(0.1)
+    assert not r.w.vehicles[0].armed and r.ap.signing_refused == 1
+    said = [t for t in r.texts() if REFUSED_UNSIGNED in t]
+    assert said == ["Signing: unsigned msg 76 from 247 refused"], r.texts()

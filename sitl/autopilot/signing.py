@@ -58,8 +58,14 @@ class Signing:
         self.signing_refused += 1
         buf = m.data
         signed = len(buf) > 13 and buf[0] == 0xFD and bool(buf[2] & 1)
-        msg_id = (buf[7] | (buf[8] << 8) | (buf[9] << 16)) if len(buf) >= 10 else -1
-        src = buf[5] if len(buf) >= 10 else 0
+        # The header's layout (MAVLink 2: magic len incompat compat seq sys comp id[3];
+        # MAVLink 1: magic len seq sys comp id): a v1 frame is refused as unsigned.
+        if len(buf) >= 10 and buf[0] == 0xFD:
+            msg_id, src = buf[7] | (buf[8] << 8) | (buf[9] << 16), buf[5]
+        elif len(buf) >= 6 and buf[0] == 0xFE:
+            msg_id, src = buf[5], buf[3]
+        else:
+            msg_id, src = -1, 0
         if signed and saved is not None:
             undo_stream_timestamp(L.mav.signing, buf, saved)
         # Short texts (<= 50 characters: one STATUSTEXT, as QGC shows it).
