@@ -25,7 +25,7 @@ from mavform.testing import procs
 from mavform.testing.procs import Gcs, free_udp_port, python, stop
 from mavform.testing.sitl import sitl
 
-pytestmark = pytest.mark.realtime       # wall-clock processes: one at a time (conftest)
+pytestmark = pytest.mark.exclusive      # a 1 kHz loop in wall time: nothing beside it (conftest)
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil

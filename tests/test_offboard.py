@@ -192,6 +192,7 @@ def test_mocap_forward_gives_the_vehicle_its_position():
 
 
 @pytest.mark.timeout(120)
+@pytest.mark.exclusive      # the companion's 1 kHz loop
 def test_companion_lqr_flies_then_lands_and_ctrl_c_lands():
     """MAVSDK takes off, hands the link to the 1 kHz companion (rates, speed 1: a real
     1 kHz loop), which holds, then lands. A second run is interrupted in phase 2."""
@@ -339,6 +340,7 @@ def test_signed_script_with_another_key_says_why(tmp_path):
 
 
 @pytest.mark.timeout(90)
+@pytest.mark.exclusive      # the companion's 1 kHz loop
 def test_companion_lqr_signed_hands_the_link_over(tmp_path, output="rates"):
     """Phase 1 through the signing relay (MAVSDK), then the relay stops and the
     companion opens the same port and signs itself: signed SET_ATTITUDE_TARGET (MAVLink

@@ -18,7 +18,7 @@ import pytest
 from mavform.core.clock import Clock, RealClock, SimClock
 from mavform.core.rt import LoopStats, RealTimeLoop
 
-pytestmark = pytest.mark.realtime       # wall-clock processes: one at a time (conftest)
+pytestmark = pytest.mark.exclusive      # a 1 kHz loop in wall time: nothing beside it (conftest)
 
 
 class ScriptedClock(Clock):
