@@ -129,7 +129,8 @@ class Effects:
     rotors over the floor when landed); kf_scale, km_scale, tau_scale : per motor;
     speed_noise : rad/s on each rotor's command; battery_sag : thrust falls with the
     pack's voltage; com : centre-of-mass offset (body FRD, m); wind : steady (NED,
-    m/s); turbulence : :class:`Turbulence` or None.
+    m/s); turbulence : :class:`Turbulence` or None; downwash : this airframe feels the
+    jets of the vehicles above it (:func:`sitl.fw.physics.downwash`).
     """
 
     rotor_drag: tuple = (0.0, 0.0)
@@ -146,6 +147,7 @@ class Effects:
     com: tuple = (0.0, 0.0, 0.0)
     wind: tuple = (0.0, 0.0, 0.0)
     turbulence: Turbulence | None = None
+    downwash: bool = False
 
     def apply(self, fleet, row: int, dt: float = 0.001) -> None:
         """Write these effects into vehicle ``row`` of ``fleet`` (its airframe and
@@ -161,6 +163,7 @@ class Effects:
         a["kf_scale"], a["km_scale"], a["tau_scale"] = self.kf_scale, self.km_scale, self.tau_scale
         a["com"] = self.com
         a["wind"] = self.wind
+        a["wash_on"], a["wash"] = int(self.downwash), 0.0
         a["lag_dt"] = math.nan                      # the motors' lags again, per motor
         t = fleet.turb[row]
         t["motor_noise"] = self.speed_noise
@@ -185,7 +188,8 @@ class Effects:
 SCHEMA = {
     "airframe": {"rotor_drag": ((0.0, 0.0), "v2"), "parasitic_drag": ((0.0, 0.0, 0.0), "v3"),
                  "linear_drag": (0.0, "f"), "ground_effect": (False, "b"),
-                 "rotor_radius": (0.1, "f"), "gear_height": (0.05, "f")},
+                 "rotor_radius": (0.1, "f"), "gear_height": (0.05, "f"),
+                 "downwash": (False, "b")},
     "wind": {"steady": ((0.0, 0.0, 0.0), "w3"), "turbulence": ((0.0, 0.0, 0.0), "v3"),
              "scale": ((1.5, 1.5, 1.5), "v3"), "speed": (1.0, "f"), "w20": (0.0, "f"),
              "altitude": (1.0, "f"), "heading_deg": (0.0, "w")},
@@ -209,6 +213,7 @@ SCHEMA = {
 EFFECTS = {
     "drag": [("airframe", k) for k in ("rotor_drag", "parasitic_drag", "linear_drag")],
     "ground effect": [("airframe", k) for k in ("ground_effect", "rotor_radius", "gear_height")],
+    "downwash": [("airframe", k) for k in ("downwash", "rotor_radius")],
     # The air acts on the airframe only through its drag: the wind comes with it.
     "wind and turbulence": [("wind", k) for k in SCHEMA["wind"]] + [
         ("airframe", k) for k in ("rotor_drag", "parasitic_drag", "linear_drag")],
@@ -282,7 +287,8 @@ class Profile:
             linear_drag=g("airframe", "linear_drag"), ground_effect=g("airframe", "ground_effect"),
             rotor_radius=g("airframe", "rotor_radius"), gear_height=g("airframe", "gear_height"),
             kf_scale=kf, km_scale=km, tau_scale=tau, speed_noise=g("motors", "speed_noise"),
-            battery_sag=g("motors", "battery_sag"), com=com, wind=steady, turbulence=turb)
+            battery_sag=g("motors", "battery_sag"), com=com, wind=steady, turbulence=turb,
+            downwash=g("airframe", "downwash"))
         true = model
         if dm or dj:
             true = model.with_(m=model.m * (1 + dm), J1=model.J1 * (1 + dj),

@@ -19,6 +19,7 @@ from mavform.core.frames import MocapFrame
 from sitl.api import Severity
 from sitl.autopilot import Autopilot
 from sitl.commander.vehicle import Vehicle, VehicleConfig, step_vehicles
+from sitl.fw.physics import downwash
 from sitl.fw.state import Fleet
 from sitl.sensors import PAPER_VOLUME, MocapImperfections, MocapSystem
 
@@ -151,6 +152,7 @@ class World:
         self.min_separation = math.inf
         self._contact_every = 10
         self._iu = None
+        self._wash = bool((self.fleet.af["wash_on"] != 0).any())
 
     # ----------------------------------------------------------------- links
     def deliver(self, index: int, link: str, data: bytes, sender=None) -> None:
@@ -178,13 +180,23 @@ class World:
         step_vehicles(self.vehicles, k, self.rows)
         m = self.mocap
         if self.t >= m.next_event() - QUIET_EPS:      # else its step would do nothing
-            frames = m.step(self.t)
+            if m.schedule(self.t):
+                m.capture_frame(self.t)
+                self.capture_coupling()
+            frames = m.release(self.t)
             if frames:
                 self.frames.extend(frames)
         if self.ticks % self._contact_every == 0:
             self._contacts()
         if self.autopilots and self.ticks % self.cfg.telemetry_every == 0:
             self.poll_links()
+
+    def capture_coupling(self) -> None:
+        """What couples vehicles through the air, from the poses of a MOCAP capture
+        instant (the parallel shards have every vehicle's pose then): the downwash
+        (:func:`sitl.fw.physics.downwash`), held until the next capture."""
+        if self._wash:
+            downwash(self.fleet.af)
 
     def quiet_ticks(self, limit: int) -> int:
         """How many of the next ticks (at most ``limit``) :meth:`step` would spend on the

@@ -440,3 +440,73 @@ def test_imu_vibration_is_a_line_at_the_rotor_speed():
     assert imu.record["vib_on"] == 1
     quiet = Imu(np.random.default_rng(1), array=np.zeros(1, imu.record.dtype), row=0)
     assert quiet.record["vib_on"] == 0
+
+
+# ------------------------------------------------------------------------ downwash
+def _wash_fleet(poses, thrust=P.hover_thrust, on=(True, True, True)):
+    f = Fleet(len(poses))
+    for i, p in enumerate(poses):
+        q = Quad(P, array=f.af, row=i)
+        Effects(downwash=on[i]).apply(f, i)
+        q.set_hover(p)
+        f.af["thrust"][i] = thrust
+    return f
+
+
+@pytest.mark.parametrize("dz, r", [(0.5, 0.0), (1.0, 0.0), (1.8, 0.0), (1.0, 0.3), (0.1, 0.0)])
+def test_downwash_is_the_momentum_theory_jet(dz, r):
+    """The force on a vehicle ``dz`` below and ``r`` beside another is the jet's formula
+    (sitl.fw.physics.downwash); the upper one and a level one feel nothing."""
+    f = _wash_fleet([(0.0, 0.0, -2.0), (r, 0.0, -2.0 + dz), (3.0, 0.0, -2.0)])
+    physics.downwash(f.af)
+    T, R = P.hover_thrust, 0.1
+    b = P.l + R + physics.WASH_SPREAD * dz
+    want = min(T, T * 4 * math.pi * R * R / (math.pi * b * b)) * math.exp(-r * r / (b * b))
+    assert f.af["wash"][1] == pytest.approx([0.0, 0.0, want], rel=1e-12)
+    assert f.af["wash"][0].tolist() == [0.0, 0.0, 0.0]            # nothing pushes it up
+    assert f.af["wash"][2].tolist() == [0.0, 0.0, 0.0]            # level: not in the jet
+
+
+def test_downwash_magnitudes_and_switch():
+    """29 % of the weight 1 m below, 18 % 2 m below; nothing on a vehicle without the
+    effect, or under one with no thrust (on the floor)."""
+    for dz, share in ((1.0, 0.29), (2.0, 0.18)):
+        f = _wash_fleet([(0.0, 0.0, -2.5), (0.0, 0.0, -2.5 + dz)])
+        physics.downwash(f.af)
+        assert f.af["wash"][1, 2] / (P.m * P.g) == pytest.approx(share, abs=0.01)
+    f = _wash_fleet([(0.0, 0.0, -2.0), (0.0, 0.0, -1.0)], on=(True, False))
+    physics.downwash(f.af)
+    assert f.af["wash"][1].tolist() == [0.0, 0.0, 0.0]
+    f = _wash_fleet([(0.0, 0.0, -2.0), (0.0, 0.0, -1.0)], thrust=0.0)
+    physics.downwash(f.af)
+    assert f.af["wash"][1].tolist() == [0.0, 0.0, 0.0]
+
+
+def test_downwash_sags_the_lower_vehicle_by_f_over_kpz():
+    """A constant jet force on the lower vehicle reaches its dynamics: the paper's LQR
+    settles F / Kp_z lower (the closed form, as for a mass error)."""
+    f = _wash_fleet([(HOVER[0], HOVER[1], -2.5), HOVER])
+    physics.downwash(f.af)
+    F = float(f.af["wash"][1, 2])
+    assert F > 0.5
+    q = Quad(P, array=f.af, row=1)
+    want = _steady_offset((0.0, 0.0, F))[2]
+    r = fly(LQRController(design_gains(P), params=P), q, Reference(pos=HOVER), 15.0,
+            record_every=10)
+    got = r["x"][r["t"] > 10.0, 2].mean() - HOVER[2]
+    assert got == pytest.approx(want, rel=0.02)
+
+
+def test_downwash_of_a_crazyflie_is_neural_swarms():
+    """The same formula on a Crazyflie pair (l = 46 mm, R = 23 mm, 34 g) against
+    Neural-Swarm's measured force (Shi et al. 2020, Fig. 3: about 10, 8, 6, 4 g at 0.2,
+    0.3, 0.4, 0.5 m below): within 30 %."""
+    cf = P.with_(m=0.034, l=0.046)
+    for dz, grams in ((0.2, 10.0), (0.3, 8.0), (0.4, 6.0), (0.5, 4.0)):
+        f = Fleet(2)
+        for i, z in enumerate((-1.0, -1.0 + dz)):
+            Quad(cf, array=f.af, row=i).set_hover((0.0, 0.0, z))
+            Effects(downwash=True, rotor_radius=0.023).apply(f, i)
+            f.af["thrust"][i] = cf.m * cf.g
+        physics.downwash(f.af)
+        assert f.af["wash"][1, 2] / cf.g * 1e3 == pytest.approx(grams, rel=0.3), dz

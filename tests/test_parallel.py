@@ -270,3 +270,58 @@ def test_the_lab_demo_is_the_same_on_one_and_two_processes(tmp_path):
     assert _same_logs(a, b) == []
     assert sa["radio"] == sb["radio"] and set(sa["radio"]) == {"leader", "follower"}
     assert sa["follower_rms_m"] == sb["follower_rms_m"]
+
+
+STACKED = """
+[fleet]
+name = "stacked"
+plan = "low"
+
+[[vehicle]]
+name = "top"
+system_id = 1
+body = 1
+role = "leader"
+start = [0.5, 0.5, -2.0]
+
+[[vehicle]]
+name = "under"
+system_id = 2
+body = 2
+role = "follower"
+follows = "top"
+offset = [0.45, 0.0, 1.1]
+start = [1.3, 0.5, -0.9]
+"""
+
+LOW = """
+[plan]
+name = "low"
+speed = 0.25
+hold = 8.0
+[[waypoint]]
+pos = [0.5, 0.5, -2.0]
+"""
+
+
+def test_downwash_couples_shards_as_in_one_process(tmp_path):
+    """A follower 1.1 m under its leader's rotors, in the lab world (downwash on): the
+    jet's force, computed at each MOCAP capture from every vehicle's pose, is the same
+    on one and on two processes, and it is felt (integral action holds the slot)."""
+    (tmp_path / "low.toml").write_text(LOW)
+    fleet = tmp_path / "stacked.toml"
+    fleet.write_text(STACKED.replace('plan = "low"', f'plan = "{tmp_path / "low.toml"}"'))
+    a, b = tmp_path / "one", tmp_path / "two"
+    seen = []
+
+    def watch(sim):
+        af = sim.world.fleet.af
+        return lambda t: seen.append(float(af["wash"][1, 2])) if t > 6.0 else None
+
+    sa = run_demo(DemoOptions(fleet=str(fleet), profile="lab", duration=12.0, out=str(a),
+                              seed=4, plots=False, workers=1), observe=watch)
+    sb = run_demo(DemoOptions(fleet=str(fleet), profile="lab", duration=12.0, out=str(b),
+                              seed=4, plots=False, workers=2))
+    assert _same_logs(a, b) == []
+    assert sa["follower_rms_m"] == sb["follower_rms_m"] and sa["collisions"] == 0
+    assert seen and np.median(seen) > 0.3          # N, 0.45 m off the jet axis 1.1 m below

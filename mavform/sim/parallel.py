@@ -13,12 +13,14 @@ What couples vehicles, and how the shards stay exact
 The shards meet at a barrier at the end of every contact tick (every 10 ms: the
 world checks contacts every ``World._contact_every`` ticks) and exchange
 
-* the true pose of their vehicles at each MOCAP capture instant since the last
-  barrier: every process holds the same seeded :class:`~sitl.sensors.MocapSystem`
-  and captures the frame from those poses *after* the barrier at the end of the
-  capture tick (there is always one), which queues it for its release (capture +
-  latency), so every shard publishes the very frames the single process would,
-  with the same noise draws;
+* the true pose (and thrust) of their vehicles at each MOCAP capture instant since
+  the last barrier: every process holds the same seeded
+  :class:`~sitl.sensors.MocapSystem` and captures the frame from those poses
+  *after* the barrier at the end of the capture tick (there is always one), which
+  queues it for its release (capture + latency), so every shard publishes the very
+  frames the single process would, with the same noise draws; the downwash between
+  vehicles is computed there too, from the same poses, before the next tick, as
+  the single process does at the capture;
 * pose, velocity, ground and crash flags at the barrier tick, for the
   vehicle-vehicle contact check and the minimum separation. The check of tick T
   is made at the end of tick T instead of after the vehicles' step of tick T;
@@ -444,7 +446,8 @@ class ShardWorld:
             # tick is eventful anyway; a barrier just before the release would make
             # one more eventful tick, a vehicle step per vehicle, per frame.)
             self._caps.append(t)
-            self._snaps.append([(i, list(v.quad.pos), list(v.quad.q))
+            thrust = w.fleet.af["thrust"]
+            self._snaps.append([(i, list(v.quad.pos), list(v.quad.q), float(thrust[i]))
                                 for i, v in zip(self.local, self._lv)])
             self._eot = True
         frames = m.release(t)
@@ -577,11 +580,14 @@ class ShardWorld:
             m = self.mocap
             for k, tc in enumerate(self._caps):
                 saved = [(v.quad, v.quad.pos.copy(), v.quad.q.copy()) for v in self._lv]
+                thrust = self.w.fleet.af["thrust"]
                 for it in items:
-                    for i, pos, q in it["snaps"][k]:
+                    for i, pos, q, th in it["snaps"][k]:
                         quad = vs[i].quad
                         quad.pos, quad.q = pos, q
+                        thrust[i] = th
                 m.capture_frame(tc)
+                self.w.capture_coupling()           # the downwash, as in one process
                 for quad, pos, q in saved:
                     quad.pos, quad.q = pos, q
             self._caps = []

@@ -33,6 +33,8 @@ The effects, each off at zero (the ``ideal`` world):
 * **Battery**: the commanded speeds scale with ``volt_scale`` (pack voltage over the
   voltage the motor map was measured at; set by the commander at 100 Hz).
 * **Centre-of-mass offset** ``com`` (body, m): the rotors' forces act about it.
+* **Downwash** ``wash`` (NED, N): the jets of the vehicles above, from
+  :func:`downwash` (a fleet-level function: it reads every vehicle's pose).
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ AIRFRAME = np.dtype([
     ("aero_on", "i8"), ("k_d", "f8"), ("k_z", "f8"), ("c_d", V3),
     ("ground_on", "i8"), ("rotor_r", "f8"), ("gear_h", "f8"), ("ge", "f8", 4),
     ("lag_dt", "f8"), ("lag", "f8", 4), ("lag_half", "f8", 4),
+    ("wash", V3), ("wash_on", "i8"),
 ], align=True)
 
 #: Rotor hub positions (body FRD, in arm lengths), rotors 1..4.
@@ -193,9 +196,9 @@ def integrate(A, i, c0, c1, c2, c3, dt):
     a.thrust = u1[3]
     im = 1.0 / a.m
     air = (a.wind[0] + a.turb[0], a.wind[1] + a.turb[1], a.wind[2] + a.turb[2])
-    fx = (a.ext_force[0] + a.drag * air[0]) * im
-    fy = (a.ext_force[1] + a.drag * air[1]) * im
-    fz = (a.ext_force[2] + a.drag * air[2]) * im + a.g
+    fx = (a.ext_force[0] + a.wash[0] + a.drag * air[0]) * im
+    fy = (a.ext_force[1] + a.wash[1] + a.drag * air[1]) * im
+    fz = (a.ext_force[2] + a.wash[2] + a.drag * air[2]) * im + a.g
     cd = a.drag * im
     y = (a.q[0], a.q[1], a.q[2], a.q[3], a.vel[0], a.vel[1], a.vel[2],
          a.omega[0], a.omega[1], a.omega[2])
@@ -256,3 +259,47 @@ def contact(A, i, dt, vx, vy, vz):
     a.sf[0] = c * ax + s * ay
     a.sf[1] = -s * ax + c * ay
     a.sf[2] = -vz / dt - a.g
+
+
+#: Growth of the downwash jet's 1/e radius per metre below the rotors (see
+#: :func:`downwash`).
+WASH_SPREAD = 0.1
+
+
+def downwash(A) -> None:
+    """The downwash of every vehicle on the vehicles below it, into ``wash`` (N, NED)
+    of the rows with ``wash_on`` (numpy over the fleet; not compiled, as it couples
+    vehicles: :class:`sitl.world.World` calls it at every MOCAP capture, from the
+    poses and thrusts of that instant, and holds it to the next).
+
+    gym-pybullet-drones' Gaussian-jet form (``BaseAviary._downwash``: a force down on
+    the lower vehicle, ``alpha(dz) exp(-r^2 / (2 beta(dz)^2))``, alpha falling as
+    ``1 / dz^2``), with its coefficients, fitted there on a Crazyflie, replaced by
+    momentum theory for any airframe: the upper vehicle's jet carries its thrust
+    ``T`` as momentum flux, spread as a round jet with a Gaussian profile of 1/e
+    radius ``b = l + R + WASH_SPREAD dz`` (it leaves over the rotors' footprint, arm
+    plus rotor radius, and widens downstream), so its momentum flux density is
+    ``T / (pi b^2) exp(-r^2 / b^2)``; the lower vehicle's four rotor discs (area
+    ``A = 4 pi R^2``) stop what falls on them:
+
+        F = min(T, T A / (pi b^2)) exp(-r^2 / b^2),  dz > 0 below, r horizontal.
+
+    ``WASH_SPREAD`` = 0.1 is a round turbulent jet's spreading rate; with it the
+    formula gives a Crazyflie (l = 46 mm, R = 23 mm, 34 g) 27, 22, 18 and 15 % of its
+    weight 0.2, 0.3, 0.4 and 0.5 m below another, where Neural-Swarm measured about
+    29, 24, 18 and 12 % (Shi et al. 2020, Fig. 3). For this airframe: 29 % of the
+    weight (2.0 N) 1 m below, 18 % 2 m below."""
+    on = A["wash_on"] != 0
+    if not on.any():
+        return
+    pos = A["pos"]
+    low = np.nonzero(on)[0]
+    dz = pos[low, 2][:, None] - pos[None, :, 2]              # (lower, upper): > 0 below
+    r2 = (pos[low, 0][:, None] - pos[None, :, 0]) ** 2 + \
+        (pos[low, 1][:, None] - pos[None, :, 1]) ** 2
+    thrust = A["thrust"][None, :]
+    b = (A["l"] + A["rotor_r"])[None, :] + WASH_SPREAD * np.maximum(dz, 0.0)
+    area = 4.0 * math.pi * A["rotor_r"][low][:, None] ** 2
+    f = np.minimum(thrust, thrust * area / (math.pi * b * b)) * np.exp(-r2 / (b * b))
+    f[dz <= 0.0] = 0.0                                       # itself, and those level or below
+    A["wash"][low, 2] = f.sum(axis=1)
