@@ -151,6 +151,14 @@ def signing_key(path: str | None) -> bytes | None:
         raise CliError(f"--signing-key: {exc}", 2) from None
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (no usage block): ``prog: error: message (see
+    prog --help)``, exit code 2. The sub-commands' parsers are of this class too."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def add_command(sub, name: str, *, func, help: str, description: str, aliases=(),
                 **defaults) -> argparse.ArgumentParser:
     """The parser of sub-command ``name``: ``help`` is its line in ``mavform --help``,
@@ -163,7 +171,7 @@ def add_command(sub, name: str, *, func, help: str, description: str, aliases=()
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="mavform",
         description=(
             "Formation flight of PX4-style quadrotors from motion capture, over MAVLink, "
