@@ -50,6 +50,25 @@ def mosquitto_path() -> str | None:
     return None
 
 
+#: The broker configuration users run (``mosquitto -c examples/mosquitto.conf``).
+SHIPPED_CONF = Path(__file__).resolve().parent.parent / "examples" / "mosquitto.conf"
+
+
+def mosquitto_conf(port: int) -> str:
+    """The shipped ``examples/mosquitto.conf`` on ``port`` instead of 1883, with the
+    broker's errors and warnings on stderr: the tests run the users' settings
+    (``set_tcp_nodelay`` among them), not a copy of them."""
+    lines = []
+    for line in SHIPPED_CONF.read_text().splitlines():
+        words = line.split()
+        if words[:1] == ["listener"]:
+            if words[2:] != [HOST]:
+                raise RuntimeError(f"{SHIPPED_CONF}: the listener must be on {HOST}: {line!r}")
+            line = f"listener {port} {HOST}"
+        lines.append(line)
+    return "\n".join(lines + ["log_dest stderr", "log_type error", "log_type warning", ""])
+
+
 def amqtt_available() -> bool:
     try:
         import amqtt  # noqa: F401
@@ -116,15 +135,7 @@ class Broker:
         d = Path(self._dir.name)
         if self.impl == "mosquitto":
             conf = d / "mosquitto.conf"
-            conf.write_text(
-                f"listener {self.port} {HOST}\n"
-                "allow_anonymous true\n"
-                "persistence false\n"
-                "set_tcp_nodelay true\n"
-                "log_dest stderr\n"
-                "log_type error\n"
-                "log_type warning\n"
-            )
+            conf.write_text(mosquitto_conf(self.port))
             return [mosquitto_path(), "-c", str(conf)]
         conf = d / "amqtt.yaml"
         conf.write_text(
