@@ -27,6 +27,23 @@ from mavform.core.px4modes import MODES  # noqa: E402
 GCS_SYSID = 245        # as MAVSDK; QGroundControl uses 255
 GCS_COMPID = 190       # MAV_COMP_ID_MISSIONPLANNER
 
+#: The UDP port PX4 SITL instance 0 sends its API / offboard link to.
+API_PORT = 14540
+
+
+def api_port(sysid: int, base: int = API_PORT) -> int:
+    """The UDP port the vehicle of system id ``sysid`` sends its API link to: where its
+    ground station (or MAVSDK) listens, ``udpin://127.0.0.1:PORT``.
+
+    PX4 SITL, ``ROMFS/px4fmu_common/init.d-posix/px4-rc.mavlink`` (release/1.15):
+    ``udp_offboard_port_remote=$((14540+px4_instance))``, and ``rcS`` sets
+    ``MAV_SYS_ID $((px4_instance+1))``: port 14540 + system id - 1. ``mavform sitl``
+    (``sitl/server.py``) sends vehicle ``i`` (system id ``i + 1``) there, and
+    ``mavform leader/follower`` listen there by default. (That PX4 file also sends
+    every instance above 9 to 14549; ``mavform sitl`` keeps one port per vehicle.)
+    """
+    return int(base) + int(sysid) - 1
+
 # SET_POSITION_TARGET_LOCAL_NED type_mask bits (ignore flags).
 IGNORE_POS = 1 | 2 | 4
 IGNORE_VEL = 8 | 16 | 32
@@ -160,11 +177,46 @@ class MemoryLink:
         return [m for m in msgs if m._type != "BAD_DATA"]
 
 
-def open_link(url: str, sysid: int = GCS_SYSID, compid: int = GCS_COMPID):
-    """Open a real MAVLink connection (pymavlink mavutil) from a PX4-style URL."""
+class PortTaken(ValueError):
+    """A ``udpin`` port some other socket is already bound to."""
+
+
+def check_udpin_free(url: str) -> None:
+    """Raise :class:`PortTaken` when ``url`` is ``udpin`` and its UDP port is bound already.
+
+    pymavlink binds ``udpin`` with SO_REUSEADDR, and on Linux two sockets that both set
+    it share a UDP port without a word (each datagram then reaches one of them): two
+    ground stations on one port each end with "no HEARTBEAT". A bind without
+    SO_REUSEADDR fails while any socket holds the port, which is the test made here.
+    """
+    import errno
+    import socket
+
+    conn = normalise_url(url)
+    scheme, _, rest = conn.partition(":")
+    if scheme != "udpin":
+        return
+    host, _, port = rest.rpartition(":")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.bind((host, int(port)))
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                raise PortTaken(f"{url}: UDP port {port} is already taken by another "
+                                "process") from None
+
+
+def open_link(url: str, sysid: int = GCS_SYSID, compid: int = GCS_COMPID,
+              exclusive: bool = False):
+    """Open a real MAVLink connection (pymavlink mavutil) from a PX4-style URL.
+
+    With ``exclusive``, a ``udpin`` port that another socket holds is refused
+    (:class:`PortTaken`, see :func:`check_udpin_free`) instead of shared."""
     from pymavlink import mavutil
 
     conn = normalise_url(url)
+    if exclusive:
+        check_udpin_free(url)
     try:
         m = mavutil.mavlink_connection(conn, source_system=sysid, source_component=compid,
                                        dialect="common", autoreconnect=True)

@@ -21,6 +21,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
+from mavform.link import API_PORT, api_port
 from sitl.world import World
 
 
@@ -29,7 +30,7 @@ class Ports:
     """UDP port plan (PX4 defaults)."""
 
     host: str = "127.0.0.1"
-    api_remote: int = 14540
+    api_remote: int = API_PORT
     api_local: int = 14580
     gcs_remote: int = 14550
     gcs_local: int = 18570
@@ -65,7 +66,7 @@ class Server:
         out = []
         for i, v in enumerate(self.world.vehicles):
             s = (f"vehicle {i} (sysid {v.sysid}): API udp {p.host}:{p.api_local + i} -> "
-                 f"{p.host}:{p.api_remote + i}")
+                 f"{p.host}:{api_port(i + 1, p.api_remote)}")
             if p.gcs:
                 s += f", GCS udp {p.host}:{p.gcs_local + i} -> {p.host}:{p.gcs_remote}"
             out.append(s)
@@ -86,7 +87,7 @@ class Server:
         p = self.ports
         for i, _ in enumerate(self.world.vehicles):
             socks = {"api": self._bind(p.api_local + i)}
-            remote = {"api": (p.host, p.api_remote + i)}
+            remote = {"api": (p.host, api_port(i + 1, p.api_remote))}  # sysid i + 1
             if p.gcs:
                 socks["gcs"] = self._bind(p.gcs_local + i)
                 remote["gcs"] = (p.host, p.gcs_remote)

@@ -52,9 +52,10 @@ def register(sub) -> None:
 def add_arguments(p: argparse.ArgumentParser, role: str) -> None:
     """The options of the ``role`` station: most shared, defaults by role, then its own."""
     own, other = (1, 2) if role == "leader" else (2, 1)
-    p.add_argument("--connect", default=f"udpin://127.0.0.1:{14540 if role == 'leader' else 14541}",
-                   metavar="URL", help="MAVLink URL of the vehicle (udpin://HOST:PORT, "
-                                       "udpout://HOST:PORT, serial:///dev/ttyUSB0:921600)")
+    p.add_argument("--connect", metavar="URL",
+                   help="MAVLink URL of the vehicle (udpin://HOST:PORT, udpout://HOST:PORT, "
+                        "serial:///dev/ttyUSB0:921600); default its PX4 SITL port, "
+                        "udpin://127.0.0.1:(14540 + system id - 1), as mavform sitl sends there")
     p.add_argument("--sysid", type=int, default=own, help="the vehicle's MAVLink system id")
     p.add_argument("--bus", default="mqtt://127.0.0.1:1883", metavar="URL",
                    help="bus carrying MOCAP frames and fleet traffic (mqtt://HOST:PORT)")
@@ -160,6 +161,10 @@ def run(args) -> int:
 
     err = Console(stderr=True)
     cfg = station_config(args)
+    if args.connect is None:
+        from mavform.link import api_port
+
+        args.connect = f"udpin://127.0.0.1:{api_port(cfg.sysid)}"
     conn, key = _open_link(args)
     bus = _open_bus(args, cfg)
     station = _StationLoop(args, cfg, conn, key, bus, err)
@@ -184,7 +189,10 @@ def _open_link(args):
 
     key = cli.signing_key(args.signing_key)
     try:
-        conn = ml.open_link(args.connect)
+        conn = ml.open_link(args.connect, exclusive=True)
+    except ml.PortTaken as exc:
+        raise CliError(f"{exc} (a station for this vehicle already running? one station "
+                       "per vehicle, or give --connect)", 2) from None
     except ValueError as exc:
         raise CliError(str(exc)) from None
     if key is not None:
