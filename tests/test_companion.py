@@ -13,6 +13,7 @@ import contextlib
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -453,3 +454,60 @@ def test_refusals_before_anything_moves():
         time.sleep(1.2)
         assert gcs.modes.get(1) and not gcs.was_armed(1)
         assert "OFFBOARD" not in {m for _, m, _ in gcs.modes[1]}
+
+
+# ------------------------------------------------------------------ real-time defaults
+def _fifo_permitted(prefix=()) -> bool:
+    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
+    return subprocess.run([*prefix, sys.executable, "-c", probe],
+                          capture_output=True).returncode == 0
+
+
+#: Runs a command without CAP_SYS_NICE (so without SCHED_FIFO), even as root.
+NO_SYS_NICE = ("setpriv", "--inh-caps=-sys_nice", "--bounding-set=-sys_nice")
+
+
+@pytest.mark.timeout(60)
+def test_companion_takes_real_time_when_permitted_and_says_what_it_got():
+    """By default the 1 kHz loop runs SCHED_FIFO 50 pinned to the last CPU when the OS
+    permits it, else under normal scheduling; it says which, once, in one line; read
+    back from outside while the loop runs. --no-rt turns it off."""
+    from mavform.core.rt import default_cpu
+
+    runs = []                                     # (command prefix, extra flags, expected)
+    if _fifo_permitted():
+        cpu = default_cpu()
+        runs.append(((), (), (os.SCHED_FIFO, "real time: SCHED_FIFO 50"
+                                             + (f" on CPU {cpu}" if cpu is not None else ""),
+                              {cpu} if cpu is not None else None)))
+        runs.append(((), ("--no-rt",), (os.SCHED_OTHER,
+                                        "real time: off (--no-rt), normal scheduling", None)))
+    unprivileged = ()
+    if _fifo_permitted() and shutil.which("setpriv") and not _fifo_permitted(NO_SYS_NICE):
+        unprivileged = NO_SYS_NICE
+    if not _fifo_permitted(unprivileged):
+        runs.append((unprivileged, (), (os.SCHED_OTHER,
+                                        "real time: not permitted (EPERM), normal scheduling",
+                                        None)))
+    all_cpus = os.sched_getaffinity(0)
+    with sitl(len(runs), speed=1.0) as s:            # one vehicle per run, all at once
+        started = []
+        for i, (prefix, flags, _) in enumerate(runs):
+            started.append(procs.spawn([
+                *prefix, sys.executable, "-m", "mavform", "companion", "--connect",
+                f"udpin://127.0.0.1:{s['api'] + i}", "--output", "rates", "--hold",
+                "0.5,-1,-1", "--duration", "1.5", "--keep-streams", "--state-timeout", "2",
+                *flags]))
+        for proc, (_, _, (policy, line, cpus)) in zip(started, runs):
+            said, got = [], None
+            for text in proc.stderr:                 # up to the loop's first tick
+                said.append(text)
+                if "real time:" in text:
+                    got = (os.sched_getscheduler(proc.pid), os.sched_getaffinity(proc.pid))
+                    break
+            rc, _, err = finish(proc, 30)
+            err = "".join(said) + err
+            assert rc == 0, err
+            assert [t.strip() for t in err.splitlines() if "real time:" in t] == \
+                [f"mavform companion: {line}"], err
+            assert got == (policy, cpus if cpus is not None else all_cpus), (got, err)

@@ -332,6 +332,55 @@ def test_real_time_smoke_half_a_second_at_1khz():
     assert stats.mean_rate_hz > 500.0
 
 
+def _fifo_permitted() -> bool:
+    """Whether this process may use SCHED_FIFO (asked of a child, which then exits)."""
+    import subprocess
+    import sys
+
+    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
+    return subprocess.run([sys.executable, "-c", probe], capture_output=True).returncode == 0
+
+
+def test_auto_is_sched_fifo_and_pinned_when_permitted_else_normal_and_free():
+    import os
+
+    from mavform.core.rt import AUTO, DEFAULT_FIFO_PRIORITY, default_cpu, describe_realtime
+
+    before = (os.sched_getscheduler(0), os.sched_getaffinity(0))
+    seen, started = [], []
+    loop = RealTimeLoop(1000.0, busy_wait_s=0.0, cpus=AUTO, fifo_priority=AUTO)
+    s = loop.run(lambda k, td, ta: seen.append((os.sched_getscheduler(0),
+                                                os.sched_getaffinity(0))),
+                 max_ticks=3, on_start=started.append)
+    assert s.ticks == 3 and len(started) == 1 and started[0] == loop.environment
+    line = describe_realtime(started[0])
+    if _fifo_permitted():
+        cpu = default_cpu()
+        assert seen[0] == (os.SCHED_FIFO, {cpu} if cpu is not None else before[1])
+        assert (s.fifo_priority, s.fifo_error) == (DEFAULT_FIFO_PRIORITY, None)
+        want = f"real time: SCHED_FIFO {DEFAULT_FIFO_PRIORITY}"
+        assert line == want + (f" on CPU {cpu}" if cpu is not None else "")
+    else:
+        assert seen[0] == before                      # normal scheduling, not pinned
+        assert s.fifo_priority is None and s.affinity is None and s.fifo_error
+        assert line == f"real time: not permitted ({s.fifo_error}), normal scheduling"
+    assert (os.sched_getscheduler(0), os.sched_getaffinity(0)) == before     # restored
+
+
+def test_describe_realtime_lines():
+    from mavform.core.rt import describe_realtime
+
+    nothing = {"fifo_priority": None, "affinity": None, "fifo_error": None,
+               "affinity_error": None}
+    assert describe_realtime({**nothing, "fifo_priority": 50, "affinity": (1,)}) == \
+        "real time: SCHED_FIFO 50 on CPU 1"
+    assert describe_realtime({**nothing, "fifo_error": "EPERM"}) == \
+        "real time: not permitted (EPERM), normal scheduling"
+    assert describe_realtime(nothing, "--no-rt") == "real time: off (--no-rt), normal scheduling"
+    assert describe_realtime({**nothing, "affinity": (0, 1)}) == \
+        "real time: off, normal scheduling on CPUs 0,1"
+
+
 def test_settings_fall_back_gracefully():
     # Pinning, SCHED_FIFO and timer slack are attempts: the run works whether they take.
     import os

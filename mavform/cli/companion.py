@@ -14,7 +14,10 @@ the command. Sequence:
    (the simulator's MFM_EXT_CTRL = 1); ``rates`` reads MPC_THR_HOVER if it exists;
 4. ``--takeoff``: position setpoints, OFFBOARD, arm, climb on PX4's controller to
    the hold height (the order a MOCAP-only PX4 allows), wait until there;
-5. the 1 kHz loop: it streams "hold here" until the vehicle is in OFFBOARD (it
+5. the 1 kHz loop, under SCHED_FIFO 50 pinned to the last CPU when the OS permits
+   it (root or CAP_SYS_NICE), else normal scheduling: one line says which
+   (``--fifo``, ``--cpu`` choose, ``--no-rt`` or ``--fifo 0`` turn it off). It
+   streams "hold here" until the vehicle is in OFFBOARD (it
    switches itself with ``--offboard``/``--takeoff``, else it waits for the
    ground station or pilot), then flies the reference;
 6. exit (``--duration`` over, Ctrl-C, SIGTERM, or a fault): the vehicle is told
@@ -100,8 +103,9 @@ class CompanionConfig:
     shaping: bool = True
     trim_streams: bool = True            # stop the streams we do not use on our link
     busy_wait_us: float = 300.0
-    cpus: list | None = None
-    fifo: int | None = None
+    cpus: list | None = None             # None: the last CPU, when SCHED_FIFO took
+    fifo: int | None = None              # None: 50 when permitted; 0: no SCHED_FIFO
+    rt: bool = True                      # False (--no-rt): neither, unless given
     settle_tol: float = 0.05
     bus: str | None = None               # mqtt://... : reference and fleet commands
     fleet: str = "default"
@@ -159,12 +163,29 @@ class CompanionConfig:
             raise CliError(f"--hover-thrust must be in [0.05, 0.95], got {self.hover_thrust}", 2)
         if self.target_system is not None and not (1 <= self.target_system <= 255):
             raise CliError(f"--target-system must be in 1..255, got {self.target_system}", 2)
+        if self.fifo is not None and not (0 <= self.fifo <= 99):
+            raise CliError(f"--fifo must be in 0..99 (0: no SCHED_FIFO), got {self.fifo}", 2)
+        if self.cpus is not None and not self.cpus:
+            raise CliError("--cpu needs at least one CPU number", 2)
         from mavform.link import normalise_url
 
         try:
             normalise_url(self.connect)
         except ValueError as exc:
             raise CliError(str(exc), 2) from None
+
+
+def realtime_policy(cfg: CompanionConfig) -> tuple:
+    """``(fifo_priority, cpus)`` of the 1 kHz loop (:class:`mavform.core.rt.RealTimeLoop`):
+    by default SCHED_FIFO 50 and the last CPU when permitted, normal scheduling when
+    not (``AUTO``); ``--fifo N`` / ``--cpu N`` choose, ``--fifo 0`` and ``--no-rt`` turn
+    SCHED_FIFO off (and with it the automatic pinning)."""
+    from mavform.core.rt import AUTO
+
+    auto = AUTO if cfg.rt else None
+    fifo = auto if cfg.fifo is None else (None if cfg.fifo == 0 else cfg.fifo)
+    cpus = auto if cfg.cpus is None else list(cfg.cpus)
+    return fifo, cpus
 
 
 def load_gains(path: str | None, integral: bool):
@@ -216,8 +237,9 @@ class CompanionSession:
         self.metrics = FlightMetrics(capacity_s=(cfg.duration or 3600.0) + 60.0,
                                      control_hz=cfg.rate_hz, settle_tol=cfg.settle_tol)
         self.clock = RealClock()
+        fifo, cpus = realtime_policy(cfg)
         self.loop = RealTimeLoop(cfg.rate_hz, busy_wait_s=cfg.busy_wait_us * 1e-6,
-                                 clock=self.clock, cpus=cfg.cpus, fifo_priority=cfg.fifo)
+                                 clock=self.clock, cpus=cpus, fifo_priority=fifo)
         self.conn = None
         self.mav = None
         self.target = cfg.target_system
@@ -819,6 +841,18 @@ class CompanionSession:
                      f"{st.mean_rate_hz:7.1f} Hz  p99 {st.lateness_p99_us:4.0f} us  "
                      f"missed {st.missed}")
 
+    def _say_realtime(self, env: dict) -> None:
+        """Once, as the 1 kHz loop starts: the scheduling it got."""
+        from mavform.core.rt import describe_realtime
+
+        cfg = self.cfg
+        off = None
+        if cfg.fifo == 0:
+            off = "--fifo 0"
+        elif not cfg.rt and cfg.fifo is None:
+            off = "--no-rt"
+        self.say(describe_realtime(env, off))
+
     def _hold_yaw(self) -> float | None:
         h = self.cfg.hold
         return math.radians(h[3]) if h is not None and len(h) == 4 else None
@@ -839,7 +873,7 @@ class CompanionSession:
         self._next_status = self.t_loop0 + 5.0
         if self.mode == "OFFBOARD" and self.armed:
             self.say("vehicle already in OFFBOARD: taking over")
-        self.loop.run(self._tick, duration=cfg.duration)
+        self.loop.run(self._tick, duration=cfg.duration, on_start=self._say_realtime)
         if self.stop_reason is None:
             self.stop_reason = "duration reached" if cfg.duration else "stopped"
 
@@ -1052,9 +1086,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    metavar="US",
                    help="busy-wait tail before each deadline (us)")
     p.add_argument("--cpu", dest="cpus", type=ints, metavar="N[,N]",
-                   help="pin the control loop to these CPUs")
+                   help="pin the control loop to these CPUs (default: the last CPU when the "
+                        "loop got SCHED_FIFO, else not pinned)")
     p.add_argument("--fifo", type=int, metavar="PRIO",
-                   help="SCHED_FIFO priority of the loop (needs root or CAP_SYS_NICE)")
+                   help="SCHED_FIFO priority of the loop (default: 50 when permitted, i.e. "
+                        "root or CAP_SYS_NICE, else normal scheduling; 0: no SCHED_FIFO)")
+    p.add_argument("--no-rt", dest="rt", action="store_false",
+                   help="no SCHED_FIFO and no pinning unless --fifo / --cpu ask for them")
     p.add_argument("--settle-tol", type=float, default=d.settle_tol, metavar="M",
                    help="error band for the settling time in the summary")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")

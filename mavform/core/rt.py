@@ -36,13 +36,22 @@ process would otherwise hold the loop off for up to 5 ms), a small timer
 slack (the default; Linux ``prctl``), pinning to CPUs
 (``os.sched_setaffinity``) and ``SCHED_FIFO`` priority; each one is tried,
 falls back gracefully, is undone after, and :class:`LoopStats` reports
-whether it took.
+whether it took (and why not: ``fifo_error``, ``affinity_error``).
+
+Real time when permitted
+    ``fifo_priority=AUTO, cpus=AUTO`` (what ``mavform companion`` runs with unless
+    told otherwise) asks for ``SCHED_FIFO`` at :data:`DEFAULT_FIFO_PRIORITY` and,
+    if that took, pins the loop to :func:`default_cpu`. Without the permission
+    (root or CAP_SYS_NICE) the loop runs under normal scheduling, unpinned (a
+    normal thread does better free to move to an idle CPU). :func:`describe_realtime`
+    says what a run got in one line.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import errno
 import gc
 import math
 import os
@@ -59,12 +68,16 @@ import numpy as np
 from mavform.core.clock import Clock, RealClock, _count_upto
 
 __all__ = [
+    "AUTO",
     "DEFAULT_BUSY_WAIT_S",
+    "DEFAULT_FIFO_PRIORITY",
     "DEFAULT_SWITCH_INTERVAL_S",
     "DEFAULT_TIMER_SLACK_NS",
     "LoopStats",
     "RealTimeLoop",
     "StepFn",
+    "default_cpu",
+    "describe_realtime",
 ]
 
 StepFn = Callable[[int, float, float], object]
@@ -82,6 +95,15 @@ DEFAULT_TIMER_SLACK_NS = 1_000
 #: long for the GIL at each wake-up: measured 69 % of deadlines missed at 5 ms,
 #: 0.3-6 % at 100 us (depending on load). With a single thread it costs nothing.
 DEFAULT_SWITCH_INTERVAL_S = 100e-6
+
+#: ``cpus`` / ``fifo_priority`` of :class:`RealTimeLoop`: real time when permitted
+#: (see the module docstring).
+AUTO = "auto"
+
+#: The SCHED_FIFO priority :data:`AUTO` asks for: the one the rt loop's targets were
+#: met with on the project's VM (benchmarks/README.md); Linux runs its threaded
+#: interrupt handlers at 50 too, so the loop does not preempt them.
+DEFAULT_FIFO_PRIORITY = 50
 
 _PR_SET_TIMERSLACK = 29
 _PR_GET_TIMERSLACK = 30
@@ -118,6 +140,8 @@ class LoopStats:
     fifo_priority: int | None  #: SCHED_FIFO priority in force, None if not real-time
     timer_slack_ns: int | None  #: timer slack in force, None if left unchanged
     switch_interval_us: float | None  #: GIL switch interval in force (us), None if unchanged
+    fifo_error: str | None  #: why SCHED_FIFO was asked for and not got ("EPERM"), else None
+    affinity_error: str | None  #: why the pinning asked for did not take, else None
 
     def as_dict(self) -> dict:
         """Plain dict (JSON-ready: NaN becomes None)."""
@@ -155,6 +179,7 @@ class LoopStats:
              else f"{self.timer_slack_ns} ns"),
             ("GIL switch interval", "unchanged" if self.switch_interval_us is None
              else f"{self.switch_interval_us:g} us"),
+            ("real time", describe_realtime(self.as_dict()).removeprefix("real time: ")),
         ]
         w = max(len(r[0]) for r in rows)
         return "\n".join(f"{name:<{w}}  {value}" for name, value in rows)
@@ -178,11 +203,13 @@ class RealTimeLoop:
     disable_gc : bool
         Turn the garbage collector off during the run (it is process-wide:
         other threads are affected too); restored after.
-    cpus : iterable of int, optional
-        Pin the loop's thread to these CPUs during the run (Linux).
-    fifo_priority : int, optional
+    cpus : iterable of int or AUTO, optional
+        Pin the loop's thread to these CPUs during the run (Linux). ``AUTO``:
+        to :func:`default_cpu` if the run got ``SCHED_FIFO``, else not pinned.
+    fifo_priority : int or AUTO, optional
         Run the loop's thread under ``SCHED_FIFO`` at this priority (1-99;
-        needs root or CAP_SYS_NICE). A busy-waiting FIFO thread takes the CPU
+        needs root or CAP_SYS_NICE; falls back to normal scheduling without).
+        ``AUTO``: :data:`DEFAULT_FIFO_PRIORITY`. A busy-waiting FIFO thread takes the CPU
         from everything else on that core during its spin; keep ``busy_wait_s``
         well below the period, or the kernel's RT throttling stops the thread
         for ~50 ms every second (a warning says so).
@@ -223,8 +250,8 @@ class RealTimeLoop:
         *,
         history: int = 65_536,
         disable_gc: bool = True,
-        cpus: Iterable[int] | None = None,
-        fifo_priority: int | None = None,
+        cpus: Iterable[int] | str | None = None,
+        fifo_priority: int | str | None = None,
         timer_slack_ns: int | None = DEFAULT_TIMER_SLACK_NS,
         switch_interval_s: float | None = DEFAULT_SWITCH_INTERVAL_S,
         max_sleep_s: float = 0.05,
@@ -238,8 +265,9 @@ class RealTimeLoop:
             raise ValueError(f"history must be >= 1, got {history!r}")
         if not (math.isfinite(max_sleep_s) and max_sleep_s > 0.0):
             raise ValueError(f"max_sleep_s must be finite and > 0, got {max_sleep_s!r}")
-        if fifo_priority is not None and not 1 <= int(fifo_priority) <= 99:
-            raise ValueError(f"fifo_priority must be in 1..99, got {fifo_priority!r}")
+        if fifo_priority is not None and fifo_priority != AUTO and \
+                not 1 <= int(fifo_priority) <= 99:
+            raise ValueError(f"fifo_priority must be in 1..99 or AUTO, got {fifo_priority!r}")
         if fifo_priority is not None and busy_wait_s >= 0.9 / rate_hz:
             warnings.warn(
                 "RealTimeLoop: a SCHED_FIFO loop that busy-waits most of its period is "
@@ -255,8 +283,10 @@ class RealTimeLoop:
         self.busy_wait_s = float(busy_wait_s)
         self.clock: Clock = RealClock() if clock is None else clock
         self.disable_gc = bool(disable_gc)
-        self.cpus = None if cpus is None else tuple(sorted({int(c) for c in cpus}))
-        self.fifo_priority = None if fifo_priority is None else int(fifo_priority)
+        self.cpus = (cpus if cpus is None or cpus == AUTO
+                     else tuple(sorted({int(c) for c in cpus})))
+        self.fifo_priority = (fifo_priority if fifo_priority is None or fifo_priority == AUTO
+                              else int(fifo_priority))
         self.timer_slack_ns = None if timer_slack_ns is None else int(timer_slack_ns)
         self.switch_interval_s = None if switch_interval_s is None else float(switch_interval_s)
         self.max_sleep_s = float(max_sleep_s)
@@ -281,6 +311,13 @@ class RealTimeLoop:
         return self._lock.locked()
 
     @property
+    def environment(self) -> dict:
+        """The OS settings of the current (from its first tick on) or last run: the
+        ``LoopStats`` fields ``gc_disabled`` .. ``affinity_error``; see
+        :func:`describe_realtime`."""
+        return dict(self._env)
+
+    @property
     def t0(self) -> float:
         """Deadline of tick 0 of the current or last run (s), NaN before any run."""
         return self._t0
@@ -295,6 +332,8 @@ class RealTimeLoop:
         duration: float | None = None,
         max_ticks: int | None = None,
         t0: float | None = None,
+        *,
+        on_start: Callable[[dict], object] | None = None,
     ) -> LoopStats:
         """Run ``step(k, t_deadline, t_actual)`` at each deadline, in this thread.
 
@@ -308,6 +347,9 @@ class RealTimeLoop:
             Stop after this many steps.
         t0 : float, optional
             Clock time of tick 0 (s); ``clock.now()`` at the start by default.
+        on_start : callable ``(environment) -> Any``, optional
+            Called once, with :attr:`environment`, when the OS settings are in force,
+            before the first tick (e.g. to say what the run got).
 
         Returns
         -------
@@ -319,7 +361,7 @@ class RealTimeLoop:
         self._check_args(duration, max_ticks, t0)
         self._acquire()
         self._stop.clear()
-        return self._run(step, duration, max_ticks, t0)
+        return self._run(step, duration, max_ticks, t0, on_start)
 
     def run_in_thread(
         self,
@@ -395,7 +437,7 @@ class RealTimeLoop:
             raise RuntimeError("RealTimeLoop is already running")
 
     def _run(self, step: StepFn, duration: float | None, max_ticks: int | None,
-             t0: float | None) -> LoopStats:
+             t0: float | None, on_start: Callable[[dict], object] | None = None) -> LoopStats:
         """One run; the caller holds ``self._lock``, released here (possibly in another thread)."""
         try:
             self._reset_counters()
@@ -403,6 +445,8 @@ class RealTimeLoop:
                                self.timer_slack_ns, self.switch_interval_s)
             with env:
                 self._env = env.report()
+                if on_start is not None:
+                    on_start(self.environment)
                 self._loop(step, duration, max_ticks, t0)
         finally:
             self._lock.release()
@@ -554,14 +598,45 @@ class RealTimeLoop:
 # ---------------------------------------------------------------------- OS settings
 
 
+def default_cpu() -> int | None:
+    """The CPU an :data:`AUTO` real-time loop is pinned to: the last one this process
+    may run on (Linux steers most interrupts and housekeeping to CPU 0); None with a
+    single CPU or where affinity is not supported."""
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    cpus = sorted(os.sched_getaffinity(0))
+    return cpus[-1] if len(cpus) > 1 else None
+
+
+def describe_realtime(env: dict, off: str | None = None) -> str:
+    """One line saying what scheduling a run got, from :attr:`RealTimeLoop.environment`
+    (or ``LoopStats.as_dict()``): ``"real time: SCHED_FIFO 50 on CPU 1"``,
+    ``"real time: not permitted (EPERM), normal scheduling"``; ``off`` names why
+    real time was not asked for (``"real time: off (--no-rt), normal scheduling"``)."""
+    cpus = env.get("affinity")
+    on = f" on CPU{'s' if cpus and len(cpus) > 1 else ''} {','.join(map(str, cpus))}" \
+        if cpus else ""
+    pin_err = f" (pinning refused: {env['affinity_error']})" if env.get("affinity_error") else ""
+    if env.get("fifo_priority") is not None:
+        return f"real time: SCHED_FIFO {env['fifo_priority']}{on}{pin_err}"
+    if env.get("fifo_error"):
+        return f"real time: not permitted ({env['fifo_error']}), normal scheduling{on}{pin_err}"
+    return f"real time: {'off' if off is None else f'off ({off})'}, normal scheduling{on}{pin_err}"
+
+
+def _errno_name(exc: OSError) -> str:
+    return errno.errorcode.get(exc.errno, str(exc.errno)) if exc.errno else str(exc)
+
+
 class _Environment:
     """Apply the run's process/thread settings, each with a graceful fallback; undo on exit."""
 
     NOTHING: ClassVar[dict] = {"gc_disabled": False, "affinity": None, "fifo_priority": None,
-                               "timer_slack_ns": None, "switch_interval_us": None}
+                               "timer_slack_ns": None, "switch_interval_us": None,
+                               "fifo_error": None, "affinity_error": None}
 
-    def __init__(self, disable_gc: bool, cpus: tuple[int, ...] | None,
-                 fifo_priority: int | None, timer_slack_ns: int | None,
+    def __init__(self, disable_gc: bool, cpus: tuple[int, ...] | str | None,
+                 fifo_priority: int | str | None, timer_slack_ns: int | None,
                  switch_interval_s: float | None) -> None:
         self._want_switch = switch_interval_s
         self._old_switch: float | None = None
@@ -578,11 +653,14 @@ class _Environment:
         self.affinity: tuple[int, ...] | None = None
         self.fifo_priority: int | None = None
         self.timer_slack_ns: int | None = None
+        self.fifo_error: str | None = None
+        self.affinity_error: str | None = None
 
     def report(self) -> dict:
         return {"gc_disabled": self.gc_disabled, "affinity": self.affinity,
                 "fifo_priority": self.fifo_priority, "timer_slack_ns": self.timer_slack_ns,
-                "switch_interval_us": self.switch_interval_us}
+                "switch_interval_us": self.switch_interval_us, "fifo_error": self.fifo_error,
+                "affinity_error": self.affinity_error}
 
     def __enter__(self) -> Self:
         if self._want_gc_off:
@@ -593,21 +671,33 @@ class _Environment:
             self._old_switch = sys.getswitchinterval()
             sys.setswitchinterval(self._want_switch)
             self.switch_interval_us = round(sys.getswitchinterval() * 1e6, 3)
-        if self._want_cpus is not None and hasattr(os, "sched_setaffinity"):
-            try:
-                self._old_affinity = os.sched_getaffinity(0)  # 0: the calling thread
-                os.sched_setaffinity(0, self._want_cpus)
-                self.affinity = tuple(sorted(os.sched_getaffinity(0)))
-            except OSError:
-                self._old_affinity = None
-        if self._want_fifo is not None and hasattr(os, "sched_setscheduler"):
-            try:
-                old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._want_fifo))
-                self._old_sched = old
-                self.fifo_priority = self._want_fifo
-            except (OSError, AttributeError):
-                pass
+        fifo = DEFAULT_FIFO_PRIORITY if self._want_fifo == AUTO else self._want_fifo
+        if fifo is not None:
+            if not hasattr(os, "sched_setscheduler"):
+                self.fifo_error = "not supported here"
+            else:
+                try:
+                    old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
+                    self._old_sched = old
+                    self.fifo_priority = fifo
+                except OSError as exc:  # EPERM: neither root nor CAP_SYS_NICE
+                    self.fifo_error = _errno_name(exc)
+        cpus = self._want_cpus
+        if cpus == AUTO:  # pinned only when real time: a normal thread is better free to move
+            cpu = default_cpu() if self.fifo_priority is not None else None
+            cpus = None if cpu is None else (cpu,)
+        if cpus is not None:
+            if not hasattr(os, "sched_setaffinity"):
+                self.affinity_error = "not supported here"
+            else:
+                try:
+                    self._old_affinity = os.sched_getaffinity(0)  # 0: the calling thread
+                    os.sched_setaffinity(0, cpus)
+                    self.affinity = tuple(sorted(os.sched_getaffinity(0)))
+                except OSError as exc:
+                    self._old_affinity = None
+                    self.affinity_error = _errno_name(exc)
         if self._want_slack is not None:
             prctl = _prctl()
             if prctl is not None:
