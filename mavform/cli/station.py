@@ -11,11 +11,19 @@ Every failsafe is printed on the terminal (stderr) as it happens, whatever
 signing; ``--deadman S`` lands (after a hold) when a fleet commander's heartbeat,
 once heard, is silent for S seconds. The ``--json`` summary counts the 50 Hz cycles
 that missed their deadline.
+
+The cycle's grid of absolute deadlines follows the MOCAP frames' arrival
+(:func:`cycle_shift`): each deadline falls a few milliseconds after a frame is due,
+so that each cycle sees the frame of its period. On a grid of its own, a deadline
+that falls where the frames arrive sees, with a millisecond of jitter, two frames in
+one cycle and none in the next: 40-48 Hz of fresh MOCAP per cycle out of 50
+(measured), whatever the broker and the network do.
 """
 
 from __future__ import annotations
 
 import argparse
+import cmath
 import gc
 import json
 import math
@@ -96,6 +104,33 @@ def add_arguments(p: argparse.ArgumentParser, role: str) -> None:
                    help="offset in the world frame or rotating with the leader's heading")
     p.add_argument("--leader-name", default="leader", help="the leader station's name on the bus")
     p.add_argument("--plan", help="the leader's plan, to check the offset path before flight")
+
+
+#: How long after the frames' mean arrival the station's cycle runs (s): a quarter of
+#: the 20 ms period, beyond the arrival jitter of a loaded 2-core machine (p99 3 ms
+#: from one frame to the next through mosquitto, measured), and as much before the
+#: next frame.
+FRAME_MARGIN_S = 0.005
+
+
+def cycle_shift(arrivals, origin: float, period: float, margin: float = FRAME_MARGIN_S,
+                min_coherence: float = 0.8) -> float:
+    """How far to move a cycle grid ``origin + k * period`` (s) so that its deadlines
+    fall ``margin`` after the frames' arrival, in (-period/2, period/2]; 0 when fewer
+    than 10 arrivals or when they keep no common phase on this grid (a MOCAP at
+    another rate: the resultant length of their phases is below ``min_coherence``).
+
+    ``arrivals`` are receive times (s, the grid's clock) of frames at ``1 / period`` Hz.
+    """
+    arr = list(arrivals)
+    if len(arr) < 10:
+        return 0.0
+    z = sum(cmath.exp(2j * math.pi * ((t - origin) % period) / period) for t in arr) / len(arr)
+    if abs(z) < min_coherence:
+        return 0.0
+    phase = (cmath.phase(z) / (2 * math.pi)) * period          # mean arrival, in the grid
+    shift = (phase + margin) % period
+    return shift - period if shift > period / 2 else shift
 
 
 def _station_overrides(args) -> dict:
@@ -237,6 +272,8 @@ class _StationLoop:
         self.stop_requested = False
         signal.signal(signal.SIGTERM, lambda *_: setattr(self, "stop_requested", True))
         self.t0 = time.time()
+        self.grid = self.t0            # the cycle's deadlines: grid + k * PERIOD (cycle_shift)
+        self.arrivals: list[float] = []
         self.k = 0
         self.last_state = 0.0
         self.frames_seen = 0
@@ -258,7 +295,7 @@ class _StationLoop:
                 now = time.time()
                 self._mavlink_in(now)
                 self._bus_in(now)
-                deadline = self.t0 + (self.k + 1) * self.PERIOD
+                deadline = self.grid + (self.k + 1) * self.PERIOD
                 if now >= deadline:
                     done = self._cycle(now, deadline)
                     if done is not None:
@@ -295,7 +332,9 @@ class _StationLoop:
         for m in inbox:
             if isinstance(m, MocapFrame):
                 self.frames_seen += 1
-                gs.on_frame(time.time(), m)
+                t = time.time()
+                self.arrivals.append(t)
+                gs.on_frame(t, m)
             elif isinstance(m, VehicleState):
                 if m.name != self.cfg.name:
                     gs.on_bus_state(m)
@@ -314,7 +353,13 @@ class _StationLoop:
         if lateness > self.PERIOD:
             self.late += 1          # this cycle started after the next one was due
         self.max_late = max(self.max_late, lateness)
-        self.k = int((now - self.t0) / self.PERIOD)
+        self.k = int((now - self.grid) / self.PERIOD)
+        if len(self.arrivals) >= 50:        # once a second: follow the frames' phase
+            shift = cycle_shift(self.arrivals, self.grid, self.PERIOD)
+            self.arrivals.clear()
+            if abs(shift) > 0.0015:         # a little hysteresis: no dithering
+                self.grid += shift
+                self.k = int((now - self.grid) / self.PERIOD)
         gs.step(now)
         self.shown = _show_failsafes(self.err, gs, self.shown, self.t0)
         self._publish_state(now)
