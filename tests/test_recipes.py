@@ -1,0 +1,114 @@
+"""The multi-process recipes of docs/real-time.md, run as written.
+
+Each ```sh block there that starts with ``# recipe: NAME`` is read from the file and
+run by bash, as a user's shell would run it, on a loopback of its own (the recipes
+use the default ports: 1883, 14540 + i, ...; see tests/netns.py), in a fresh folder
+with the repository's ``examples/``, and with ``mavform`` on PATH as this
+interpreter's ``python -m mavform``. The flight log the stations write is then
+checked: MOCAP at >= 49 Hz at every station (``mavform analyze``'s figure), every
+station done, the followers in their slots.
+"""
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from broker import mosquitto_path
+from netns import Loopback, kill_group
+from procs import ROOT
+
+from mavform.analysis.metrics import analyse_folder
+
+DOC = Path(ROOT) / "docs" / "real-time.md"
+
+pytestmark = pytest.mark.skipif(mosquitto_path() is None, reason="needs mosquitto")
+
+
+def recipe(name: str) -> str:
+    """The ```sh block of docs/real-time.md that begins with ``# recipe: NAME``."""
+    blocks = re.findall(r"^```sh\n(.*?)^```", DOC.read_text(), re.S | re.M)
+    found = [b for b in blocks if b.startswith(f"# recipe: {name}\n")]
+    assert len(found) == 1, f"docs/real-time.md: {len(found)} blocks '# recipe: {name}'"
+    return found[0]
+
+
+def run_recipe(name: str, folder: Path, timeout: float, tcp=(1883,), udp=()) -> str:
+    """Run the recipe in ``folder``; its output (stdout and stderr, interleaved)."""
+    (folder / "examples").symlink_to(Path(ROOT) / "examples")
+    bindir = folder / "bin"
+    bindir.mkdir()
+    shim = bindir / "mavform"
+    shim.write_text(f'#!/bin/sh\nexec "{sys.executable}" -m mavform "$@"\n')
+    shim.chmod(0o755)
+    script = folder / f"{name}.sh"
+    script.write_text(recipe(name))
+    env = {**os.environ, "PYTHONUNBUFFERED": "1",
+           "PATH": os.pathsep.join([str(bindir), os.path.dirname(mosquitto_path()),
+                                    os.environ.get("PATH", "")]),
+           "PYTHONPATH": os.pathsep.join(filter(None, [ROOT, os.environ.get("PYTHONPATH")]))}
+    out_path = folder / "output.txt"
+    with Loopback(tcp=tcp, udp=udp) as net, open(out_path, "w") as out:
+        proc = subprocess.Popen(net.wrap(["bash", str(script)]), cwd=folder, env=env,
+                                stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            pass
+        finally:
+            timed_out = proc.poll() is None
+            kill_group(proc)
+    text = out_path.read_text(errors="replace")
+    assert not timed_out, f"recipe {name} still running after {timeout:g} s:\n{text[-3000:]}"
+    return text
+
+
+def check_flight(folder: Path, text: str, names: list[str]) -> dict:
+    """The figures of the flight in ``folder/mavform-logs``; fails on a station that
+    did not finish its flight or saw MOCAP below 49 Hz."""
+    assert "Traceback" not in text, text[-3000:]
+    res = analyse_folder(folder / "mavform-logs")
+    assert sorted(res.per_vehicle) == sorted(names), text[-3000:]
+    mocap = {n: res.per_vehicle[n]["mocap"] for n in names}
+    rates = {n: m["rate_hz"] for n, m in mocap.items()}
+    print("\nMOCAP at the stations: " + ", ".join(
+        f"{n} {m['rate_hz']:.2f} Hz ({m['dropouts']} gaps > 1.5 periods, longest "
+        f"{m['longest_gap_s'] * 1e3:.0f} ms)" for n, m in mocap.items()))
+    for n in names:
+        assert f"{n}: done;" in text, f"{n} did not finish:\n{text[-3000:]}"
+        assert rates[n] >= 49.0, f"{n}: MOCAP at {rates[n]:.1f} Hz (< 49)"
+    return {"rates": rates, "res": res}
+
+
+@pytest.mark.timeout(120)
+def test_pair_recipe_holds_50_hz_mocap(tmp_path):
+    text = run_recipe("pair", tmp_path, timeout=90, udp=(14540, 14541, 14580, 14581))
+    # Each station found its vehicle on its PX4 port without --connect.
+    assert "leader: vehicle sysid 1 on udpin://127.0.0.1:14540" in text, text[-3000:]
+    assert "follower: vehicle sysid 2 on udpin://127.0.0.1:14541" in text, text[-3000:]
+    fig = check_flight(tmp_path, text, ["leader", "follower"])
+    s = fig["res"].summary
+    print(f"follower RMS {s['follower_rms_m'] * 100:.2f} cm, min separation "
+          f"{s['min_separation_m']:.2f} m")
+    assert s["follower_rms_m"] < 0.05
+    assert "follower" in text and "MOCAP rate seen" in text      # mavform analyze's table
+
+
+@pytest.mark.timeout(150)
+def test_v5_recipe_seven_processes_hold_50_hz_mocap_and_the_slots(tmp_path):
+    names = ["lead", "left1", "right1", "left2", "right2"]
+    text = run_recipe("v5", tmp_path, timeout=120,
+                      udp=[*range(14540, 14545), *range(14580, 14585)])
+    for i, n in enumerate(names):
+        assert f"{n}: vehicle sysid {i + 1} on udpin://127.0.0.1:{14540 + i}" in text, text[-3000:]
+    fig = check_flight(tmp_path, text, names)
+    res = fig["res"]
+    rms = {n: res.per_vehicle[n]["formation"]["rms_m"] for n in names[1:]}
+    print("follower RMS (cm): " + ", ".join(f"{n} {v * 100:.2f}" for n, v in rms.items())
+          + f"; min separation {res.summary['min_separation_m']:.2f} m")
+    for n, v in rms.items():
+        assert v < 0.05, f"{n}: formation RMS {v * 100:.1f} cm"
+    assert res.summary["min_separation_m"] >= 0.6
