@@ -3,6 +3,8 @@
     python benchmarks/bench_companion.py                     # both outputs, 20 s each, table
     python benchmarks/bench_companion.py --json
     python benchmarks/bench_companion.py --fifo 50 --cpu 1   # real-time priority (root)
+    python benchmarks/bench_companion.py --no-rt             # normal scheduling (default:
+                                                             # SCHED_FIFO 50 when permitted)
     python benchmarks/bench_companion.py --micro             # only the per-tick cost
 
 Two parts:
@@ -134,6 +136,8 @@ def main() -> int:
     ap.add_argument("--outputs", default="motors,rates")
     ap.add_argument("--fifo", type=int, help="SCHED_FIFO priority for the companion's loop")
     ap.add_argument("--cpu", help="pin the companion's loop to these CPUs")
+    ap.add_argument("--no-rt", action="store_true",
+                    help="the companion's --no-rt: normal scheduling, not pinned")
     ap.add_argument("--micro", action="store_true", help="only the per-tick cost")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
@@ -142,6 +146,8 @@ def main() -> int:
         extra += ["--fifo", str(a.fifo)]
     if a.cpu:
         extra += ["--cpu", a.cpu]
+    if a.no_rt:
+        extra += ["--no-rt"]
     res = {"machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python "
                       f"{platform.python_version()}",
            "load_before": round(os.getloadavg()[0], 2), "micro_tick_us": micro(),

@@ -2,12 +2,15 @@
 
     python benchmarks/bench_rt.py                  # 3 runs of 10 s, median, table
     python benchmarks/bench_rt.py --json           # the same as one JSON object
+    python benchmarks/bench_rt.py --no-rt          # normal scheduling, not pinned
     python benchmarks/bench_rt.py --fifo 50 --cpu 1
     python benchmarks/bench_rt.py --sweep 0,100,200,300,500 --duration 5
 
 The step is a calibrated ~20 us of plain-float arithmetic (about the cost of
 the LQR controller plus one physics step); ``--step closedloop`` runs the real
-controller and dynamics instead. Each figure is the median over the runs (the
+controller and dynamics instead. The loop runs as ``mavform companion``'s does:
+SCHED_FIFO 50 pinned to the last CPU when permitted, else normal scheduling
+(``mavform.core.rt.AUTO``); ``--no-rt`` measures normal scheduling. Each figure is the median over the runs (the
 machine is shared and noisy). Targets (idle machine): mean rate >= 999 Hz,
 p99 lateness <= 200 us, missed deadlines < 0.1 %.
 """
@@ -25,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from mavform.core.rt import DEFAULT_BUSY_WAIT_S, RealTimeLoop  # noqa: E402
+from mavform.core.rt import AUTO, DEFAULT_BUSY_WAIT_S, RealTimeLoop, describe_realtime  # noqa: E402
 
 TARGETS = {  # figure -> (bound, "ge" | "le" | "lt")
     "mean_rate_hz": (999.0, "ge"),
@@ -128,9 +131,10 @@ def machine_floor(duration: float, period_s: float, cpu: int | None) -> dict:
 
 
 def run_once(args, step, busy_wait_s: float) -> dict:
+    auto = None if args.no_rt else AUTO
+    fifo = auto if args.fifo is None else (args.fifo or None)
     loop = RealTimeLoop(args.rate, busy_wait_s=busy_wait_s, disable_gc=not args.keep_gc,
-                        cpus=None if args.cpu is None else [args.cpu],
-                        fifo_priority=args.fifo)
+                        cpus=auto if args.cpu is None else [args.cpu], fifo_priority=fifo)
     return loop.run(step, duration=args.duration).as_dict()
 
 
@@ -182,7 +186,7 @@ def table(res: dict) -> str:
                  f"SCHED_FIFO: {res['fifo_priority'] or 'no'}, "
                  f"timer slack: {res['timer_slack_ns'] or 'unchanged'} ns, "
                  f"GIL switch interval: {res['switch_interval_us'] or 'unchanged'} us, "
-                 f"step: {res['step']}")
+                 f"step: {res['step']}; {describe_realtime(res)}")
     return "\n".join(lines)
 
 
@@ -195,8 +199,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--step", choices=["dummy", "closedloop"], default="dummy")
     ap.add_argument("--busy-wait-us", type=float, default=DEFAULT_BUSY_WAIT_S * 1e6)
     ap.add_argument("--sweep", help="comma-separated busy-wait values (us) to compare")
-    ap.add_argument("--fifo", type=int, default=None, help="SCHED_FIFO priority (needs root)")
-    ap.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    ap.add_argument("--fifo", type=int, default=None,
+                    help="SCHED_FIFO priority (needs root; default 50 when permitted; 0: none)")
+    ap.add_argument("--cpu", type=int, default=None,
+                    help="pin the loop to this CPU (default: the last one, with SCHED_FIFO)")
+    ap.add_argument("--no-rt", action="store_true",
+                    help="normal scheduling, not pinned (unless --fifo / --cpu)")
     ap.add_argument("--keep-gc", action="store_true", help="leave the garbage collector on")
     ap.add_argument("--floor", action="store_true",
                     help="first measure the machine's own stalls (a pure spin, one run)")
