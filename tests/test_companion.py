@@ -496,7 +496,7 @@ def test_companion_takes_real_time_when_permitted_and_says_what_it_got():
             started.append(procs.spawn([
                 *prefix, sys.executable, "-m", "mavform", "companion", "--connect",
                 f"udpin://127.0.0.1:{s['api'] + i}", "--output", "rates", "--hold",
-                "0.5,-1,-1", "--duration", "1.5", "--keep-streams", "--state-timeout", "2",
+                "0.5,-1,-1", "--duration", "1", "--keep-streams", "--state-timeout", "2",
                 *flags]))
         for proc, (_, _, (policy, line, cpus)) in zip(started, runs):
             said, got = [], None

@@ -114,11 +114,13 @@ FRAME_MARGIN_S = 0.005
 
 
 def cycle_shift(arrivals, origin: float, period: float, margin: float = FRAME_MARGIN_S,
-                min_coherence: float = 0.8) -> float:
+                min_coherence: float = 0.3) -> float:
     """How far to move a cycle grid ``origin + k * period`` (s) so that its deadlines
     fall ``margin`` after the frames' arrival, in (-period/2, period/2]; 0 when fewer
     than 10 arrivals or when they keep no common phase on this grid (a MOCAP at
-    another rate: the resultant length of their phases is below ``min_coherence``).
+    another rate: the resultant length of their phases is below ``min_coherence``;
+    it is ~0 for 40, 60, 100 or 120 Hz frames on a 50 Hz grid, and 0.64 for 50 Hz
+    frames with 3 ms of jitter, as while a fleet's processes start on two CPUs).
 
     ``arrivals`` are receive times (s, the grid's clock) of frames at ``1 / period`` Hz.
     """
@@ -354,7 +356,7 @@ class _StationLoop:
             self.late += 1          # this cycle started after the next one was due
         self.max_late = max(self.max_late, lateness)
         self.k = int((now - self.grid) / self.PERIOD)
-        if len(self.arrivals) >= 50:        # once a second: follow the frames' phase
+        if len(self.arrivals) >= 25:        # twice a second: follow the frames' phase
             shift = cycle_shift(self.arrivals, self.grid, self.PERIOD)
             self.arrivals.clear()
             if abs(shift) > 0.0015:         # a little hysteresis: no dithering
