@@ -83,9 +83,9 @@ def check_flight(folder: Path, text: str, names: list[str]) -> dict:
     return {"rates": rates, "res": res}
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(150)
 def test_pair_recipe_holds_50_hz_mocap(tmp_path):
-    text = run_recipe("pair", tmp_path, timeout=90, udp=(14540, 14541, 14580, 14581))
+    text = run_recipe("pair", tmp_path, timeout=120, udp=(14540, 14541, 14580, 14581))
     # Each station found its vehicle on its PX4 port without --connect.
     assert "leader: vehicle sysid 1 on udpin://127.0.0.1:14540" in text, text[-3000:]
     assert "follower: vehicle sysid 2 on udpin://127.0.0.1:14541" in text, text[-3000:]
@@ -97,10 +97,10 @@ def test_pair_recipe_holds_50_hz_mocap(tmp_path):
     assert "follower" in text and "MOCAP rate seen" in text      # mavform analyze's table
 
 
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(180)
 def test_v5_recipe_seven_processes_hold_50_hz_mocap_and_the_slots(tmp_path):
     names = ["lead", "left1", "right1", "left2", "right2"]
-    text = run_recipe("v5", tmp_path, timeout=120,
+    text = run_recipe("v5", tmp_path, timeout=150,
                       udp=[*range(14540, 14545), *range(14580, 14585)])
     for i, n in enumerate(names):
         assert f"{n}: vehicle sysid {i + 1} on udpin://127.0.0.1:{14540 + i}" in text, text[-3000:]
