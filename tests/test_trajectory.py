@@ -290,3 +290,102 @@ def test_yaw_current_keeps_the_heading_of_the_start(tmp_path):
                             start_yaw=1.0, t0=0.0)
     assert fixed.step(fixed.trajectory_t).yaw != pytest.approx(1.0)    # "path" turns
 
+
+
+# ---------------------------------------------------------------------- fly-through waypoints
+
+FLY = EXAMPLES / "box-flythrough.toml"
+
+
+def _flythrough_run(plan):
+    w = WaypointPlanner(plan)
+    (run,) = w.runs
+    return w, run
+
+
+def test_flythrough_box_passes_its_corners_within_the_radius_and_never_stops():
+    from mavform.station.groundstation import STATION_SHAPING
+    from mavform.station.planning import trajectory_problems
+
+    plan = load_plan(str(FLY))
+    w, run = _flythrough_run(plan)
+    assert w.duration < 0.5 * WaypointPlanner(load_plan("box")).duration   # 23.5 s vs 55.1 s
+    t = np.linspace(0.0, run.duration, 20001)
+    p, v, a = run.sample(t)
+    speed = np.linalg.norm(v[:, :3], axis=1)
+    inner = (t > 0.5) & (t < run.duration - 0.5)
+    assert speed[inner].min() > 0.1                   # passed, not stopped at
+    assert speed.max() <= plan.speed + 1e-9 and np.abs(speed[[0, -1]]).max() < 1e-9
+    for i, wp in enumerate(plan.waypoints[1:-1], start=1):
+        d = np.linalg.norm(p[:, :3] - wp.pos, axis=1)
+        assert plan.radius / 4 < d.min() < plan.radius      # corner cut, within the radius
+    # Continuous to the jerk, and the jerk within the plan's limit (exact derivatives).
+    assert run.jumps().max() < 1e-12
+    jerk = np.linalg.norm(run._pp.derivative(3)(t)[:, :3], axis=1)
+    assert jerk.max() <= plan.jerk * (1 + 1e-6)
+    assert np.abs(np.diff(a[:, :3], axis=0)).max() < plan.jerk * (t[1] - t[0]) * 1.01
+    assert trajectory_problems(run) == []
+    # Time-optimal on the straights: somewhere the speed, the acceleration and the jerk
+    # each reach their limit (not a slow profile that merely fits).
+    assert speed.max() > plan.speed * 0.999
+    assert jerk.max() > plan.jerk * 0.99
+    pts = [wp.pos for wp in plan.waypoints]
+    fast = tj.flythrough_trajectory(pts, [0.5] * 8, [0.1] * 9, accel=1.0, jerk=4.0,
+                                    limits=STATION_SHAPING)
+    acc = np.linalg.norm(fast.sample(t * fast.duration / run.duration)[2][:, :3], axis=1)
+    assert 0.99 < acc.max() <= 1.0 + 1e-9 and fast.duration < run.duration
+    # The planner flies the run: exact position, velocity and acceleration.
+    sp = w.step(0.0)
+    for tau in (3.0, 7.7, 12.5):
+        sp, q = w.step(tau), run.at(tau - w._segs[1].t)
+        assert np.allclose(sp.pos, q.pos) and np.allclose(sp.vel, q.vel)
+        assert np.allclose(sp.acc, q.acc) and not sp.hold
+
+
+def test_flythrough_mixes_with_stops_and_turns_the_heading():
+    from mavform.station.plans import Plan, Waypoint
+
+    wps = (Waypoint((0.0, 0.0, -1.0)), Waypoint((1.0, 0.0, -1.0), through=True, yaw=0.5),
+           Waypoint((1.0, 1.0, -1.0), hold=2.0), Waypoint((0.0, 1.0, -1.0), through=True),
+           Waypoint((0.0, 0.0, -1.0), hold=0.0))
+    plan = Plan(wps, speed=0.5, hold=0.0)
+    w = WaypointPlanner(plan)
+    assert len(w.runs) == 2
+    ts = np.arange(0.0, w.duration, 0.01)
+    sps = [w._eval(float(x)) for x in ts]
+    holding = np.array([s.hold for s in sps])
+    pos = np.array([s.pos for s in sps])
+    stop = np.linalg.norm(pos - (1.0, 1.0, -1.0), axis=1) < 1e-9
+    assert 1.95 < stop.sum() * 0.01 < 2.05 and holding[stop].all()    # the 2 s hold
+    yaw = np.array([s.yaw for s in sps])
+    assert abs(yaw.max() - 0.5) < 1e-6 and abs(yaw[-1]) < 1e-9
+    assert max(abs(s.yaw_rate) for s in sps) <= plan.yaw_rate
+
+
+@pytest.mark.parametrize("text, what", [
+    ('[plan]\npass = true\nradius = 0.6\n', "p.toml: plan.radius (waypoint[1]): 0.6 m is more "
+     "than half the 1.000 m segment to waypoint[0]"),
+    ('[plan]\npass = true\n[[waypoint]]\npos = [2, 0, -1]\nradius = 0.7\n[[waypoint]]\n'
+     'pos = [2, 1, -1]\n',
+     "p.toml: waypoint[2].radius: 0.7 m is more than half the 1.000 m segment to waypoint[1]"),
+    ('[plan]\n[[waypoint]]\npos = [2, 0, -1]\npass = true\n',
+     "p.toml: waypoint[2].pass: the last waypoint is stopped at"),
+    ('[plan]\npass = "yes"\n', "p.toml: plan.pass: must be true or false, got str 'yes'"),
+    ('[plan]\n[[waypoint]]\npos = [2, 0, -1]\nradius = 0.1\n',
+     "p.toml: waypoint[2].radius: only for a waypoint flown through"),
+    ('[plan]\npass = true\nradius = -0.1\n', "p.toml: plan.radius: must be > 0 m"),
+    ('[plan]\npass = true\njerk = 0\n', "p.toml: plan.jerk: must be > 0 m/s^3"),
+    ('[plan]\n[[waypoint]]\npos = [2, 0, -1]\n[[waypoint]]\npos = [2, 1, -1]\npass = true\n'
+     'hold = 1.0\n[[waypoint]]\npos = [3, 1, -1]\n',
+     "p.toml: waypoint[3].hold: not with pass = true"),
+    ('[plan]\npass = true\nyaw_rate = 5.0\n[[waypoint]]\npos = [2, 0, -1]\nyaw = 90.0\n',
+     "p.toml: waypoint[2]: the heading turns 90 deg in"),
+])
+def test_bad_flythrough_plans_are_one_line_naming_the_key(tmp_path, text, what):
+    wps = '[[waypoint]]\npos = [0, 0, -1]\n[[waypoint]]\npos = [1, 0, -1]\n'
+    head, _, rest = text.partition("\n[[waypoint]]")
+    body = head + "\n" + wps + ("[[waypoint]]" + rest if rest else "[[waypoint]]\npos = [1, 1, -1]\n")
+    (tmp_path / "p.toml").write_text(body)
+    with pytest.raises(ValueError) as e:
+        load_plan(str(tmp_path / "p.toml"))
+    assert what in str(e.value) and "\n" not in str(e.value)

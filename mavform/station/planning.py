@@ -5,7 +5,8 @@ All objects here are functional cores: no I/O, no clocks; time ``t`` (s) is pass
 in. NED world frame, SI units, radians.
 
 * :class:`WaypointPlanner` turns a :class:`~mavform.station.plans.Plan` into a reference that
-  starts and ends every segment at rest, limited in speed and acceleration, with a
+  starts and ends every segment at rest (but for runs through waypoints flown through:
+  a trajectory with blended corners), limited in speed and acceleration, with a
   continuous acceleration (a cosine-blended trapezoid: the speed ramps as
   ``v/2 (1 - cos(pi t / T))``). Position, velocity and acceleration are evaluated in
   closed form, so the feed-forward is exactly the derivative of the position. Yaw is
@@ -287,6 +288,7 @@ class _Segment(NamedTuple):
     move: float         # duration of the move (s): max of translation and turn
     hold: float         # hold after arriving (s)
     index: int          # waypoint index this segment ends at
+    traj: object = None  # a run through waypoints: its Trajectory (then ramp, yramp unused)
 
 
 class PathSamples(NamedTuple):
@@ -310,7 +312,12 @@ class WaypointPlanner:
     for the waypoint's hold time, and goes on. The heading turns concurrently the
     shortest way round under ``plan.yaw_rate`` and ``plan.yaw_accel``; a segment lasts
     as long as the slower of the two. Velocity and acceleration are the analytic
-    derivatives of the position. A plan with a trajectory
+    derivatives of the position. Waypoints flown through (:meth:`Plan.passes
+    <mavform.station.plans.Plan.passes>`) make a run from the stop before them to the
+    stop after them, flown as one :class:`~mavform.station.trajectory.Trajectory`
+    (:func:`~mavform.station.trajectory.flythrough_trajectory` under the plan's speeds,
+    ``accel`` and ``jerk`` and ``limits``, default the station's
+    :data:`~mavform.station.groundstation.STATION_SHAPING`; :attr:`runs`). A plan with a trajectory
     (:class:`~mavform.station.trajectory.Trajectory`) flies it after the last hold (its
     last waypoint is the trajectory's start): position, velocity, acceleration, yaw and
     yaw rate are the trajectory's and its exact derivatives (its yaw plus the start
@@ -330,7 +337,7 @@ class WaypointPlanner:
     """
 
     def __init__(self, plan: Plan, start: Sequence[float] | None = None,
-                 start_yaw: float | None = None, t0: float | None = None):
+                 start_yaw: float | None = None, t0: float | None = None, limits=None):
         if not isinstance(plan, Plan):
             raise ValueError(f"plan must be a Plan, got {type(plan).__name__}")
         self.plan = plan
@@ -348,14 +355,27 @@ class WaypointPlanner:
         relative = traj is not None and traj.relative_yaw
         self._yaw_shift = y if relative else 0.0
         last = len(plan.waypoints) - 1
+        run: list[int] = []              # waypoints flown through since the last stop
         for i, wp in enumerate(plan.waypoints):
             q = wp.pos
+            if plan.passes(i):
+                run.append(i)
+                continue
+            want = self._yaw_shift if relative and i == last and wp.yaw is None \
+                else plan.yaw_of(i)
+            if run:
+                traj, y = self._run(plan, p, y, run + [i], want, limits)
+                segs.append(_Segment(t, p, ZERO3, _Ramp(0.0, 1.0, 1.0), y, 1.0,
+                                     _Ramp(0.0, 1.0, 1.0), traj.duration, plan.hold_of(i), i,
+                                     traj))
+                t += traj.duration + plan.hold_of(i)
+                p = q
+                run = []
+                continue
             dx, dy, dz = q[0] - p[0], q[1] - p[1], q[2] - p[2]
             d = math.sqrt(dx * dx + dy * dy + dz * dz)
             u = (dx / d, dy / d, dz / d) if d > 1e-12 else ZERO3
             ramp = _Ramp(d if d > 1e-12 else 0.0, plan.speed_of(i), plan.accel)
-            want = self._yaw_shift if relative and i == last and wp.yaw is None \
-                else plan.yaw_of(i)
             dyaw = rotations.wrap_pi(want - y)
             yramp = _Ramp(abs(dyaw), plan.yaw_rate, plan.yaw_accel)
             move = max(ramp.dur, yramp.dur)
@@ -377,6 +397,36 @@ class WaypointPlanner:
         self.duration = t
         self._end = (p, y)
 
+    @staticmethod
+    def _run(plan: Plan, p: Vec3, y: float, idx: list[int], want: float, limits):
+        """The trajectory from rest at ``p`` (heading ``y``, unwrapped) through the
+        waypoints ``idx[:-1]`` (flown through) to rest at waypoint ``idx[-1]`` (heading
+        ``want``), and its end heading (unwrapped)."""
+        from mavform.station import trajectory as tj
+
+        if limits is None:
+            from mavform.station.groundstation import STATION_SHAPING as limits
+        yaws = [y]
+        for k, i in enumerate(idx):
+            w = want if k == len(idx) - 1 else plan.yaw_of(i)
+            yaws.append(yaws[-1] + rotations.wrap_pi(w - yaws[-1]))
+        pts = [p] + [plan.waypoints[i].pos for i in idx]
+        radii = [0.0] + [plan.radius_of(i) for i in idx]
+        try:
+            traj = tj.flythrough_trajectory(
+                pts, [plan.speed_of(i) for i in idx], radii, accel=plan.accel,
+                jerk=plan.jerk, yaws=yaws, yaw_rate=plan.yaw_rate, limits=limits,
+                source=f"{plan.source}: waypoints {idx[0] - 1}..{idx[-1]} (flown through)")
+        except tj.PointError as exc:
+            raise tj.PointError(idx[exc.index - 1] if exc.index else idx[0] - 1,
+                                str(exc)) from None
+        return traj, yaws[-1]
+
+    @property
+    def runs(self) -> list:
+        """The trajectories of the runs through waypoints flown through, in order."""
+        return [s.traj for s in self._segs if s.traj is not None]
+
     def _eval(self, tau: float) -> Setpoint:
         if tau >= self.duration:
             p, y = self._end
@@ -389,6 +439,10 @@ class WaypointPlanner:
         k = bisect.bisect_right(self._starts, tau) - 1
         seg = self._segs[max(k, 0)]
         ts = tau - seg.t
+        if seg.traj is not None:
+            q = seg.traj.at(ts)
+            return Setpoint(q.pos, q.vel, q.acc, rotations.wrap_pi(q.yaw), q.yaw_rate,
+                            hold=ts >= seg.move)
         s, v, a = seg.ramp.at(ts)
         p0, u = seg.p0, seg.u
         ys, yv, _ = seg.yramp.at(ts)
@@ -1496,7 +1550,10 @@ def trajectory_problems(traj, limits=None, model=None, dt: float = 0.01) -> list
 
 
 def _plan_problems(plan: Plan, limits, model) -> list[str]:
-    return [] if plan.trajectory is None else trajectory_problems(plan.trajectory, limits, model)
+    trajs = [] if plan.trajectory is None else [plan.trajectory]
+    if any(plan.passes(i) for i in range(len(plan.waypoints))):
+        trajs = WaypointPlanner(plan, limits=limits).runs + trajs
+    return [m for tr in trajs for m in trajectory_problems(tr, limits, model)]
 
 
 def preflight_check(plan: Plan, offsets=((-1.0, 0.0, 0.0),), capture_volume: Box | None = None,

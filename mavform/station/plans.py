@@ -14,11 +14,16 @@ file, the key and what is wrong (``box.toml: waypoint[3].speed: must be > 0 m/s,
     accel = 1.0                 # m/s^2, acceleration limit of the shaped reference
     yaw_rate = 45.0             # deg/s
     yaw_accel = 90.0            # deg/s^2
+    pass = false                # fly through the waypoints between the first and last
+    radius = 0.1                # m, blend radius of a waypoint flown through
+    jerk = 4.0                  # m/s^3, jerk limit through waypoints flown through
 
     [[waypoint]]
     pos = [0.0, 0.0, -1.0]      # NED m (z down: heights are negative)
-    # speed, hold, yaw: optional, override the defaults for this waypoint;
-    # speed is the cruise speed of the segment that ends here.
+    # speed, hold, yaw, pass, radius: optional, override the defaults for this
+    # waypoint; speed is the cruise speed of the segment that ends here. A waypoint
+    # flown through (pass = true; never the first or the last, nor one with a hold of
+    # its own under plan.pass) is blended within radius (examples/box-flythrough.toml).
 
     [geofence]                  # optional: setpoints are clamped into this box
     min = [-1.25, -1.25, -2.75]
@@ -202,15 +207,26 @@ class Waypoint:
         Time to hold here after arriving (s); None: the plan's default.
     yaw : float or None
         Heading here (rad); None: the plan's default.
+    through : bool or None
+        Flown through, not stopped at (the file's ``pass``); None: the plan's default.
+    radius : float or None
+        Flown through: the corner is blended from ``radius`` (m) before the waypoint to
+        ``radius`` after it, never further than that from it; None: the plan's default.
     """
 
     pos: Vec3
     speed: float | None = None
     hold: float | None = None
     yaw: float | None = None
+    through: bool | None = None
+    radius: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "pos", _as_vec3(self.pos, "waypoint.pos"))
+        if self.through is not None and not isinstance(self.through, bool):
+            raise ValueError(f"waypoint.pass: must be true or false, got {self.through!r}")
+        if self.radius is not None:
+            _check_positive(self.radius, "waypoint.radius", "m")
         if self.speed is not None:
             _check_positive(self.speed, "waypoint.speed", "m/s")
         if self.hold is not None:
@@ -263,6 +279,13 @@ class Plan(_Limits):
     trajectory : mavform.station.trajectory.Trajectory or None
         Flown after the last waypoint (which is then its start), NED, plan time from
         the trajectory's start.
+    through : bool
+        Default of every waypoint but the first and the last (and one with a hold of
+        its own): flown through, not stopped at (the file's ``plan.pass``).
+    radius : float
+        Default blend radius (m) of a waypoint flown through.
+    jerk : float
+        Jerk limit (m/s^3) of the speed profile through waypoints flown through.
     """
 
     waypoints: tuple[Waypoint, ...]
@@ -278,6 +301,9 @@ class Plan(_Limits):
     description: str = ""
     source: str = "<plan>"
     trajectory: Any = None
+    through: bool = False
+    radius: float = 0.1
+    jerk: float = 4.0
 
     def __post_init__(self) -> None:
         if self.trajectory is not None:
@@ -300,6 +326,47 @@ class Plan(_Limits):
         _check_positive(self.accel, f"{self.source}: plan.accel", "m/s^2")
         _check_positive(self.yaw_rate, f"{self.source}: plan.yaw_rate", "rad/s")
         _check_positive(self.yaw_accel, f"{self.source}: plan.yaw_accel", "rad/s^2")
+        _check_positive(self.radius, f"{self.source}: plan.radius", "m")
+        _check_positive(self.jerk, f"{self.source}: plan.jerk", "m/s^3")
+        self._check_through()
+
+    def _check_through(self) -> None:
+        wps, src = self.waypoints, self.source
+        last = len(wps) - 1
+        for i, w in enumerate(wps):
+            if w.through and i in (0, last):
+                which = "first" if i == 0 else "last"
+                raise ValueError(f"{src}: waypoint[{i}].pass: the {which} waypoint is stopped at "
+                                 f"(the plan {'starts' if i == 0 else 'ends'} there at rest)")
+            if w.through and w.hold:
+                raise ValueError(f"{src}: waypoint[{i}].hold: not with pass = true (a waypoint "
+                                 f"flown through is not stopped at)")
+            if w.radius is not None and not self.passes(i):
+                raise ValueError(f"{src}: waypoint[{i}].radius: only for a waypoint flown "
+                                 f"through (pass = true)")
+            if not self.passes(i):
+                continue
+            r = self.radius_of(i)
+            key = f"waypoint[{i}].radius" if w.radius is not None else f"plan.radius (waypoint[{i}])"
+            for j in (i - 1, i + 1):
+                d = math.dist(wps[j].pos, w.pos)
+                if r > 0.5 * d + 1e-9:
+                    raise ValueError(f"{src}: {key}: {r:g} m is more than half the {d:.3f} m "
+                                     f"segment to waypoint[{j}] (corners would overlap)")
+
+    def passes(self, i: int) -> bool:
+        """Waypoint ``i`` is flown through, not stopped at (never the first or the last)."""
+        if i <= 0 or i >= len(self.waypoints) - 1:
+            return False
+        w = self.waypoints[i]
+        if w.through is not None:
+            return w.through
+        return self.through and w.hold is None
+
+    def radius_of(self, i: int) -> float:
+        """Blend radius (m) at waypoint ``i`` if it is flown through."""
+        r = self.waypoints[i].radius
+        return self.radius if r is None else r
 
     def speed_of(self, i: int) -> float:
         """Cruise speed (m/s) of the segment that ends at waypoint ``i``."""
@@ -414,7 +481,13 @@ def plan_from_dict(d: Mapping[str, Any], source: str = "<plan>",
     _check_keys(d, ("plan", "waypoint", "geofence", "capture_volume", "trajectory"), "",
                 source)
     head, kw = _head_table(d, "plan", ("name", "description", "speed", "hold", "yaw", "accel",
-                                       "yaw_rate", "yaw_accel"), source)
+                                       "yaw_rate", "yaw_accel", "pass", "radius", "jerk"), source)
+    if "pass" in head:
+        kw["through"] = _boolean(head["pass"], "plan.pass", source)
+    if "radius" in head:
+        kw["radius"] = _positive(head["radius"], "plan.radius", source, "m")
+    if "jerk" in head:
+        kw["jerk"] = _positive(head["jerk"], "plan.jerk", source, "m/s^3")
     if "speed" in head:
         kw["speed"] = _positive(head["speed"], "plan.speed", source, "m/s")
     if "hold" in head:
@@ -431,7 +504,7 @@ def plan_from_dict(d: Mapping[str, Any], source: str = "<plan>",
     wps = []
     for where, w in (_table_array(d, "waypoint", "plan", source)
                      if "waypoint" in d or "trajectory" not in d else ()):
-        _check_keys(w, ("pos", "speed", "hold", "yaw"), where, source)
+        _check_keys(w, ("pos", "speed", "hold", "yaw", "pass", "radius"), where, source)
         if "pos" not in w:
             raise ValueError(f"{source}: {where}.pos: missing (NED position in m, [x, y, z])")
         wps.append(Waypoint(
@@ -439,6 +512,9 @@ def plan_from_dict(d: Mapping[str, Any], source: str = "<plan>",
             speed=_positive(w["speed"], f"{where}.speed", source, "m/s") if "speed" in w else None,
             hold=_nonneg(w["hold"], f"{where}.hold", source, "s") if "hold" in w else None,
             yaw=math.radians(_number(w["yaw"], f"{where}.yaw", source)) if "yaw" in w else None,
+            through=_boolean(w["pass"], f"{where}.pass", source) if "pass" in w else None,
+            radius=(_positive(w["radius"], f"{where}.radius", source, "m") if "radius" in w
+                    else None),
         ))
     kw["geofence"] = _box(d["geofence"], "geofence", source) if "geofence" in d else None
     kw["capture_volume"] = (
@@ -453,7 +529,16 @@ def plan_from_dict(d: Mapping[str, Any], source: str = "<plan>",
         p0 = traj.start
         wps.append(Waypoint(p0.pos, hold=head.get("hold", 1.0),
                             yaw=None if traj.relative_yaw else p0.yaw))
-    return Plan(waypoints=tuple(wps), source=source, **kw)
+    plan = Plan(waypoints=tuple(wps), source=source, **kw)
+    if any(plan.passes(i) for i in range(len(plan.waypoints))):
+        from mavform.station.planning import WaypointPlanner
+        from mavform.station.trajectory import PointError
+
+        try:
+            WaypointPlanner(plan)        # the runs through waypoints: refused here, not later
+        except PointError as exc:
+            raise ValueError(f"{source}: waypoint[{exc.index}]: {exc}") from None
+    return plan
 
 
 _TRAJECTORY_KEYS = ("csv", "origin", "timescale", "repeat", "shape", "center", "radius", "size",
@@ -970,6 +1055,12 @@ def _nonneg(v: Any, where: str, source: str, unit: str) -> float:
     if x < 0:
         raise ValueError(f"{source}: {where}: must be >= 0 {unit}, got {v!r}")
     return x
+
+
+def _boolean(v: Any, where: str, source: str) -> bool:
+    if not isinstance(v, bool):
+        raise ValueError(f"{source}: {where}: must be true or false, got {type(v).__name__} {v!r}")
+    return v
 
 
 def _string(v: Any, where: str, source: str) -> str:

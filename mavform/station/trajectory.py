@@ -31,6 +31,7 @@ goes there.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -482,3 +483,290 @@ def minsnap_trajectory(points: Sequence[Sequence[float]], times: Sequence[float]
     out = Trajectory(tr.durations, np.transpose(tr.coefficients, (0, 2, 1)), "<minsnap>")
     out.unit = "piece"
     return out
+
+
+# ------------------------------------------------------------------ fly-through waypoints
+
+#: Jerk limit (m/s^3) of a fly-through run when the plan gives none: PX4's MPC_JERK_AUTO.
+DEFAULT_JERK = 4.0
+#: Blend radius (m) at a fly-through waypoint when the plan gives none.
+DEFAULT_RADIUS = 0.1
+
+
+class PointError(ValueError):
+    """A problem at one point of a fly-through run: ``index`` is the point's index."""
+
+    def __init__(self, index: int, message: str):
+        super().__init__(message)
+        self.index = index
+
+
+def _blend_unit(uin: np.ndarray, uout: np.ndarray) -> tuple[float, float, float]:
+    """The corner blend of unit radius at unit speed between directions ``uin`` and
+    ``uout``: ``(k, a1, j1)``, its duration ``2 k`` (s) and its peak acceleration and
+    jerk. ``k`` is the least in [0.5, 7/6] whose speed never exceeds 1 (the blend is
+    then as short as the speed limit allows, and it stays within the radius of the
+    corner: :func:`_blend_coeffs`). A blend of radius R at speed v lasts ``2 k R / v``
+    and peaks at ``a1 v^2 / R`` and ``j1 v^3 / R^2`` (it scales). It depends on the
+    angle between the legs only."""
+    cos = float(np.clip(np.dot(uin, uout), -1.0, 1.0))
+    return _blend_unit_angle(round(math.acos(cos), 9))
+
+
+@functools.lru_cache(maxsize=256)
+def _blend_unit_angle(theta: float) -> tuple[float, float, float]:
+    uin = np.array([1.0, 0.0, 0.0])
+    uout = np.array([math.cos(theta), math.sin(theta), 0.0])
+
+    def peaks(k, n=161):
+        c = _blend_coeffs(uin, uout, 1.0, 1.0, k)[:2]
+        ts = np.linspace(0.0, 2.0 * k, n)
+        out = []
+        for order in (1, 2, 3):
+            d = np.stack([np.polyval(np.polyder(c[a, ::-1], order), ts) for a in range(2)], 1)
+            out.append(float(np.linalg.norm(d, axis=1).max()))
+        return out
+
+    lo, hi = 0.5, 7.0 / 6.0
+    if peaks(lo)[0] > 1.0 + 1e-9:
+        for _ in range(24):
+            mid = 0.5 * (lo + hi)
+            if peaks(mid)[0] > 1.0 + 1e-9:
+                lo = mid
+            else:
+                hi = mid
+        k = hi
+    else:
+        k = lo
+    _, a1, j1 = peaks(k, 4001)
+    return k, a1 * 1.0001, j1 * 1.0001
+
+
+def _blend_coeffs(uin, uout, R: float, v: float, k: float) -> np.ndarray:
+    """(3, 8) ascending coefficients of the 7th-order corner blend relative to the
+    corner: from ``-R uin`` at velocity ``v uin`` to ``R uout`` at ``v uout``, both with
+    zero acceleration and jerk, in ``T = 2 k R / v`` s. Its Bezier control points are
+    ``-R uin + (j v T / 7) uin`` (j = 0..3) and their mirror images on the way out, so
+    with ``k <= 7/6`` they lie on the two legs within R of the corner and the blend
+    within the triangle they span: never further than R from the corner."""
+    T = 2.0 * k * R / v
+    out = np.zeros((3, DEGREE + 1))
+    for a in range(3):
+        bp = BPoly.from_derivatives([0.0, T], [[-R * uin[a], v * uin[a], 0.0, 0.0],
+                                               [R * uout[a], v * uout[a], 0.0, 0.0]])
+        pp = PPoly.from_bernstein_basis(bp)
+        out[a, :] = pp.c[::-1, 0]
+    return out
+
+
+def _dir_limit(u: np.ndarray, xy: float, up: float, down: float) -> float:
+    """The largest magnitude along unit direction ``u`` (NED) whose horizontal part is
+    <= ``xy`` and vertical part <= ``up`` (upward, -z) or ``down`` (+z)."""
+    h = math.hypot(u[0], u[1])
+    out = math.inf if h < 1e-12 else xy / h
+    w = u[2]
+    if abs(w) > 1e-12:
+        out = min(out, (down if w > 0 else up) / abs(w))
+    return out
+
+
+def _reach(v0: float, d: float, amax: float, jmax: float) -> float:
+    """The highest speed (m/s) reachable from ``v0`` over ``d`` (m) with acceleration
+    <= ``amax`` and jerk <= ``jmax``, starting and ending with zero acceleration."""
+
+    def dist(v1):
+        dv = v1 - v0
+        t = dv / amax + amax / jmax if dv >= amax * amax / jmax else 2.0 * math.sqrt(dv / jmax)
+        return 0.5 * (v0 + v1) * t
+
+    lo, hi = v0, v0 + 1.0
+    while dist(hi) < d:
+        hi *= 2.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if dist(mid) <= d:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def _straight(v0: float, v1: float, d: float, vmax: float, amax: float, jmax: float):
+    """The time-optimal jerk-limited speed profile (Ruckig) over distance ``d`` from
+    ``v0`` to ``v1`` (zero acceleration at both ends): a list of (duration, s, v, a, j)
+    cubic phases, or None if it would go backwards."""
+    import ruckig
+
+    r = ruckig.Ruckig(1)
+    inp = ruckig.InputParameter(1)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [v0], [0.0]
+    inp.target_position, inp.target_velocity, inp.target_acceleration = [d], [v1], [0.0]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [vmax], [amax], [jmax]
+    traj = ruckig.Trajectory(1)
+    res = r.calculate(inp, traj)
+    if res not in (ruckig.Result.Working, ruckig.Result.Finished):
+        raise ValueError(f"fly-through: Ruckig could not plan a {d:.3f} m straight ({res})")
+    prof = traj.profiles[0][0]
+    phases = [(float(dt), prof.p[i], prof.v[i], prof.a[i], prof.j[i])
+              for i, dt in enumerate(prof.t) if dt > 1e-12]
+    for dt, _, v, a, j in phases:
+        ts = np.linspace(0.0, dt, 9)
+        if np.min(v + a * ts + 0.5 * j * ts * ts) < -1e-9:
+            return None
+    return phases
+
+
+def flythrough_trajectory(points, speeds, radii, *, accel: float, jerk: float = DEFAULT_JERK,
+                          yaws=None, yaw_rate: float = math.pi / 4, limits=None,
+                          source: str = "<fly-through>") -> Trajectory:
+    """The trajectory from rest at ``points[0]`` through ``points[1:-1]`` to rest at
+    ``points[-1]`` (NED m, (n, 3), n >= 2), its corners blended.
+
+    Each leg is straight; at an inner point the corner is cut by a 7th-order blend that
+    leaves the incoming leg ``radii[i]`` (m) before the point and joins the outgoing one
+    ``radii[i]`` after it, never further than ``radii[i]`` from the point, continuous in
+    position, velocity, acceleration and jerk. It is flown at the highest constant
+    speed its peak acceleration (``accel``) and jerk (``jerk``) allow, at most the speed
+    of both legs. Along each straight the speed profile is Ruckig's time-optimal one
+    under the leg's speed (``speeds[i]``, m/s, the leg to point i+1), ``accel`` (m/s^2)
+    and ``jerk`` (m/s^3), from the speed of one corner to the next's (lowered where a
+    straight is too short to reach it). ``limits`` (a
+    :class:`~mavform.flight.shaping.ShapingLimits`, optional) caps the speed and
+    acceleration of each direction further (horizontal and vertical parts). Straights
+    are cubic pieces and blends 7th-order ones, so the velocity and acceleration of the
+    result are exact.
+
+    ``yaws`` (n,) rad, optional (default 0): the heading at each point (reached at the
+    middle of its blend), turning between points as a cubic with zero rate at both
+    ends; a turn faster than ``yaw_rate`` (rad/s) raises :class:`PointError`.
+
+    Raises
+    ------
+    PointError
+        Naming the point: a leg of zero length, a blend radius larger than half of a
+        leg, a heading that turns too fast.
+    """
+    P = np.asarray(points, dtype=float)
+    n = len(P)
+    if P.ndim != 2 or P.shape[1] != 3 or n < 2:
+        raise ValueError(f"{source}: fly-through needs at least 2 points of 3 numbers")
+    speeds = np.asarray(speeds, dtype=float)
+    radii = np.asarray(radii, dtype=float)
+    lim = limits
+    xy_v, up_v, dn_v = ((lim.vel_xy, lim.vel_up, lim.vel_down) if lim is not None
+                        else (math.inf,) * 3)
+    xy_a, up_a, dn_a = ((lim.acc_xy, lim.acc_up, lim.acc_down) if lim is not None
+                        else (math.inf,) * 3)
+    a_any = min(accel, xy_a, up_a, dn_a)      # a blend's acceleration turns: any direction
+    legs = np.diff(P, axis=0)
+    L = np.linalg.norm(legs, axis=1)
+    for i, d in enumerate(L):
+        if d < 1e-9:
+            raise PointError(i + 1, f"point {i + 1} is the same as point {i}")
+    U = legs / L[:, None]
+    R = np.zeros(n)
+    R[1:-1] = radii[1:-1]
+    for i in range(1, n - 1):
+        for leg in (i - 1, i):
+            if R[i] > 0.5 * L[leg] + 1e-9:
+                raise PointError(i, f"radius {R[i]:g} m is more than half the {L[leg]:.3f} m "
+                                    f"segment from point {leg} to point {leg + 1}")
+    vleg = np.array([min(speeds[i], _dir_limit(U[i], xy_v, up_v, dn_v)) for i in range(n - 1)])
+    aleg = np.array([min(accel, _dir_limit(U[i], xy_a, up_a, dn_a)) for i in range(n - 1)])
+    vc = np.zeros(n)                      # speed through each corner (0 at the ends)
+    blends = [None] * n
+    for i in range(1, n - 1):
+        k, a1, j1 = _blend_unit(U[i - 1], U[i])
+        v = min(vleg[i - 1], vleg[i])
+        if a1 > 1e-9:
+            v = min(v, math.sqrt(a_any * R[i] / a1), (jerk * R[i] ** 2 / j1) ** (1.0 / 3.0))
+        vc[i] = v
+        blends[i] = k
+    dstr = L - R[:-1] - R[1:]             # length of each straight
+    for _ in range(50):
+        for i in range(n - 1):            # forward and backward passes: reachable speeds
+            vc[i + 1] = min(vc[i + 1], _reach(vc[i], max(dstr[i], 0.0), aleg[i], jerk))
+        for i in range(n - 2, -1, -1):
+            vc[i] = min(vc[i], _reach(vc[i + 1], max(dstr[i], 0.0), aleg[i], jerk))
+        profiles = []
+        for i in range(n - 1):
+            if dstr[i] < 1e-9:
+                profiles.append([])
+                continue
+            ph = _straight(vc[i], vc[i + 1], dstr[i], vleg[i], aleg[i], jerk)
+            if ph is None:                # numerically just out of reach: a little slower
+                j = i if vc[i] > vc[i + 1] else i + 1
+                vc[j] *= 0.95
+                break
+            profiles.append(ph)
+        else:
+            break
+    else:  # pragma: no cover - the passes converge
+        raise ValueError(f"{source}: fly-through: no speed profile found")
+    durations, coeffs, knots = [], [], [0.0]
+    t = 0.0
+    for i in range(n - 1):
+        if i > 0 and vc[i] > 0:           # the blend at point i
+            k = blends[i]
+            c = _blend_coeffs(U[i - 1], U[i], R[i], vc[i], k)
+            c[:, 0] += P[i]
+            T = 2.0 * k * R[i] / vc[i]
+            durations.append(T)
+            coeffs.append(c)
+            knots.append(t + 0.5 * T)
+            t += T
+        elif i > 0:
+            knots.append(t)
+        p0 = P[i] + R[i] * U[i]
+        for dt, s, v, a, j in profiles[i]:
+            c = np.zeros((3, DEGREE + 1))
+            c[:, 0] = p0 + U[i] * s
+            c[:, 1], c[:, 2], c[:, 3] = U[i] * v, U[i] * a / 2.0, U[i] * j / 6.0
+            durations.append(dt)
+            coeffs.append(c)
+            t += dt
+    knots.append(t)
+    C = np.zeros((len(durations), 4, DEGREE + 1))
+    C[:, :3, :] = np.asarray(coeffs)
+    pos = Trajectory(durations, C, source)
+    Y = np.zeros(n) if yaws is None else np.asarray(yaws, dtype=float)
+    if np.all(Y == Y[0]):
+        pos.coeffs[:, 3, 0] = Y[0]
+        out = Trajectory(pos.durations, pos.coeffs, source)
+    else:
+        out = _with_yaw(pos, np.asarray(knots), Y, yaw_rate)
+    out.unit = "piece"
+    return out
+
+
+def _with_yaw(pos: Trajectory, knots: np.ndarray, Y: np.ndarray, rate: float) -> Trajectory:
+    """``pos`` with its heading turning from ``Y[i]`` at ``knots[i]`` to ``Y[i+1]`` at the
+    next knot as a cubic with zero end rates (pieces split at the knots)."""
+    for i in range(len(Y) - 1):
+        dt = knots[i + 1] - knots[i]
+        need = 1.5 * abs(Y[i + 1] - Y[i]) / dt if dt > 0 else (math.inf if Y[i + 1] != Y[i]
+                                                                else 0.0)
+        if need > rate * (1 + 1e-9):
+            raise PointError(i + 1, f"the heading turns {math.degrees(abs(Y[i + 1] - Y[i])):.0f}"
+                                    f" deg in {dt:.2f} s from the previous point: "
+                                    f"{math.degrees(need):.0f} deg/s > the yaw rate limit "
+                                    f"{math.degrees(rate):.0f} deg/s (plan.yaw_rate)")
+    breaks = np.union1d(pos.breaks, knots)
+    breaks = breaks[np.concatenate([[True], np.diff(breaks) > 1e-9])]
+    starts = breaks[:-1]
+    C = np.zeros((len(starts), 4, DEGREE + 1))
+    fact = np.array([math.factorial(k) for k in range(DEGREE + 1)], dtype=float)
+    for k in range(DEGREE + 1):
+        C[:, :3, k] = pos._pp.derivative(k)(starts)[:, :3] / fact[k] if k else pos._pp(starts)[:, :3]
+    idx = np.clip(np.searchsorted(knots, starts, side="right") - 1, 0, len(Y) - 2)
+    for r, (t0, i) in enumerate(zip(starts, idx)):
+        T = knots[i + 1] - knots[i]
+        dy = Y[i + 1] - Y[i]
+        # psi(tau) = Y[i] + dy (3 x^2 - 2 x^3), x = tau / T; re-centred at t0.
+        x0 = (t0 - knots[i]) / T
+        c = np.polynomial.polynomial.Polynomial([0.0, 0.0, 3.0, -2.0])
+        shifted = c(np.polynomial.polynomial.Polynomial([x0, 1.0 / T]))
+        co = dy * shifted.coef
+        C[r, 3, :len(co)] = co
+        C[r, 3, 0] += Y[i]
+    return Trajectory(np.diff(breaks), C, pos.source)
