@@ -102,3 +102,24 @@ def test_demo_refuses_a_bad_trajectory_file_in_one_line(tmp_path, capsys):
     assert err.endswith("bad.csv: row 3, column 11 (y^1): not a finite number: 'inf'")
     assert not (tmp_path / "o").exists()
 
+
+
+def test_flythrough_box_is_shorter_than_stop_and_go_and_followed_within_3_cm(tmp_path):
+    """examples/box-flythrough.toml in the ideal world: the whole flight (take-off to
+    landing, 32 s) is shorter than the stop-and-go box's mission alone (55.1 s)."""
+    from mavform.station.planning import WaypointPlanner
+
+    fly = str(EXAMPLES / "box-flythrough.toml")
+    s = run_demo(DemoOptions(plan=fly, profile="ideal", out=str(tmp_path), plots=False))
+    assert s["all_landed"] and s["collisions"] == 0 and not s["station_errors"]
+    # Measured (ideal, seed 0): follower 2.5 cm, leader 1.4 cm, 34 s.
+    assert s["follower_rms_m"] <= 0.03
+    stop_and_go = WaypointPlanner(load_plan("box")).duration
+    assert s["sim_s"] < stop_and_go
+    t, des, true = _mission_des(tmp_path)
+    run = WaypointPlanner(load_plan(fly)).runs[0]
+    path = run.sample(np.linspace(0.0, run.duration, 4001))[0][:, :3]
+    near = np.min(np.linalg.norm(des[:, None, :] - path[None], axis=2), axis=1)
+    on = int(np.argmax(near < 1e-3))                 # after the approach to the start
+    assert on < 300 and near[on:].max() < 0.005      # every desired point on the run
+    assert np.ptp(true[:, 2]) > 0.45                 # both levels of the box flown
