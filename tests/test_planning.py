@@ -535,6 +535,79 @@ def test_preflight_fleet_catches_a_chain_that_leaves_the_volume(tmp_path):
     assert not any("vehicle 'b'" in q for q in probs)
 
 
+# --------------------------------------------------------------------------- keyframed slots
+
+V_LINE = EXAMPLES / "fleet-v-to-line.toml"
+
+
+def _slots_fleet(tmp_path, left, right, plan="hover", lead_start="[0.5, 0.5, -1.0]"):
+    p = tmp_path / "f.toml"
+    p.write_text(f'[fleet]\nplan = "{plan}"\n'
+                 f'[[vehicle]]\nname = "lead"\nsystem_id = 1\nbody = 1\nrole = "leader"\n'
+                 f'start = {lead_start}\n'
+                 f'[[vehicle]]\nname = "left"\nsystem_id = 2\nbody = 2\nrole = "follower"\n'
+                 f'follows = "lead"\nslots = {left}\n'
+                 f'[[vehicle]]\nname = "right"\nsystem_id = 3\nbody = 3\nrole = "follower"\n'
+                 f'follows = "lead"\nslots = {right}\n')
+    return load_fleet(p)
+
+
+def test_keyframed_slots_move_smoothly_in_the_offsets_frame():
+    from mavform.station.plans import Slots
+
+    s = Slots([[0.0, -1.0, 0.0, 0.0], [2.0, -1.0, 0.0, 0.0], [6.0, 0.0, 1.0, 0.0]])
+    t = np.linspace(-1.0, 8.0, 9001)
+    off, rate, acc = s.at(t)
+    assert np.allclose(off[t <= 2.0], (-1.0, 0.0, 0.0)) and np.allclose(off[t >= 6.0], (0, 1, 0))
+    h = t[1] - t[0]
+    assert np.allclose(np.gradient(off, h, axis=0)[1:-1], rate[1:-1], atol=1e-4)   # its rate
+    assert np.allclose(np.gradient(rate, h, axis=0)[1:-1], acc[1:-1], atol=1e-3)
+    assert np.abs(np.diff(rate, axis=0)).max() < 1e-3          # C1: no jump in the rate
+    assert abs(np.linalg.norm(rate, axis=1).max() - 1.875 * math.sqrt(2) / 4) < 1e-3
+    # The one slot function: at a time, in the world and in the heading frame.
+    assert follower_slot((1.0, 1.0, -1.0), s, "world", 0.0, t=4.0) == (0.5, 1.5, -1.0)
+    x, y, z = follower_slot((0.0, 0.0, -1.0), s, "heading", math.pi / 2, t=6.0)
+    assert (round(x, 9), round(y, 9), z) == (-1.0, 0.0, -1.0)
+    P = follower_slot(np.zeros((3, 3)), s, "world", np.zeros(3), t=np.array([0.0, 4.0, 9.0]))
+    assert np.allclose(P, [(-1, 0, 0), (-0.5, 0.5, 0), (0, 1, 0)])
+    assert follower_slot((0.0, 0.0, -1.0), s) == (-1.0, 0.0, -1.0)     # before the mission
+
+
+def test_follower_flies_its_slots_from_the_leaders_mission_start_with_their_rate():
+    from mavform.station.plans import Slots
+
+    s = Slots([[0.0, -1.0, 0.0, 0.0], [1.0, -1.0, 0.0, 0.0], [3.0, -1.0, 1.0, 0.0]])
+    f = FollowerPlanner(slots=s, latency=0.0)
+    for k in range(300):                                  # a leader hovering at the origin
+        f.update_leader(k * 0.02, (0.0, 0.0, -1.0), 0.0)
+    assert f.target(5.0).pos == pytest.approx((-1.0, 0.0, -1.0), abs=1e-6)  # not started
+    f.start_slots(4.0)
+    f.start_slots(4.5)                                    # the first start counts
+    sp = f.target(6.0)                                    # 2 s in: half way, at full rate
+    assert sp.pos == pytest.approx((-1.0, 0.5, -1.0), abs=1e-3)
+    assert sp.vel[1] == pytest.approx(1.875 / 2, abs=1e-3)
+    assert f.target(8.0).pos == pytest.approx((-1.0, 1.0, -1.0), abs=1e-3)
+
+
+def test_preflight_refuses_slots_that_cross_naming_the_pair_and_the_time(tmp_path):
+    fleet = load_fleet(V_LINE)
+    assert preflight_fleet(fleet) == []
+    # The right wing swings across in front of the leader: within 0.6 m at t = 5 s.
+    bad = _slots_fleet(tmp_path, "[[0.0, -0.9, -0.9, 0.0]]",
+                       "[[0.0, 0.0, 0.9, 0.0], [3.0, 0.0, 0.9, 0.0], [7.0, 0.0, -0.9, 0.0]]")
+    (msg,) = preflight_fleet(bad)
+    assert "vehicle 'lead' and vehicle 'right' come within 0.000 m" in msg and "\n" not in msg
+    assert "at t=5.00 s" in msg
+    # With tracking lag: the right wing moves into the left's place as the left moves
+    # out, 0.7 m apart on their references; with one lagging (0.2 s) they are not.
+    near = _slots_fleet(tmp_path, "[[2.0, -1.0, 0.0, 0.0], [4.0, -1.0, -0.7, 0.0]]",
+                        "[[2.0, -1.0, 0.7, 0.0], [4.0, -1.0, 0.0, 0.0]]")
+    assert preflight_fleet(near, lag=(0.0, 0.0)) == []
+    (msg,) = preflight_fleet(near)
+    assert msg.startswith("vehicle 'left' and vehicle 'right' come within 0.5") and \
+        "with tracking lag" in msg and "t=3." in msg
+
+
 # --------------------------------------------------------------------------- fleets
 
 

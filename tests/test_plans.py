@@ -244,3 +244,46 @@ def test_several_independent_leaders_and_chains_are_valid():
 def test_fleet_from_dict_rejects_no_vehicles():
     with pytest.raises(ValueError, match="vehicle: missing"):
         fleet_from_dict({"fleet": {"name": "x"}}, source="f.toml")
+
+
+_WING = ('[fleet]\nplan = "hover"\n[[vehicle]]\nname = "lead"\nsystem_id = 1\nbody = 1\n'
+         'role = "leader"\n[[vehicle]]\nname = "wing"\nsystem_id = 2\nbody = 2\n'
+         'role = "follower"\nfollows = "lead"\n')
+
+
+def test_v_to_line_fleet_has_keyframed_slots():
+    f = load_fleet(EXAMPLES / "fleet-v-to-line.toml")
+    left = f.vehicle("left")
+    assert left.slots is not None and left.offset == (-0.6, -0.6, 0.0)     # the first slot
+    assert left.slots.rows()[2] == [9.0, 0.0, -0.9, 0.0]
+    assert f.plans["lead"].source.endswith("box-flythrough.toml")
+
+
+@pytest.mark.parametrize("slots, what", [
+    ("[[0.0, -1.0, 0.0, 0.0], [2.0, -1.0, 1.0, 0.0], [2.0, 0.0, 1.0, 0.0]]",
+     "vehicle[1].slots[2][0]: t must be > the previous keyframe's (2 s), got 2.0"),
+    ("[[0.0, -1.0, 0.0, 0.0], [1.0, -1.0, 0.0]]",
+     "vehicle[1].slots[1]: must be 4 numbers [t, dx, dy, dz] (s, m), got [1.0, -1.0, 0.0]"),
+    ("[[0.0, -1.0, nan, 0.0]]", "vehicle[1].slots[0][2]: must be finite, got nan"),
+    ("[[0.0, -1.0, inf, 0.0]]", "vehicle[1].slots[0][2]: must be finite, got inf"),
+    ("[[-1.0, -1.0, 0.0, 0.0]]", "vehicle[1].slots[0][0]: t must be >= 0 s"),
+    ("[]", "vehicle[1].slots: must be a list of keyframes"),
+    ('[[0.0, "a", 0.0, 0.0]]', "vehicle[1].slots[0][1]: must be a number, got str 'a'"),
+])
+def test_bad_slots_are_one_line_naming_file_and_key(tmp_path, slots, what):
+    p = write(tmp_path, "f.toml", _WING + f"slots = {slots}\n")
+    with pytest.raises(ValueError) as e:
+        load_fleet(p)
+    assert str(e.value).startswith(str(p) + ": ") and what in str(e.value)
+    assert "\n" not in str(e.value)
+
+
+def test_slots_not_with_an_offset_nor_on_a_leader(tmp_path):
+    p = write(tmp_path, "f.toml", _WING + 'offset = [-1.0, 0.0, 0.0]\nslots = [[0, -1, 0, 0]]\n')
+    with pytest.raises(ValueError, match=r"vehicle\[1\]\.offset: not with slots"):
+        load_fleet(p)
+    p = write(tmp_path, "g.toml", _WING.replace('role = "leader"\n', 'role = "leader"\n'
+                                                'slots = [[0, -1, 0, 0]]\n', 1)
+              + 'offset = [-1.0, 0.0, 0.0]\n')
+    with pytest.raises(ValueError, match=r"vehicle\[0\]\.slots: only a follower has slots"):
+        load_fleet(p)

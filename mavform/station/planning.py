@@ -52,6 +52,7 @@ from mavform.station.plans import (
     Box,
     Fleet,
     Plan,
+    Slots,
 )
 
 Vec3 = tuple[float, float, float]
@@ -74,7 +75,7 @@ __all__ = [
 ]
 
 
-def follower_slot(leader_pos, offset: Sequence[float], frame: str = "world", leader_yaw=0.0):
+def follower_slot(leader_pos, offset, frame: str = "world", leader_yaw=0.0, t=None):
     """A follower's slot: its leader's position plus its offset (NED m).
 
     This is the one definition of "leader + offset" in mavform: the follower's planner,
@@ -85,15 +86,19 @@ def follower_slot(leader_pos, offset: Sequence[float], frame: str = "world", lea
     ----------
     leader_pos : (3,) floats, or (K, 3) array
         The leader's position, NED (m); an array for K samples at once.
-    offset : (3,) floats
+    offset : (3,) floats, or :class:`~mavform.station.plans.Slots`
         The slot relative to the leader (m). ``frame="world"``: NED (x north, y east,
         z down). ``frame="heading"``: the leader's heading frame (x forward, y right,
         z down), i.e. rotated about the vertical by the leader's yaw; ``(-1, 0, 0)``
-        is 1 m behind the leader whichever way it faces.
+        is 1 m behind the leader whichever way it faces. Keyframed slots are the
+        offset at ``t``.
     frame : {"world", "heading"}
     leader_yaw : float, or (K,) array
         The leader's heading (rad, NED: 0 north, pi/2 east); used with
         ``frame="heading"`` only.
+    t : float, or (K,) array, optional
+        Keyframed slots: the time (s since the leader's mission start); None: before
+        the mission (the first keyframe's offset).
 
     Returns
     -------
@@ -112,6 +117,20 @@ def follower_slot(leader_pos, offset: Sequence[float], frame: str = "world", lea
     """
     if frame not in OFFSET_FRAMES:
         raise ValueError(f"offset frame must be one of {OFFSET_FRAMES}, got {frame!r}")
+    if isinstance(offset, Slots):
+        if t is None:
+            offset = offset.first
+        else:
+            off = offset.at(t)[0]
+            if np.ndim(off) == 2:
+                lp = np.asarray(leader_pos, dtype=float)
+                if frame == "world":
+                    return lp + off
+                yaw = np.broadcast_to(np.asarray(leader_yaw, dtype=float), off[:, 0].shape)
+                c, s = np.cos(yaw), np.sin(yaw)
+                return lp + np.stack([c * off[:, 0] - s * off[:, 1],
+                                      s * off[:, 0] + c * off[:, 1], off[:, 2]], axis=-1)
+            offset = tuple(float(v) for v in off)
     ox, oy, oz = offset
     if isinstance(leader_pos, np.ndarray) or isinstance(leader_yaw, np.ndarray):
         lp = np.asarray(leader_pos, dtype=float)
@@ -606,6 +625,10 @@ class FollowerPlanner:
         Longest extrapolation of the leader estimate (s).
     start : (3,) floats, optional
         Where to hold before anything is known (m).
+    slots : Slots, optional
+        Keyframed offsets (s since the leader's mission start, which
+        :meth:`start_slots` gives): the slot moves between keyframes and its rate is
+        fed forward; ``offset`` is then ignored.
     """
 
     def __init__(self, offset: Sequence[float] = (-1.0, 0.0, 0.0), offset_frame: str = "world",
@@ -614,8 +637,14 @@ class FollowerPlanner:
                  meas_sigma: float = 0.002, jerk_psd: float = 5.0, gate: float = 0.05,
                  gate_sigma: float = 5.0, max_rejects: int = 3, rejoin_speed: float = 0.5,
                  max_speed: float = 2.0, max_accel: float = 3.0, max_yaw_rate: float = math.pi / 2,
-                 max_predict: float = 0.2, start: Sequence[float] | None = None):
-        self.offset = _vec3(offset, "offset")
+                 max_predict: float = 0.2, start: Sequence[float] | None = None,
+                 slots: Slots | None = None):
+        if slots is not None and not isinstance(slots, Slots):
+            raise ValueError(f"slots must be Slots, got {type(slots).__name__}")
+        #: Keyframed slots (then ``offset`` is their first) and their clock's start (s).
+        self.slots = slots
+        self.slot_t0: float | None = None
+        self.offset = _vec3(offset if slots is None else slots.first, "offset")
         if offset_frame not in OFFSET_FRAMES:
             raise ValueError(f"offset_frame must be 'world' or 'heading', got {offset_frame!r}")
         self.offset_frame = offset_frame
@@ -780,12 +809,20 @@ class FollowerPlanner:
         tp = t + self.latency
         p, v, a = self.leader_estimate(tp)
         psi, w = self.leader_yaw(tp)
-        pos = follower_slot(p, self.offset, self.offset_frame, psi)
+        off, rate, sacc = self.slot_offset(tp)
+        pos = follower_slot(p, off, self.offset_frame, psi)
         vx, vy, vz = v if self.feedforward else ZERO3
         ax, ay, az = a if (self.feedforward and self.accel_feedforward) else ZERO3
+        if self.feedforward and self.slots is not None:
+            # The slot moves: its rate (and acceleration), in the offset's frame.
+            rx, ry, rz = follower_slot(ZERO3, rate, self.offset_frame, psi)
+            vx, vy, vz = vx + rx, vy + ry, vz + rz
+            if self.accel_feedforward:
+                qx, qy, qz = follower_slot(ZERO3, sacc, self.offset_frame, psi)
+                ax, ay, az = ax + qx, ay + qy, az + qz
         if self.offset_frame == "heading" and self.feedforward:
             # The slot turns with the leader: d/dt of the rotated offset (dx, dy).
-            dx, dy, _ = follower_slot(ZERO3, self.offset, "heading", psi)
+            dx, dy, _ = follower_slot(ZERO3, off, "heading", psi)
             vx, vy = vx - w * dy, vy + w * dx
             if self.accel_feedforward:
                 ax, ay = ax - w * w * dx, ay - w * w * dy
@@ -798,6 +835,23 @@ class FollowerPlanner:
         else:
             yaw, yaw_rate = self._own_yaw(), 0.0
         return Setpoint(pos, vel, acc, yaw, yaw_rate)
+
+    def start_slots(self, t: float) -> None:
+        """Start the keyframed slots' clock: ``t`` (s) is the leader's mission start
+        (the first call counts)."""
+        if self.slot_t0 is None and math.isfinite(t):
+            self.slot_t0 = float(t)
+
+    def slot_offset(self, t: float) -> tuple[Vec3, Vec3, Vec3]:
+        """The offset (m), its rate (m/s) and acceleration (m/s^2) at ``t`` (s): fixed,
+        or the keyframed slots at ``t`` since :meth:`start_slots` (their first keyframe
+        before)."""
+        if self.slots is None:
+            return self.offset, ZERO3, ZERO3
+        if self.slot_t0 is None:
+            return self.slots.first, ZERO3, ZERO3
+        o, r, q = self.slots.at(t - self.slot_t0)
+        return tuple(o.tolist()), tuple(r.tolist()), tuple(q.tolist())
 
     def _own_yaw(self) -> float:
         if self._own is not None and self._own[2] is not None:
@@ -1624,19 +1678,34 @@ def _paths_check(t: np.ndarray, paths: list[tuple[str, np.ndarray]], vol: Box, f
     return problems
 
 
+#: Tracking lag (s) the fleet preflight gives a leader behind its reference, and each
+#: follower behind the vehicle it follows (its filter and loop, ~0.06-0.1 s measured in
+#: the demo's ideal world, plus up to one bus state period, 0.1 s, before it learns
+#: that its leader's mission started: the clock of keyframed slots).
+LEADER_LAG = 0.1
+FOLLOWER_LAG = 0.2
+
+
 def preflight_fleet(fleet: Fleet, plan: Plan | None = None, dt: float = 0.02, limits=None,
-                    model=None) -> list[str]:
+                    model=None, lag: tuple[float, float] = (LEADER_LAG, FOLLOWER_LAG)
+                    ) -> list[str]:
     """:func:`preflight_check` for a whole fleet: chains, heading offsets and every pair.
 
     Each leader flies its plan (``plan`` overrides every leader's) from its start; each
-    follower's path is the path of the vehicle it follows plus its offset. All paths
-    are checked against the fleet's capture volume and geofence, and every pair of
-    vehicles against the fleet's ``min_distance``; start positions too; and each
-    leader's trajectory against the vehicle's limits (:func:`trajectory_problems`).
+    follower's path is the path of the vehicle it follows plus its slot
+    (:func:`follower_slot`: a fixed offset, or keyframed slots at the time since the
+    leader's mission start), sampled every ``dt`` over the whole flight. Every path is
+    checked against the fleet's capture volume and geofence, and every pair of
+    vehicles against the fleet's ``min_distance``, both on their references and with
+    each vehicle's tracking lag (``lag``: a leader's behind its reference, and each
+    follower's behind the vehicle it follows, s; the pair's worst of on-reference and
+    lagging); start positions too; and each leader's trajectory against the vehicle's
+    limits (:func:`trajectory_problems`).
     """
     vol, fence = fleet.volume, fleet.fence
     problems: list[str] = []
     samples: dict[str, PathSamples] = {}
+    delay: dict[str, float] = {}
     for v in fleet.order():
         if v.is_leader:
             p = plan or fleet.plans.get(v.name)
@@ -1650,23 +1719,30 @@ def preflight_fleet(fleet: Fleet, plan: Plan | None = None, dt: float = 0.02, li
                     problems.append(f"{p.source}: waypoint[{i}] {wp.pos} is outside the "
                                     f"geofence: {', '.join(viol)}")
             samples[v.name] = WaypointPlanner(p, start=v.start).sample(dt)
+            delay[v.name] = lag[0]
         else:
             up = samples.get(v.follows)  # type: ignore[arg-type]
             if up is None:
                 continue
-            pos = follower_slot(up.pos, v.offset, v.offset_frame, up.yaw)  # type: ignore[arg-type]
+            off = v.slots if v.slots is not None else v.offset
+            pos = follower_slot(up.pos, off, v.offset_frame, up.yaw, t=up.t)  # type: ignore[arg-type]
             samples[v.name] = up._replace(pos=pos)
+            delay[v.name] = delay[v.follows] + lag[1]  # type: ignore[index]
     if not samples:
         return problems
     n = max(len(s.t) for s in samples.values())
     t = next(s.t for s in samples.values() if len(s.t) == n)
-    paths = []
+    paths, lagged = [], []
     for name, s in samples.items():
         P = s.pos
         if len(P) < n:
             P = np.vstack([P, np.repeat(P[-1:], n - len(P), axis=0)])
         paths.append((f"vehicle '{name}'", P))
+        L = np.stack([np.interp(t - delay[name], t, P[:, i]) for i in range(3)], axis=1)
+        lagged.append((f"vehicle '{name}'", L))
     problems += _paths_check(t, paths, vol, fence, fleet.min_distance, 0.0)
+    if not problems:
+        problems += _lag_check(t, paths, lagged, vol, fleet.min_distance)
     starts = [(v.name, v.start) for v in fleet.vehicles if v.start is not None]
     for name, s in starts:
         viol = fence.violations(s)
@@ -1679,3 +1755,29 @@ def preflight_fleet(fleet: Fleet, plan: Plan | None = None, dt: float = 0.02, li
                 problems.append(f"vehicles '{starts[i][0]}' and '{starts[j][0]}' start "
                                 f"{dist:.3f} m apart (< {fleet.min_distance:.3f} m)")
     return problems
+
+
+def _lag_check(t, paths, lagged, vol: Box, min_distance: float) -> list[str]:
+    """Separation and capture volume with tracking lag: every vehicle lagging, and one
+    of each pair lagging while the other is on its reference."""
+    out = []
+    for label, P in lagged:
+        out += [m.replace(" leaves", " lagging its reference leaves")
+                for m in _path_problems(label, t, P, vol, "capture volume", 0.0)]
+    for a in range(len(paths)):
+        for b in range(a + 1, len(paths)):
+            worst = None
+            for (pa, la), (pb, lb) in itertools.product(
+                    ((paths[a][1], "on"), (lagged[a][1], "lagging")),
+                    ((paths[b][1], "on"), (lagged[b][1], "lagging"))):
+                d = np.linalg.norm(pa - pb, axis=1)
+                k = int(np.argmin(d))
+                if worst is None or d[k] < worst[0]:
+                    worst = (d[k], k, la, lb)
+            if worst[0] < min_distance:
+                d, k, la, lb = worst
+                out.append(f"{paths[a][0]} and {paths[b][0]} come within {d:.3f} m "
+                           f"(< {min_distance:.3f} m) at t={t[k]:.2f} s with tracking lag "
+                           f"({paths[a][0].split()[1]} {la} its reference, "
+                           f"{paths[b][0].split()[1]} {lb})")
+    return out

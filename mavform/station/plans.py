@@ -82,6 +82,9 @@ trajectory, and the plan ends where the trajectory ends. A plan spec ending in
     follows = "lead"            # name of the vehicle it follows (chains allowed)
     offset = [-1.0, 0.0, 0.0]   # NED m from that vehicle
     offset_frame = "world"      # or "heading": rotates with the followed vehicle's yaw
+    # or, instead of offset, keyframed slots (examples/fleet-v-to-line.toml):
+    # slots = [[0.0, -1.0, 0.0, 0.0], [5.0, 0.0, 1.0, 0.0]]  # [t s since the leader's
+    #                             # mission start, dx, dy, dz m], smoothly interpolated
 
 Angles are degrees in the files and radians in the loaded objects. Built-in plans
 (:data:`BUILTIN_PLANS`: ``hover`` and ``box``, the definitions of ``PAPER.md``) are
@@ -97,6 +100,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 Vec3 = tuple[float, float, float]
 
@@ -719,6 +724,64 @@ ROLES = ("leader", "follower")
 OFFSET_FRAMES = ("world", "heading")
 
 
+class Slots:
+    """A follower's keyframed slot: offsets ``(dx, dy, dz)`` (m, in the follower's
+    offset frame) at times ``t`` (s since the leader's mission start), strictly
+    increasing; between two keyframes the offset moves as a smootherstep (continuous
+    to the acceleration: at rest at every keyframe), before the first and after the
+    last it stays there.
+
+    Parameters
+    ----------
+    rows : (n, 4) floats
+        ``[t, dx, dy, dz]`` per keyframe, n >= 1.
+    """
+
+    __slots__ = ("t", "off")
+
+    def __init__(self, rows):
+        a = np.asarray(rows, dtype=float)
+        if a.ndim != 2 or a.shape[1] != 4 or len(a) == 0:
+            raise ValueError(f"slots: must be rows [t, dx, dy, dz], got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError("slots: must be finite")
+        if np.any(np.diff(a[:, 0]) <= 0):
+            raise ValueError("slots: keyframe times must increase")
+        self.t = a[:, 0].copy()
+        self.off = a[:, 1:].copy()
+
+    def __repr__(self) -> str:
+        return f"Slots({np.column_stack([self.t, self.off]).tolist()})"
+
+    @property
+    def first(self) -> Vec3:
+        """The offset before the first keyframe (m)."""
+        return tuple(float(v) for v in self.off[0])  # type: ignore[return-value]
+
+    def rows(self) -> list[list[float]]:
+        return np.column_stack([self.t, self.off]).tolist()
+
+    def at(self, t):
+        """Offset (m), its rate (m/s) and its second derivative (m/s^2) at ``t`` (s, a
+        scalar: three (3,) arrays; an (n,) array: three (n, 3) arrays)."""
+        tt = np.atleast_1d(np.asarray(t, dtype=float))
+        k = np.clip(np.searchsorted(self.t, tt, side="right") - 1, 0, max(len(self.t) - 2, 0))
+        if len(self.t) == 1:
+            z = np.zeros((len(tt), 3))
+            out = (np.repeat(self.off, len(tt), axis=0), z, z.copy())
+        else:
+            T = self.t[k + 1] - self.t[k]
+            x = np.clip((tt - self.t[k]) / T, 0.0, 1.0)
+            s = x ** 3 * (10 - 15 * x + 6 * x * x)
+            ds = 30 * x * x * (1 - x) ** 2 / T
+            dds = 60 * x * (1 - x) * (1 - 2 * x) / T ** 2
+            d = self.off[k + 1] - self.off[k]
+            out = (self.off[k] + s[:, None] * d, ds[:, None] * d, dds[:, None] * d)
+        if np.ndim(t) == 0:
+            return tuple(o[0] for o in out)
+        return out
+
+
 @dataclass(frozen=True)
 class VehicleSpec:
     """One vehicle of a fleet.
@@ -739,6 +802,9 @@ class VehicleSpec:
     offset_frame : str
         ``"world"`` (offset fixed in NED) or ``"heading"`` (rotated by the followed
         vehicle's yaw: x forward, y right).
+    slots : Slots or None
+        Followers: a keyframed offset that changes with time (then ``offset`` is its
+        first keyframe's, the slot before the mission).
     start : (3,) floats or None
         Where the vehicle starts (NED m), if known.
     plan : str or None
@@ -754,6 +820,7 @@ class VehicleSpec:
     offset_frame: str = "world"
     start: Vec3 | None = None
     plan: str | None = None
+    slots: Slots | None = None
 
     @property
     def is_leader(self) -> bool:
@@ -931,7 +998,7 @@ def fleet_from_dict(d: Mapping[str, Any], source: str = "<fleet>",
     vehicles = []
     for where, v in _table_array(d, "vehicle", "fleet", source):
         _check_keys(v, ("name", "system_id", "body", "role", "follows", "offset", "offset_frame",
-                        "start", "plan"), where, source)
+                        "start", "plan", "slots"), where, source)
         for key in ("name", "system_id", "body", "role"):
             if key not in v:
                 raise ValueError(f"{source}: {where}.{key}: missing")
@@ -946,10 +1013,20 @@ def fleet_from_dict(d: Mapping[str, Any], source: str = "<fleet>",
         if body < 0:
             raise ValueError(f"{source}: {where}.body: must be >= 0, got {body}")
         role = _string(v["role"], f"{where}.role", source)
+        slots = None
+        if "slots" in v:
+            if role != "follower":
+                raise ValueError(f"{source}: {where}.slots: only a follower has slots")
+            if "offset" in v:
+                raise ValueError(f"{source}: {where}.offset: not with slots (the slots give "
+                                 f"the offset; the first one is the slot before the mission)")
+            slots = _slots(v["slots"], f"{where}.slots", source)
         vehicles.append(VehicleSpec(
             name=name, system_id=sysid, body=body, role=role,
             follows=_string(v["follows"], f"{where}.follows", source) if "follows" in v else None,
-            offset=_vec3(v["offset"], f"{where}.offset", source) if "offset" in v else None,
+            offset=(_vec3(v["offset"], f"{where}.offset", source) if "offset" in v
+                    else slots.first if slots is not None else None),
+            slots=slots,
             offset_frame=(_string(v["offset_frame"], f"{where}.offset_frame", source)
                           if "offset_frame" in v else "world"),
             start=_vec3(v["start"], f"{where}.start", source) if "start" in v else None,
@@ -1055,6 +1132,24 @@ def _nonneg(v: Any, where: str, source: str, unit: str) -> float:
     if x < 0:
         raise ValueError(f"{source}: {where}: must be >= 0 {unit}, got {v!r}")
     return x
+
+
+def _slots(v: Any, where: str, source: str) -> Slots:
+    if not isinstance(v, list) or not v:
+        raise ValueError(f"{source}: {where}: must be a list of keyframes [[t, dx, dy, dz], ...] "
+                         f"(s since the leader's mission start, NED m), got {v!r}")
+    rows = []
+    for i, r in enumerate(v):
+        if not isinstance(r, list) or len(r) != 4:
+            raise ValueError(f"{source}: {where}[{i}]: must be 4 numbers [t, dx, dy, dz] "
+                             f"(s, m), got {r!r}")
+        rows.append([_number(x, f"{where}[{i}][{j}]", source) for j, x in enumerate(r)])
+        if rows[-1][0] < 0:
+            raise ValueError(f"{source}: {where}[{i}][0]: t must be >= 0 s, got {r[0]!r}")
+        if i and not rows[-1][0] > rows[-2][0]:
+            raise ValueError(f"{source}: {where}[{i}][0]: t must be > the previous keyframe's "
+                             f"({rows[-2][0]:g} s), got {r[0]!r}")
+    return Slots(rows)
 
 
 def _boolean(v: Any, where: str, source: str) -> bool:
