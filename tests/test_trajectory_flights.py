@@ -123,3 +123,40 @@ def test_flythrough_box_is_shorter_than_stop_and_go_and_followed_within_3_cm(tmp
     on = int(np.argmax(near < 1e-3))                 # after the approach to the start
     assert on < 300 and near[on:].max() < 0.005      # every desired point on the run
     assert np.ptp(true[:, 2]) > 0.45                 # both levels of the box flown
+
+
+def test_v_changes_to_a_line_and_back_without_coming_close(tmp_path, capsys):
+    """examples/fleet-v-to-line.toml: keyframed slots, ideal world."""
+    rc = main(["demo", "--fleet", str(EXAMPLES / "fleet-v-to-line.toml"), "--profile", "ideal",
+               "--out", str(tmp_path), "--no-plots", "--json"])
+    s = json.loads(capsys.readouterr().out)
+    assert rc == 0 and s["all_landed"] and s["collisions"] == 0 and not s["station_errors"]
+    # Measured (ideal, seed 0): follower RMS 2.6 cm (against the keyframed slots),
+    # min separation 0.78 m.
+    assert s["min_separation_m"] >= 0.5
+    assert s["follower_rms_m"] <= 0.04
+    _, logs = read_log(tmp_path)
+    v = {vl.name: vl.data for vl in logs}
+    lead, right = v["lead"], v["right"]
+    ph = np.array(next(vl for vl in logs if vl.name == "lead").text["phase"])
+    t0 = lead["t"][np.argmax(ph == "mission")]
+    rel = {}
+    for tm in (3.0, 11.5, 21.0):               # V, line, V again (s since the mission start)
+        i = np.searchsorted(lead["t"], t0 + tm)
+        j = np.searchsorted(right["t"], t0 + tm)
+        rel[tm] = [right[f"true_{a}"][j] - lead[f"true_{a}"][i] for a in "xy"]
+    assert np.allclose(rel[3.0], (-0.6, 0.6), atol=0.05)
+    assert np.allclose(rel[11.5], (0.0, 0.9), atol=0.05)
+    assert np.allclose(rel[21.0], (-0.6, 0.6), atol=0.05)
+
+
+def test_demo_refuses_slots_that_collide_in_one_line_before_flying(tmp_path, capsys):
+    text = (EXAMPLES / "fleet-v-to-line.toml").read_text()
+    bad = tmp_path / "f.toml"          # the right wing's line slot on the left: it crosses
+    bad.write_text(text.replace("[9.0, 0.0, 0.9, 0.0]", "[9.0, 0.0, -0.9, 0.0]").replace(
+        '"box-flythrough.toml"', f'"{EXAMPLES / "box-flythrough.toml"}"'))
+    rc = main(["demo", "--fleet", str(bad), "--out", str(tmp_path / "o"), "--json"])
+    err = capsys.readouterr().err.strip()
+    assert rc != 0 and not (tmp_path / "o").exists()
+    assert "vehicle 'lead' and vehicle 'right' come within" in err and "at t=" in err
+    assert len(err.splitlines()) == 1

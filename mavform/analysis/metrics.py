@@ -80,6 +80,22 @@ def _on_grid(src: Series, t: np.ndarray) -> np.ndarray:
     return out
 
 
+def _slot(meta: dict, lead: Series, lp: np.ndarray, lyaw: np.ndarray,
+          t: np.ndarray) -> np.ndarray:
+    """A follower's slot (K, 3) at times ``t``: its leader's positions ``lp`` plus its
+    offset, or its keyframed slots (``meta["slots"]``) at the time since the leader's
+    mission started (its first ``mission`` phase in the log)."""
+    off = meta.get("offset", (-1, 0, 0))
+    ts = None
+    if meta.get("slots"):
+        from mavform.station.plans import Slots
+
+        off = Slots(meta["slots"])
+        started = [tt for tt, ph in zip(lead.t, lead.phase) if ph == "mission"]
+        ts = t - started[0] if started else np.full(len(t), -1.0)
+    return follower_slot(lp, off, meta.get("offset_frame", "world"), lyaw, t=ts)
+
+
 def _phase_on_grid(src: Series, t: np.ndarray, phases) -> np.ndarray:
     """True where ``src``'s phase at times ``t`` (its last sample at or before, within
     50 ms) is one of ``phases``."""
@@ -297,8 +313,7 @@ def analyse(manifest: dict, logs: list[VehicleLog], settle_s: float = 0.0) -> Fo
             lead = series[meta["leader"]]
             lp = _on_grid(lead, s.t)
             lyaw = np.interp(s.t, lead.t, np.nan_to_num(lead.yaw)) if len(lead.t) else s.yaw
-            want = follower_slot(lp, meta.get("offset", (-1, 0, 0)),
-                                 meta.get("offset_frame", "world"), lyaw)
+            want = _slot(meta, lead, lp, lyaw, s.t)
             # The formation exists while both fly the mission: a follower airborne
             # before its leader has taken off (a lost arming command, retried) is not
             # behind it yet.
@@ -495,8 +510,7 @@ def reference_error(res: FormationResult, name: str):
     if lead is not None and "formation" in res.per_vehicle.get(name, {}):
         lp = _on_grid(lead, s.t)
         lyaw = np.interp(s.t, lead.t, np.nan_to_num(lead.yaw)) if len(lead.t) else s.yaw
-        ref = follower_slot(lp, meta.get("offset", (-1, 0, 0)),
-                            meta.get("offset_frame", "world"), lyaw)
+        ref = _slot(meta, lead, lp, lyaw, s.t)
         kind = "formation"
     else:
         ref = s.desired

@@ -196,6 +196,7 @@ def run_demo(opts: DemoOptions, progress: Callable[[float, float], None] | None 
             {"name": c.name, "role": c.role, "sysid": c.sysid, "body": c.own_body,
              "leader": getattr(c, "leader_name", None), "offset": list(c.offset),
              "offset_frame": c.offset_frame, "csv": f"{c.name}.csv",
+             **({"slots": c.slots.rows()} if getattr(c, "slots", None) is not None else {}),
              "events": f"{c.name}-events.csv"} for c in cfgs],
     }
     write_manifest(out, manifest)

@@ -88,7 +88,7 @@ def station_configs(fleet: Fleet, **overrides) -> list[StationConfig]:
             leader = fleet.vehicle(v.follows)
             kw.update(leader_body=leader.body, leader_name=leader.name,
                       offset=tuple(v.offset or (-1.0, 0.0, 0.0)),
-                      offset_frame=v.offset_frame or "world",
+                      offset_frame=v.offset_frame or "world", slots=v.slots,
                       takeoff_height=_takeoff_height(fleet, v))
         kw.update(overrides)
         out.append(StationConfig(**kw))

@@ -102,6 +102,10 @@ class StationConfig:
         Follower: desired = leader + offset (the paper: (-1, 0, 0)).
     offset_frame : str
         "world" or "heading" (rotate the offset with the leader's yaw).
+    slots : mavform.station.plans.Slots or None
+        Follower: keyframed offsets (s since the leader's mission start, which the
+        station takes as when the leader's bus state first says ``mission``), instead
+        of ``offset``.
     takeoff_height : float
         Height of the takeoff point above the floor (m).
     min_separation : float
@@ -171,6 +175,7 @@ class StationConfig:
     plan: object = None
     offset: tuple = (-1.0, 0.0, 0.0)
     offset_frame: str = "world"
+    slots: object = None
     takeoff_height: float = 1.0
     min_separation: float = 0.6
     barrier: tuple | None = None
@@ -346,6 +351,7 @@ class GroundStation:
         if cfg.role == "follower":
             self.planner = planning.FollowerPlanner(offset=cfg.offset,
                                                     offset_frame=cfg.offset_frame,
+                                                    slots=cfg.slots,
                                                     timeout=cfg.other_timeout,
                                                     raw=cfg.follower_mode == "paper")
         self._planning = planning
@@ -565,8 +571,12 @@ class GroundStation:
                 self._vehicle_fs_text = text     # acted on in the next step: land
 
     def on_bus_state(self, state) -> None:
-        """Another station's vehicle state (used by followers to land with the leader)."""
+        """Another station's vehicle state (used by followers to land with the leader,
+        and to start their keyframed slots' clock with the leader's mission)."""
         self.bus_states[getattr(state, "name", "?")] = state
+        if (self.cfg.slots is not None and getattr(state, "name", None) == self.cfg.leader_name
+                and getattr(state, "phase", "") == "mission"):
+            self.planner.start_slots(self.t)
 
     def on_bus_command(self, t: float, command: str, seq: int = 0) -> None:
         """Fleet command: "land_all", "hold_all" or "resume"."""
