@@ -389,3 +389,18 @@ def test_bad_flythrough_plans_are_one_line_naming_the_key(tmp_path, text, what):
     with pytest.raises(ValueError) as e:
         load_plan(str(tmp_path / "p.toml"))
     assert what in str(e.value) and "\n" not in str(e.value)
+
+
+def test_mavform_plan_writes_the_flythrough_run_the_leader_flies(tmp_path, capsys):
+    from mavform.cli import main
+
+    out = tmp_path / "box.csv"
+    assert main(["plan", str(FLY), "--out", str(out), "--origin", "0,0,0", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["problems"] == []
+    back = tj.parse_csv(out.read_text())
+    run = WaypointPlanner(load_plan(str(FLY))).runs[0]
+    t = np.linspace(0.0, run.duration, 3001)
+    assert back.duration == pytest.approx(run.duration)
+    assert np.allclose(back.sample(t)[0], run.sample(t)[0], atol=1e-9)
+    assert main(["plan", str(EXAMPLES / "box.toml"), "--out", str(out)]) == 2
+    assert "no runs through waypoints (pass = true)" in capsys.readouterr().err

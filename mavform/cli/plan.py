@@ -26,7 +26,8 @@ def register(sub) -> None:
             "relative to the trajectory's origin), and speed = M/S (mean speed: each leg "
             "takes its length / speed) or times = [s, ...]; optional yaw = [deg, ...]. "
             "PLAN: the trajectory of a plan file with a [trajectory] (a circle, figure8 or "
-            "helix), written relative to --origin. The trajectory is checked as the preflight "
+            "helix), or its run through waypoints flown through (pass = true: the blended "
+            "corners and the speed profile the leader flies), written relative to --origin. The trajectory is checked as the preflight "
             "does (the station's speed, acceleration and tilt limits, the motors' thrust): "
             "problems are printed and make the exit status 1, the file is written anyway."
         ),
@@ -35,7 +36,8 @@ def register(sub) -> None:
     src.add_argument("--minsnap", metavar="WAYPOINTS.toml",
                      help="plan the minimum-snap trajectory through these waypoints")
     src.add_argument("plan", nargs="?", metavar="PLAN",
-                     help="a plan file with a [trajectory] table: write its trajectory")
+                     help="a plan file with a [trajectory] table, or waypoints flown through "
+                          "(pass = true): write its trajectory")
     p.add_argument("--out", required=True, metavar="FILE.csv", help="the CSV file to write")
     p.add_argument("--origin", type=floats, metavar="X,Y,Z",
                    help="with PLAN: the NED point (m) that becomes the file's (0, 0, 0) "
@@ -54,14 +56,20 @@ def run(args) -> int:
             raise CliError("--origin is for PLAN (minsnap points are relative to the origin)", 2)
         traj = load_minsnap(args.minsnap)
     else:
+        from mavform.station.planning import WaypointPlanner
+
         plan = load_plan(args.plan)
-        if plan.trajectory is None:
-            raise CliError(f"{args.plan}: the plan has no [trajectory] to write", 2)
+        runs = WaypointPlanner(plan).runs
+        if plan.trajectory is None and len(runs) != 1:
+            raise CliError(f"{args.plan}: the plan has no [trajectory] and "
+                           f"{len(runs) or 'no'} runs through waypoints (pass = true) to "
+                           f"write: one is needed", 2)
+        src = plan.trajectory if plan.trajectory is not None else runs[0]
         origin = trajectory_origin(plan.volume) if args.origin is None else tuple(args.origin)
         if len(origin) != 3 or not all(math.isfinite(v) for v in origin):
             raise CliError(f"--origin must be 3 finite numbers X,Y,Z, got {args.origin}", 2)
-        traj = plan.trajectory.transformed(origin=tuple(-v for v in origin))
-        traj.source = plan.trajectory.source
+        traj = src.transformed(origin=tuple(-v for v in origin))
+        traj.source = src.source
     try:
         Path(args.out).write_text(tj.csv_text(traj))
     except OSError as exc:
