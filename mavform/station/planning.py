@@ -483,7 +483,8 @@ class WaypointPlanner:
         return self._eval(t - self.t0)
 
     def waypoint_index(self, t: float) -> int:
-        """Index of the waypoint being flown to or held at time ``t`` (s)."""
+        """Index of the waypoint being flown to or held at time ``t`` (s); in a run
+        through waypoints flown through, the stop it ends at."""
         tau = t - (self.t0 if self.t0 is not None else t)
         k = bisect.bisect_right(self._starts, tau) - 1
         return self._segs[min(max(k, 0), len(self._segs) - 1)].index

@@ -5,8 +5,10 @@ time (s): piece ``i`` lasts ``durations[i]`` and its coefficients ``coeffs[i]`` 
 are in ascending powers of the time since the piece's start, for x, y, z and yaw.
 It is the one representation of every continuous reference in mavform: Crazyswarm's
 CSV files (:func:`parse_csv`, :func:`csv_text`), the parametric shapes of a plan
-(:func:`shape_trajectory`: circle, figure-8, helix) and minimum-snap trajectories
-through waypoints (:func:`minsnap_trajectory`). The leader's planner
+(:func:`shape_trajectory`: circle, figure-8, helix), minimum-snap trajectories
+through waypoints (:func:`minsnap_trajectory`) and a plan's runs through waypoints
+flown through (:func:`flythrough_trajectory`: blended corners, Ruckig's jerk-limited
+speed profile). The leader's planner
 (:class:`mavform.station.planning.WaypointPlanner`) and the preflight check evaluate it
 through :meth:`Trajectory.at` / :meth:`Trajectory.sample` (one scipy
 :class:`~scipy.interpolate.PPoly` and its derivatives), so the feed-forward velocity
