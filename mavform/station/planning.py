@@ -5,7 +5,8 @@ All objects here are functional cores: no I/O, no clocks; time ``t`` (s) is pass
 in. NED world frame, SI units, radians.
 
 * :class:`WaypointPlanner` turns a :class:`~mavform.station.plans.Plan` into a reference that
-  starts and ends every segment at rest, limited in speed and acceleration, with a
+  starts and ends every segment at rest (but for runs through waypoints flown through:
+  a trajectory with blended corners), limited in speed and acceleration, with a
   continuous acceleration (a cosine-blended trapezoid: the speed ramps as
   ``v/2 (1 - cos(pi t / T))``). Position, velocity and acceleration are evaluated in
   closed form, so the feed-forward is exactly the derivative of the position. Yaw is
@@ -51,6 +52,7 @@ from mavform.station.plans import (
     Box,
     Fleet,
     Plan,
+    Slots,
 )
 
 Vec3 = tuple[float, float, float]
@@ -73,7 +75,7 @@ __all__ = [
 ]
 
 
-def follower_slot(leader_pos, offset: Sequence[float], frame: str = "world", leader_yaw=0.0):
+def follower_slot(leader_pos, offset, frame: str = "world", leader_yaw=0.0, t=None):
     """A follower's slot: its leader's position plus its offset (NED m).
 
     This is the one definition of "leader + offset" in mavform: the follower's planner,
@@ -84,15 +86,19 @@ def follower_slot(leader_pos, offset: Sequence[float], frame: str = "world", lea
     ----------
     leader_pos : (3,) floats, or (K, 3) array
         The leader's position, NED (m); an array for K samples at once.
-    offset : (3,) floats
+    offset : (3,) floats, or :class:`~mavform.station.plans.Slots`
         The slot relative to the leader (m). ``frame="world"``: NED (x north, y east,
         z down). ``frame="heading"``: the leader's heading frame (x forward, y right,
         z down), i.e. rotated about the vertical by the leader's yaw; ``(-1, 0, 0)``
-        is 1 m behind the leader whichever way it faces.
+        is 1 m behind the leader whichever way it faces. Keyframed slots are the
+        offset at ``t``.
     frame : {"world", "heading"}
     leader_yaw : float, or (K,) array
         The leader's heading (rad, NED: 0 north, pi/2 east); used with
         ``frame="heading"`` only.
+    t : float, or (K,) array, optional
+        Keyframed slots: the time (s since the leader's mission start); None: before
+        the mission (the first keyframe's offset).
 
     Returns
     -------
@@ -111,6 +117,20 @@ def follower_slot(leader_pos, offset: Sequence[float], frame: str = "world", lea
     """
     if frame not in OFFSET_FRAMES:
         raise ValueError(f"offset frame must be one of {OFFSET_FRAMES}, got {frame!r}")
+    if isinstance(offset, Slots):
+        if t is None:
+            offset = offset.first
+        else:
+            off = offset.at(t)[0]
+            if np.ndim(off) == 2:
+                lp = np.asarray(leader_pos, dtype=float)
+                if frame == "world":
+                    return lp + off
+                yaw = np.broadcast_to(np.asarray(leader_yaw, dtype=float), off[:, 0].shape)
+                c, s = np.cos(yaw), np.sin(yaw)
+                return lp + np.stack([c * off[:, 0] - s * off[:, 1],
+                                      s * off[:, 0] + c * off[:, 1], off[:, 2]], axis=-1)
+            offset = tuple(float(v) for v in off)
     ox, oy, oz = offset
     if isinstance(leader_pos, np.ndarray) or isinstance(leader_yaw, np.ndarray):
         lp = np.asarray(leader_pos, dtype=float)
@@ -287,6 +307,7 @@ class _Segment(NamedTuple):
     move: float         # duration of the move (s): max of translation and turn
     hold: float         # hold after arriving (s)
     index: int          # waypoint index this segment ends at
+    traj: object = None  # a run through waypoints: its Trajectory (then ramp, yramp unused)
 
 
 class PathSamples(NamedTuple):
@@ -310,7 +331,12 @@ class WaypointPlanner:
     for the waypoint's hold time, and goes on. The heading turns concurrently the
     shortest way round under ``plan.yaw_rate`` and ``plan.yaw_accel``; a segment lasts
     as long as the slower of the two. Velocity and acceleration are the analytic
-    derivatives of the position. A plan with a trajectory
+    derivatives of the position. Waypoints flown through (:meth:`Plan.passes
+    <mavform.station.plans.Plan.passes>`) make a run from the stop before them to the
+    stop after them, flown as one :class:`~mavform.station.trajectory.Trajectory`
+    (:func:`~mavform.station.trajectory.flythrough_trajectory` under the plan's speeds,
+    ``accel`` and ``jerk`` and ``limits``, default the station's
+    :data:`~mavform.station.groundstation.STATION_SHAPING`; :attr:`runs`). A plan with a trajectory
     (:class:`~mavform.station.trajectory.Trajectory`) flies it after the last hold (its
     last waypoint is the trajectory's start): position, velocity, acceleration, yaw and
     yaw rate are the trajectory's and its exact derivatives (its yaw plus the start
@@ -330,7 +356,7 @@ class WaypointPlanner:
     """
 
     def __init__(self, plan: Plan, start: Sequence[float] | None = None,
-                 start_yaw: float | None = None, t0: float | None = None):
+                 start_yaw: float | None = None, t0: float | None = None, limits=None):
         if not isinstance(plan, Plan):
             raise ValueError(f"plan must be a Plan, got {type(plan).__name__}")
         self.plan = plan
@@ -348,14 +374,27 @@ class WaypointPlanner:
         relative = traj is not None and traj.relative_yaw
         self._yaw_shift = y if relative else 0.0
         last = len(plan.waypoints) - 1
+        run: list[int] = []              # waypoints flown through since the last stop
         for i, wp in enumerate(plan.waypoints):
             q = wp.pos
+            if plan.passes(i):
+                run.append(i)
+                continue
+            want = self._yaw_shift if relative and i == last and wp.yaw is None \
+                else plan.yaw_of(i)
+            if run:
+                traj, y = self._run(plan, p, y, run + [i], want, limits)
+                segs.append(_Segment(t, p, ZERO3, _Ramp(0.0, 1.0, 1.0), y, 1.0,
+                                     _Ramp(0.0, 1.0, 1.0), traj.duration, plan.hold_of(i), i,
+                                     traj))
+                t += traj.duration + plan.hold_of(i)
+                p = q
+                run = []
+                continue
             dx, dy, dz = q[0] - p[0], q[1] - p[1], q[2] - p[2]
             d = math.sqrt(dx * dx + dy * dy + dz * dz)
             u = (dx / d, dy / d, dz / d) if d > 1e-12 else ZERO3
             ramp = _Ramp(d if d > 1e-12 else 0.0, plan.speed_of(i), plan.accel)
-            want = self._yaw_shift if relative and i == last and wp.yaw is None \
-                else plan.yaw_of(i)
             dyaw = rotations.wrap_pi(want - y)
             yramp = _Ramp(abs(dyaw), plan.yaw_rate, plan.yaw_accel)
             move = max(ramp.dur, yramp.dur)
@@ -377,6 +416,36 @@ class WaypointPlanner:
         self.duration = t
         self._end = (p, y)
 
+    @staticmethod
+    def _run(plan: Plan, p: Vec3, y: float, idx: list[int], want: float, limits):
+        """The trajectory from rest at ``p`` (heading ``y``, unwrapped) through the
+        waypoints ``idx[:-1]`` (flown through) to rest at waypoint ``idx[-1]`` (heading
+        ``want``), and its end heading (unwrapped)."""
+        from mavform.station import trajectory as tj
+
+        if limits is None:
+            from mavform.station.groundstation import STATION_SHAPING as limits
+        yaws = [y]
+        for k, i in enumerate(idx):
+            w = want if k == len(idx) - 1 else plan.yaw_of(i)
+            yaws.append(yaws[-1] + rotations.wrap_pi(w - yaws[-1]))
+        pts = [p] + [plan.waypoints[i].pos for i in idx]
+        radii = [0.0] + [plan.radius_of(i) for i in idx]
+        try:
+            traj = tj.flythrough_trajectory(
+                pts, [plan.speed_of(i) for i in idx], radii, accel=plan.accel,
+                jerk=plan.jerk, yaws=yaws, yaw_rate=plan.yaw_rate, limits=limits,
+                source=f"{plan.source}: waypoints {idx[0] - 1}..{idx[-1]} (flown through)")
+        except tj.PointError as exc:
+            raise tj.PointError(idx[exc.index - 1] if exc.index else idx[0] - 1,
+                                str(exc)) from None
+        return traj, yaws[-1]
+
+    @property
+    def runs(self) -> list:
+        """The trajectories of the runs through waypoints flown through, in order."""
+        return [s.traj for s in self._segs if s.traj is not None]
+
     def _eval(self, tau: float) -> Setpoint:
         if tau >= self.duration:
             p, y = self._end
@@ -389,6 +458,10 @@ class WaypointPlanner:
         k = bisect.bisect_right(self._starts, tau) - 1
         seg = self._segs[max(k, 0)]
         ts = tau - seg.t
+        if seg.traj is not None:
+            q = seg.traj.at(ts)
+            return Setpoint(q.pos, q.vel, q.acc, rotations.wrap_pi(q.yaw), q.yaw_rate,
+                            hold=ts >= seg.move)
         s, v, a = seg.ramp.at(ts)
         p0, u = seg.p0, seg.u
         ys, yv, _ = seg.yramp.at(ts)
@@ -410,7 +483,8 @@ class WaypointPlanner:
         return self._eval(t - self.t0)
 
     def waypoint_index(self, t: float) -> int:
-        """Index of the waypoint being flown to or held at time ``t`` (s)."""
+        """Index of the waypoint being flown to or held at time ``t`` (s); in a run
+        through waypoints flown through, the stop it ends at."""
         tau = t - (self.t0 if self.t0 is not None else t)
         k = bisect.bisect_right(self._starts, tau) - 1
         return self._segs[min(max(k, 0), len(self._segs) - 1)].index
@@ -552,6 +626,10 @@ class FollowerPlanner:
         Longest extrapolation of the leader estimate (s).
     start : (3,) floats, optional
         Where to hold before anything is known (m).
+    slots : Slots, optional
+        Keyframed offsets (s since the leader's mission start, which
+        :meth:`start_slots` gives): the slot moves between keyframes and its rate is
+        fed forward; ``offset`` is then ignored.
     """
 
     def __init__(self, offset: Sequence[float] = (-1.0, 0.0, 0.0), offset_frame: str = "world",
@@ -560,8 +638,14 @@ class FollowerPlanner:
                  meas_sigma: float = 0.002, jerk_psd: float = 5.0, gate: float = 0.05,
                  gate_sigma: float = 5.0, max_rejects: int = 3, rejoin_speed: float = 0.5,
                  max_speed: float = 2.0, max_accel: float = 3.0, max_yaw_rate: float = math.pi / 2,
-                 max_predict: float = 0.2, start: Sequence[float] | None = None):
-        self.offset = _vec3(offset, "offset")
+                 max_predict: float = 0.2, start: Sequence[float] | None = None,
+                 slots: Slots | None = None):
+        if slots is not None and not isinstance(slots, Slots):
+            raise ValueError(f"slots must be Slots, got {type(slots).__name__}")
+        #: Keyframed slots (then ``offset`` is their first) and their clock's start (s).
+        self.slots = slots
+        self.slot_t0: float | None = None
+        self.offset = _vec3(offset if slots is None else slots.first, "offset")
         if offset_frame not in OFFSET_FRAMES:
             raise ValueError(f"offset_frame must be 'world' or 'heading', got {offset_frame!r}")
         self.offset_frame = offset_frame
@@ -726,12 +810,20 @@ class FollowerPlanner:
         tp = t + self.latency
         p, v, a = self.leader_estimate(tp)
         psi, w = self.leader_yaw(tp)
-        pos = follower_slot(p, self.offset, self.offset_frame, psi)
+        off, rate, sacc = self.slot_offset(tp)
+        pos = follower_slot(p, off, self.offset_frame, psi)
         vx, vy, vz = v if self.feedforward else ZERO3
         ax, ay, az = a if (self.feedforward and self.accel_feedforward) else ZERO3
+        if self.feedforward and self.slots is not None:
+            # The slot moves: its rate (and acceleration), in the offset's frame.
+            rx, ry, rz = follower_slot(ZERO3, rate, self.offset_frame, psi)
+            vx, vy, vz = vx + rx, vy + ry, vz + rz
+            if self.accel_feedforward:
+                qx, qy, qz = follower_slot(ZERO3, sacc, self.offset_frame, psi)
+                ax, ay, az = ax + qx, ay + qy, az + qz
         if self.offset_frame == "heading" and self.feedforward:
             # The slot turns with the leader: d/dt of the rotated offset (dx, dy).
-            dx, dy, _ = follower_slot(ZERO3, self.offset, "heading", psi)
+            dx, dy, _ = follower_slot(ZERO3, off, "heading", psi)
             vx, vy = vx - w * dy, vy + w * dx
             if self.accel_feedforward:
                 ax, ay = ax - w * w * dx, ay - w * w * dy
@@ -744,6 +836,23 @@ class FollowerPlanner:
         else:
             yaw, yaw_rate = self._own_yaw(), 0.0
         return Setpoint(pos, vel, acc, yaw, yaw_rate)
+
+    def start_slots(self, t: float) -> None:
+        """Start the keyframed slots' clock: ``t`` (s) is the leader's mission start
+        (the first call counts)."""
+        if self.slot_t0 is None and math.isfinite(t):
+            self.slot_t0 = float(t)
+
+    def slot_offset(self, t: float) -> tuple[Vec3, Vec3, Vec3]:
+        """The offset (m), its rate (m/s) and acceleration (m/s^2) at ``t`` (s): fixed,
+        or the keyframed slots at ``t`` since :meth:`start_slots` (their first keyframe
+        before)."""
+        if self.slots is None:
+            return self.offset, ZERO3, ZERO3
+        if self.slot_t0 is None:
+            return self.slots.first, ZERO3, ZERO3
+        o, r, q = self.slots.at(t - self.slot_t0)
+        return tuple(o.tolist()), tuple(r.tolist()), tuple(q.tolist())
 
     def _own_yaw(self) -> float:
         if self._own is not None and self._own[2] is not None:
@@ -1496,7 +1605,10 @@ def trajectory_problems(traj, limits=None, model=None, dt: float = 0.01) -> list
 
 
 def _plan_problems(plan: Plan, limits, model) -> list[str]:
-    return [] if plan.trajectory is None else trajectory_problems(plan.trajectory, limits, model)
+    trajs = [] if plan.trajectory is None else [plan.trajectory]
+    if any(plan.passes(i) for i in range(len(plan.waypoints))):
+        trajs = WaypointPlanner(plan, limits=limits).runs + trajs
+    return [m for tr in trajs for m in trajectory_problems(tr, limits, model)]
 
 
 def preflight_check(plan: Plan, offsets=((-1.0, 0.0, 0.0),), capture_volume: Box | None = None,
@@ -1567,19 +1679,34 @@ def _paths_check(t: np.ndarray, paths: list[tuple[str, np.ndarray]], vol: Box, f
     return problems
 
 
+#: Tracking lag (s) the fleet preflight gives a leader behind its reference, and each
+#: follower behind the vehicle it follows (its filter and loop, ~0.06-0.1 s measured in
+#: the demo's ideal world, plus up to one bus state period, 0.1 s, before it learns
+#: that its leader's mission started: the clock of keyframed slots).
+LEADER_LAG = 0.1
+FOLLOWER_LAG = 0.2
+
+
 def preflight_fleet(fleet: Fleet, plan: Plan | None = None, dt: float = 0.02, limits=None,
-                    model=None) -> list[str]:
+                    model=None, lag: tuple[float, float] = (LEADER_LAG, FOLLOWER_LAG)
+                    ) -> list[str]:
     """:func:`preflight_check` for a whole fleet: chains, heading offsets and every pair.
 
     Each leader flies its plan (``plan`` overrides every leader's) from its start; each
-    follower's path is the path of the vehicle it follows plus its offset. All paths
-    are checked against the fleet's capture volume and geofence, and every pair of
-    vehicles against the fleet's ``min_distance``; start positions too; and each
-    leader's trajectory against the vehicle's limits (:func:`trajectory_problems`).
+    follower's path is the path of the vehicle it follows plus its slot
+    (:func:`follower_slot`: a fixed offset, or keyframed slots at the time since the
+    leader's mission start), sampled every ``dt`` over the whole flight. Every path is
+    checked against the fleet's capture volume and geofence, and every pair of
+    vehicles against the fleet's ``min_distance``, both on their references and with
+    each vehicle's tracking lag (``lag``: a leader's behind its reference, and each
+    follower's behind the vehicle it follows, s; the pair's worst of on-reference and
+    lagging); start positions too; and each leader's trajectory against the vehicle's
+    limits (:func:`trajectory_problems`).
     """
     vol, fence = fleet.volume, fleet.fence
     problems: list[str] = []
     samples: dict[str, PathSamples] = {}
+    delay: dict[str, float] = {}
     for v in fleet.order():
         if v.is_leader:
             p = plan or fleet.plans.get(v.name)
@@ -1593,23 +1720,30 @@ def preflight_fleet(fleet: Fleet, plan: Plan | None = None, dt: float = 0.02, li
                     problems.append(f"{p.source}: waypoint[{i}] {wp.pos} is outside the "
                                     f"geofence: {', '.join(viol)}")
             samples[v.name] = WaypointPlanner(p, start=v.start).sample(dt)
+            delay[v.name] = lag[0]
         else:
             up = samples.get(v.follows)  # type: ignore[arg-type]
             if up is None:
                 continue
-            pos = follower_slot(up.pos, v.offset, v.offset_frame, up.yaw)  # type: ignore[arg-type]
+            off = v.slots if v.slots is not None else v.offset
+            pos = follower_slot(up.pos, off, v.offset_frame, up.yaw, t=up.t)  # type: ignore[arg-type]
             samples[v.name] = up._replace(pos=pos)
+            delay[v.name] = delay[v.follows] + lag[1]  # type: ignore[index]
     if not samples:
         return problems
     n = max(len(s.t) for s in samples.values())
     t = next(s.t for s in samples.values() if len(s.t) == n)
-    paths = []
+    paths, lagged = [], []
     for name, s in samples.items():
         P = s.pos
         if len(P) < n:
             P = np.vstack([P, np.repeat(P[-1:], n - len(P), axis=0)])
         paths.append((f"vehicle '{name}'", P))
+        L = np.stack([np.interp(t - delay[name], t, P[:, i]) for i in range(3)], axis=1)
+        lagged.append((f"vehicle '{name}'", L))
     problems += _paths_check(t, paths, vol, fence, fleet.min_distance, 0.0)
+    if not problems:
+        problems += _lag_check(t, paths, lagged, vol, fleet.min_distance)
     starts = [(v.name, v.start) for v in fleet.vehicles if v.start is not None]
     for name, s in starts:
         viol = fence.violations(s)
@@ -1622,3 +1756,29 @@ def preflight_fleet(fleet: Fleet, plan: Plan | None = None, dt: float = 0.02, li
                 problems.append(f"vehicles '{starts[i][0]}' and '{starts[j][0]}' start "
                                 f"{dist:.3f} m apart (< {fleet.min_distance:.3f} m)")
     return problems
+
+
+def _lag_check(t, paths, lagged, vol: Box, min_distance: float) -> list[str]:
+    """Separation and capture volume with tracking lag: every vehicle lagging, and one
+    of each pair lagging while the other is on its reference."""
+    out = []
+    for label, P in lagged:
+        out += [m.replace(" leaves", " lagging its reference leaves")
+                for m in _path_problems(label, t, P, vol, "capture volume", 0.0)]
+    for a in range(len(paths)):
+        for b in range(a + 1, len(paths)):
+            worst = None
+            for (pa, la), (pb, lb) in itertools.product(
+                    ((paths[a][1], "on"), (lagged[a][1], "lagging")),
+                    ((paths[b][1], "on"), (lagged[b][1], "lagging"))):
+                d = np.linalg.norm(pa - pb, axis=1)
+                k = int(np.argmin(d))
+                if worst is None or d[k] < worst[0]:
+                    worst = (d[k], k, la, lb)
+            if worst[0] < min_distance:
+                d, k, la, lb = worst
+                out.append(f"{paths[a][0]} and {paths[b][0]} come within {d:.3f} m "
+                           f"(< {min_distance:.3f} m) at t={t[k]:.2f} s with tracking lag "
+                           f"({paths[a][0].split()[1]} {la} its reference, "
+                           f"{paths[b][0].split()[1]} {lb})")
+    return out

@@ -14,11 +14,16 @@ file, the key and what is wrong (``box.toml: waypoint[3].speed: must be > 0 m/s,
     accel = 1.0                 # m/s^2, acceleration limit of the shaped reference
     yaw_rate = 45.0             # deg/s
     yaw_accel = 90.0            # deg/s^2
+    pass = false                # fly through the waypoints between the first and last
+    radius = 0.1                # m, blend radius of a waypoint flown through
+    jerk = 4.0                  # m/s^3, jerk limit through waypoints flown through
 
     [[waypoint]]
     pos = [0.0, 0.0, -1.0]      # NED m (z down: heights are negative)
-    # speed, hold, yaw: optional, override the defaults for this waypoint;
-    # speed is the cruise speed of the segment that ends here.
+    # speed, hold, yaw, pass, radius: optional, override the defaults for this
+    # waypoint; speed is the cruise speed of the segment that ends here. A waypoint
+    # flown through (pass = true; never the first or the last, nor one with a hold of
+    # its own under plan.pass) is blended within radius (examples/box-flythrough.toml).
 
     [geofence]                  # optional: setpoints are clamped into this box
     min = [-1.25, -1.25, -2.75]
@@ -77,6 +82,9 @@ trajectory, and the plan ends where the trajectory ends. A plan spec ending in
     follows = "lead"            # name of the vehicle it follows (chains allowed)
     offset = [-1.0, 0.0, 0.0]   # NED m from that vehicle
     offset_frame = "world"      # or "heading": rotates with the followed vehicle's yaw
+    # or, instead of offset, keyframed slots (examples/fleet-v-to-line.toml):
+    # slots = [[0.0, -1.0, 0.0, 0.0], [5.0, 0.0, 1.0, 0.0]]  # [t s since the leader's
+    #                             # mission start, dx, dy, dz m], smoothly interpolated
 
 Angles are degrees in the files and radians in the loaded objects. Built-in plans
 (:data:`BUILTIN_PLANS`: ``hover`` and ``box``, the definitions of ``PAPER.md``) are
@@ -92,6 +100,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 Vec3 = tuple[float, float, float]
 
@@ -202,15 +212,26 @@ class Waypoint:
         Time to hold here after arriving (s); None: the plan's default.
     yaw : float or None
         Heading here (rad); None: the plan's default.
+    through : bool or None
+        Flown through, not stopped at (the file's ``pass``); None: the plan's default.
+    radius : float or None
+        Flown through: the corner is blended from ``radius`` (m) before the waypoint to
+        ``radius`` after it, never further than that from it; None: the plan's default.
     """
 
     pos: Vec3
     speed: float | None = None
     hold: float | None = None
     yaw: float | None = None
+    through: bool | None = None
+    radius: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "pos", _as_vec3(self.pos, "waypoint.pos"))
+        if self.through is not None and not isinstance(self.through, bool):
+            raise ValueError(f"waypoint.pass: must be true or false, got {self.through!r}")
+        if self.radius is not None:
+            _check_positive(self.radius, "waypoint.radius", "m")
         if self.speed is not None:
             _check_positive(self.speed, "waypoint.speed", "m/s")
         if self.hold is not None:
@@ -263,6 +284,13 @@ class Plan(_Limits):
     trajectory : mavform.station.trajectory.Trajectory or None
         Flown after the last waypoint (which is then its start), NED, plan time from
         the trajectory's start.
+    through : bool
+        Default of every waypoint but the first and the last (and one with a hold of
+        its own): flown through, not stopped at (the file's ``plan.pass``).
+    radius : float
+        Default blend radius (m) of a waypoint flown through.
+    jerk : float
+        Jerk limit (m/s^3) of the speed profile through waypoints flown through.
     """
 
     waypoints: tuple[Waypoint, ...]
@@ -278,6 +306,9 @@ class Plan(_Limits):
     description: str = ""
     source: str = "<plan>"
     trajectory: Any = None
+    through: bool = False
+    radius: float = 0.1
+    jerk: float = 4.0
 
     def __post_init__(self) -> None:
         if self.trajectory is not None:
@@ -300,6 +331,47 @@ class Plan(_Limits):
         _check_positive(self.accel, f"{self.source}: plan.accel", "m/s^2")
         _check_positive(self.yaw_rate, f"{self.source}: plan.yaw_rate", "rad/s")
         _check_positive(self.yaw_accel, f"{self.source}: plan.yaw_accel", "rad/s^2")
+        _check_positive(self.radius, f"{self.source}: plan.radius", "m")
+        _check_positive(self.jerk, f"{self.source}: plan.jerk", "m/s^3")
+        self._check_through()
+
+    def _check_through(self) -> None:
+        wps, src = self.waypoints, self.source
+        last = len(wps) - 1
+        for i, w in enumerate(wps):
+            if w.through and i in (0, last):
+                which = "first" if i == 0 else "last"
+                raise ValueError(f"{src}: waypoint[{i}].pass: the {which} waypoint is stopped at "
+                                 f"(the plan {'starts' if i == 0 else 'ends'} there at rest)")
+            if w.through and w.hold:
+                raise ValueError(f"{src}: waypoint[{i}].hold: not with pass = true (a waypoint "
+                                 f"flown through is not stopped at)")
+            if w.radius is not None and not self.passes(i):
+                raise ValueError(f"{src}: waypoint[{i}].radius: only for a waypoint flown "
+                                 f"through (pass = true)")
+            if not self.passes(i):
+                continue
+            r = self.radius_of(i)
+            key = f"waypoint[{i}].radius" if w.radius is not None else f"plan.radius (waypoint[{i}])"
+            for j in (i - 1, i + 1):
+                d = math.dist(wps[j].pos, w.pos)
+                if r > 0.5 * d + 1e-9:
+                    raise ValueError(f"{src}: {key}: {r:g} m is more than half the {d:.3f} m "
+                                     f"segment to waypoint[{j}] (corners would overlap)")
+
+    def passes(self, i: int) -> bool:
+        """Waypoint ``i`` is flown through, not stopped at (never the first or the last)."""
+        if i <= 0 or i >= len(self.waypoints) - 1:
+            return False
+        w = self.waypoints[i]
+        if w.through is not None:
+            return w.through
+        return self.through and w.hold is None
+
+    def radius_of(self, i: int) -> float:
+        """Blend radius (m) at waypoint ``i`` if it is flown through."""
+        r = self.waypoints[i].radius
+        return self.radius if r is None else r
 
     def speed_of(self, i: int) -> float:
         """Cruise speed (m/s) of the segment that ends at waypoint ``i``."""
@@ -414,7 +486,13 @@ def plan_from_dict(d: Mapping[str, Any], source: str = "<plan>",
     _check_keys(d, ("plan", "waypoint", "geofence", "capture_volume", "trajectory"), "",
                 source)
     head, kw = _head_table(d, "plan", ("name", "description", "speed", "hold", "yaw", "accel",
-                                       "yaw_rate", "yaw_accel"), source)
+                                       "yaw_rate", "yaw_accel", "pass", "radius", "jerk"), source)
+    if "pass" in head:
+        kw["through"] = _boolean(head["pass"], "plan.pass", source)
+    if "radius" in head:
+        kw["radius"] = _positive(head["radius"], "plan.radius", source, "m")
+    if "jerk" in head:
+        kw["jerk"] = _positive(head["jerk"], "plan.jerk", source, "m/s^3")
     if "speed" in head:
         kw["speed"] = _positive(head["speed"], "plan.speed", source, "m/s")
     if "hold" in head:
@@ -431,7 +509,7 @@ def plan_from_dict(d: Mapping[str, Any], source: str = "<plan>",
     wps = []
     for where, w in (_table_array(d, "waypoint", "plan", source)
                      if "waypoint" in d or "trajectory" not in d else ()):
-        _check_keys(w, ("pos", "speed", "hold", "yaw"), where, source)
+        _check_keys(w, ("pos", "speed", "hold", "yaw", "pass", "radius"), where, source)
         if "pos" not in w:
             raise ValueError(f"{source}: {where}.pos: missing (NED position in m, [x, y, z])")
         wps.append(Waypoint(
@@ -439,6 +517,9 @@ def plan_from_dict(d: Mapping[str, Any], source: str = "<plan>",
             speed=_positive(w["speed"], f"{where}.speed", source, "m/s") if "speed" in w else None,
             hold=_nonneg(w["hold"], f"{where}.hold", source, "s") if "hold" in w else None,
             yaw=math.radians(_number(w["yaw"], f"{where}.yaw", source)) if "yaw" in w else None,
+            through=_boolean(w["pass"], f"{where}.pass", source) if "pass" in w else None,
+            radius=(_positive(w["radius"], f"{where}.radius", source, "m") if "radius" in w
+                    else None),
         ))
     kw["geofence"] = _box(d["geofence"], "geofence", source) if "geofence" in d else None
     kw["capture_volume"] = (
@@ -453,7 +534,16 @@ def plan_from_dict(d: Mapping[str, Any], source: str = "<plan>",
         p0 = traj.start
         wps.append(Waypoint(p0.pos, hold=head.get("hold", 1.0),
                             yaw=None if traj.relative_yaw else p0.yaw))
-    return Plan(waypoints=tuple(wps), source=source, **kw)
+    plan = Plan(waypoints=tuple(wps), source=source, **kw)
+    if any(plan.passes(i) for i in range(len(plan.waypoints))):
+        from mavform.station.planning import WaypointPlanner
+        from mavform.station.trajectory import PointError
+
+        try:
+            WaypointPlanner(plan)        # the runs through waypoints: refused here, not later
+        except PointError as exc:
+            raise ValueError(f"{source}: waypoint[{exc.index}]: {exc}") from None
+    return plan
 
 
 _TRAJECTORY_KEYS = ("csv", "origin", "timescale", "repeat", "shape", "center", "radius", "size",
@@ -634,6 +724,64 @@ ROLES = ("leader", "follower")
 OFFSET_FRAMES = ("world", "heading")
 
 
+class Slots:
+    """A follower's keyframed slot: offsets ``(dx, dy, dz)`` (m, in the follower's
+    offset frame) at times ``t`` (s since the leader's mission start), strictly
+    increasing; between two keyframes the offset moves as a smootherstep (continuous
+    to the acceleration: at rest at every keyframe), before the first and after the
+    last it stays there.
+
+    Parameters
+    ----------
+    rows : (n, 4) floats
+        ``[t, dx, dy, dz]`` per keyframe, n >= 1.
+    """
+
+    __slots__ = ("t", "off")
+
+    def __init__(self, rows):
+        a = np.asarray(rows, dtype=float)
+        if a.ndim != 2 or a.shape[1] != 4 or len(a) == 0:
+            raise ValueError(f"slots: must be rows [t, dx, dy, dz], got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError("slots: must be finite")
+        if np.any(np.diff(a[:, 0]) <= 0):
+            raise ValueError("slots: keyframe times must increase")
+        self.t = a[:, 0].copy()
+        self.off = a[:, 1:].copy()
+
+    def __repr__(self) -> str:
+        return f"Slots({np.column_stack([self.t, self.off]).tolist()})"
+
+    @property
+    def first(self) -> Vec3:
+        """The offset before the first keyframe (m)."""
+        return tuple(float(v) for v in self.off[0])  # type: ignore[return-value]
+
+    def rows(self) -> list[list[float]]:
+        return np.column_stack([self.t, self.off]).tolist()
+
+    def at(self, t):
+        """Offset (m), its rate (m/s) and its second derivative (m/s^2) at ``t`` (s, a
+        scalar: three (3,) arrays; an (n,) array: three (n, 3) arrays)."""
+        tt = np.atleast_1d(np.asarray(t, dtype=float))
+        k = np.clip(np.searchsorted(self.t, tt, side="right") - 1, 0, max(len(self.t) - 2, 0))
+        if len(self.t) == 1:
+            z = np.zeros((len(tt), 3))
+            out = (np.repeat(self.off, len(tt), axis=0), z, z.copy())
+        else:
+            T = self.t[k + 1] - self.t[k]
+            x = np.clip((tt - self.t[k]) / T, 0.0, 1.0)
+            s = x ** 3 * (10 - 15 * x + 6 * x * x)
+            ds = 30 * x * x * (1 - x) ** 2 / T
+            dds = 60 * x * (1 - x) * (1 - 2 * x) / T ** 2
+            d = self.off[k + 1] - self.off[k]
+            out = (self.off[k] + s[:, None] * d, ds[:, None] * d, dds[:, None] * d)
+        if np.ndim(t) == 0:
+            return tuple(o[0] for o in out)
+        return out
+
+
 @dataclass(frozen=True)
 class VehicleSpec:
     """One vehicle of a fleet.
@@ -654,6 +802,9 @@ class VehicleSpec:
     offset_frame : str
         ``"world"`` (offset fixed in NED) or ``"heading"`` (rotated by the followed
         vehicle's yaw: x forward, y right).
+    slots : Slots or None
+        Followers: a keyframed offset that changes with time (then ``offset`` is its
+        first keyframe's, the slot before the mission).
     start : (3,) floats or None
         Where the vehicle starts (NED m), if known.
     plan : str or None
@@ -669,6 +820,7 @@ class VehicleSpec:
     offset_frame: str = "world"
     start: Vec3 | None = None
     plan: str | None = None
+    slots: Slots | None = None
 
     @property
     def is_leader(self) -> bool:
@@ -846,7 +998,7 @@ def fleet_from_dict(d: Mapping[str, Any], source: str = "<fleet>",
     vehicles = []
     for where, v in _table_array(d, "vehicle", "fleet", source):
         _check_keys(v, ("name", "system_id", "body", "role", "follows", "offset", "offset_frame",
-                        "start", "plan"), where, source)
+                        "start", "plan", "slots"), where, source)
         for key in ("name", "system_id", "body", "role"):
             if key not in v:
                 raise ValueError(f"{source}: {where}.{key}: missing")
@@ -861,10 +1013,20 @@ def fleet_from_dict(d: Mapping[str, Any], source: str = "<fleet>",
         if body < 0:
             raise ValueError(f"{source}: {where}.body: must be >= 0, got {body}")
         role = _string(v["role"], f"{where}.role", source)
+        slots = None
+        if "slots" in v:
+            if role != "follower":
+                raise ValueError(f"{source}: {where}.slots: only a follower has slots")
+            if "offset" in v:
+                raise ValueError(f"{source}: {where}.offset: not with slots (the slots give "
+                                 f"the offset; the first one is the slot before the mission)")
+            slots = _slots(v["slots"], f"{where}.slots", source)
         vehicles.append(VehicleSpec(
             name=name, system_id=sysid, body=body, role=role,
             follows=_string(v["follows"], f"{where}.follows", source) if "follows" in v else None,
-            offset=_vec3(v["offset"], f"{where}.offset", source) if "offset" in v else None,
+            offset=(_vec3(v["offset"], f"{where}.offset", source) if "offset" in v
+                    else slots.first if slots is not None else None),
+            slots=slots,
             offset_frame=(_string(v["offset_frame"], f"{where}.offset_frame", source)
                           if "offset_frame" in v else "world"),
             start=_vec3(v["start"], f"{where}.start", source) if "start" in v else None,
@@ -970,6 +1132,30 @@ def _nonneg(v: Any, where: str, source: str, unit: str) -> float:
     if x < 0:
         raise ValueError(f"{source}: {where}: must be >= 0 {unit}, got {v!r}")
     return x
+
+
+def _slots(v: Any, where: str, source: str) -> Slots:
+    if not isinstance(v, list) or not v:
+        raise ValueError(f"{source}: {where}: must be a list of keyframes [[t, dx, dy, dz], ...] "
+                         f"(s since the leader's mission start, NED m), got {v!r}")
+    rows = []
+    for i, r in enumerate(v):
+        if not isinstance(r, list) or len(r) != 4:
+            raise ValueError(f"{source}: {where}[{i}]: must be 4 numbers [t, dx, dy, dz] "
+                             f"(s, m), got {r!r}")
+        rows.append([_number(x, f"{where}[{i}][{j}]", source) for j, x in enumerate(r)])
+        if rows[-1][0] < 0:
+            raise ValueError(f"{source}: {where}[{i}][0]: t must be >= 0 s, got {r[0]!r}")
+        if i and not rows[-1][0] > rows[-2][0]:
+            raise ValueError(f"{source}: {where}[{i}][0]: t must be > the previous keyframe's "
+                             f"({rows[-2][0]:g} s), got {r[0]!r}")
+    return Slots(rows)
+
+
+def _boolean(v: Any, where: str, source: str) -> bool:
+    if not isinstance(v, bool):
+        raise ValueError(f"{source}: {where}: must be true or false, got {type(v).__name__} {v!r}")
+    return v
 
 
 def _string(v: Any, where: str, source: str) -> str:
