@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mavform.station import trajectory as tj
-from mavform.station.planning import WaypointPlanner
+from mavform.station.planning import WaypointPlanner, plan_problems
 from mavform.station.plans import load_plan
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
@@ -304,7 +304,7 @@ def _flythrough_run(plan):
 
 
 def test_flythrough_box_passes_its_corners_within_the_radius_and_never_stops():
-    from mavform.station.groundstation import STATION_SHAPING
+    from mavform.flight.shaping import STATION_SHAPING
     from mavform.station.planning import trajectory_problems
 
     plan = load_plan(str(FLY))
@@ -386,9 +386,11 @@ def test_bad_flythrough_plans_are_one_line_naming_the_key(tmp_path, text, what):
     head, _, rest = text.partition("\n[[waypoint]]")
     body = head + "\n" + wps + ("[[waypoint]]" + rest if rest else "[[waypoint]]\npos = [1, 1, -1]\n")
     (tmp_path / "p.toml").write_text(body)
-    with pytest.raises(ValueError) as e:
-        load_plan(str(tmp_path / "p.toml"))
-    assert what in str(e.value) and "\n" not in str(e.value)
+    try:                                   # the file's keys, as it is read
+        msg = plan_problems(load_plan(str(tmp_path / "p.toml")))[0]
+    except ValueError as e:                # its runs, in the preflight check
+        msg = str(e)
+    assert what in msg and "\n" not in msg
 
 
 def test_mavform_plan_writes_the_flythrough_run_the_leader_flies(tmp_path, capsys):

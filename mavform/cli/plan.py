@@ -59,7 +59,10 @@ def run(args) -> int:
         from mavform.station.planning import WaypointPlanner
 
         plan = load_plan(args.plan)
-        runs = WaypointPlanner(plan).runs
+        try:
+            runs = WaypointPlanner(plan).runs
+        except tj.PointError as exc:                  # a run that cannot be built
+            raise CliError(exc.line(plan.source), 2) from None
         if plan.trajectory is None and len(runs) != 1:
             raise CliError(f"{args.plan}: the plan has no [trajectory] and "
                            f"{len(runs) or 'no'} runs through waypoints (pass = true) to "

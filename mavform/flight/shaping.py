@@ -62,6 +62,11 @@ _LIMITS = {"vel_xy": "vel_xy", "vel_up": "vel_up", "vel_down": "vel_dn", "acc_xy
            "yaw_rate": "yaw_rate_max", "gain": "gain"}
 
 
+#: The limits a ground station shapes its setpoints with (``StationConfig.shaping``):
+#: what a leader's plan may ask of its vehicle (the preflight check's limits).
+STATION_SHAPING = ShapingLimits(vel_xy=1.0, vel_up=0.7, vel_down=0.7, acc_xy=1.0)
+
+
 class ReferenceShaper(jit.Row):
     """Shapes setpoints into a flyable reference at the control rate: call
     :meth:`set_target` whenever a setpoint arrives and :meth:`step` at every control

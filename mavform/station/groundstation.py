@@ -57,11 +57,7 @@ from mavform import link as ml
 from mavform.core import rotations
 from mavform.core.frames import MocapFrame, RigidBody
 from mavform.core.px4modes import mode_name as px4_mode_name
-from mavform.flight.shaping import ReferenceShaper, ShapingLimits
-
-#: The limits a ground station shapes its setpoints with (``StationConfig.shaping``):
-#: what a leader's plan may ask of its vehicle (the preflight check's limits).
-STATION_SHAPING = ShapingLimits(vel_xy=1.0, vel_up=0.7, vel_down=0.7, acc_xy=1.0)
+from mavform.flight.shaping import STATION_SHAPING, ReferenceShaper, ShapingLimits
 
 PHASES = ("connect", "preflight", "arming", "takeoff", "mission", "hold", "landing", "pilot",
           "done", "aborted")

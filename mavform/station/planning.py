@@ -44,6 +44,7 @@ from typing import NamedTuple
 import numpy as np
 
 from mavform.core import rotations
+from mavform.flight.shaping import STATION_SHAPING
 from mavform.station.plans import (
     DEFAULT_GEOFENCE,
     DEFAULT_MARGIN,
@@ -336,7 +337,7 @@ class WaypointPlanner:
     stop after them, flown as one :class:`~mavform.station.trajectory.Trajectory`
     (:func:`~mavform.station.trajectory.flythrough_trajectory` under the plan's speeds,
     ``accel`` and ``jerk`` and ``limits``, default the station's
-    :data:`~mavform.station.groundstation.STATION_SHAPING`; :attr:`runs`). A plan with a trajectory
+    :data:`~mavform.flight.shaping.STATION_SHAPING`; :attr:`runs`). A plan with a trajectory
     (:class:`~mavform.station.trajectory.Trajectory`) flies it after the last hold (its
     last waypoint is the trajectory's start): position, velocity, acceleration, yaw and
     yaw rate are the trajectory's and its exact derivatives (its yaw plus the start
@@ -424,7 +425,7 @@ class WaypointPlanner:
         from mavform.station import trajectory as tj
 
         if limits is None:
-            from mavform.station.groundstation import STATION_SHAPING as limits
+            limits = STATION_SHAPING
         yaws = [y]
         for k, i in enumerate(idx):
             w = want if k == len(idx) - 1 else plan.yaw_of(i)
@@ -1552,7 +1553,7 @@ def trajectory_problems(traj, limits=None, model=None, dt: float = 0.01) -> list
 
     Checked every ``dt`` (s) and at every piece's ends, against ``limits``
     (:class:`~mavform.flight.shaping.ShapingLimits`, default the ground station's
-    :data:`~mavform.station.groundstation.STATION_SHAPING`: its shaper would cut
+    :data:`~mavform.flight.shaping.STATION_SHAPING`: its shaper would cut
     anything beyond them) and the airframe ``model``
     (:class:`~mavform.core.model.QuadParams`, default the paper's):
 
@@ -1566,7 +1567,6 @@ def trajectory_problems(traj, limits=None, model=None, dt: float = 0.01) -> list
       ``4 kF sigma^2`` at the lowest and highest motor command.
     """
     from mavform.core.model import QuadParams
-    from mavform.station.groundstation import STATION_SHAPING
 
     lim = limits or STATION_SHAPING
     mdl = model or QuadParams()
@@ -1604,10 +1604,19 @@ def trajectory_problems(traj, limits=None, model=None, dt: float = 0.01) -> list
     return out
 
 
-def _plan_problems(plan: Plan, limits, model) -> list[str]:
+def plan_problems(plan: Plan, limits=None, model=None) -> list[str]:
+    """What the vehicle could not fly in ``plan``: its runs through waypoints flown
+    through (a corner radius over half a segment, a heading that turns too fast: one
+    line naming the file and the waypoint) and its trajectories against the limits
+    (:func:`trajectory_problems`). Part of every preflight check."""
     trajs = [] if plan.trajectory is None else [plan.trajectory]
     if any(plan.passes(i) for i in range(len(plan.waypoints))):
-        trajs = WaypointPlanner(plan, limits=limits).runs + trajs
+        from mavform.station.trajectory import PointError
+
+        try:
+            trajs = WaypointPlanner(plan, limits=limits).runs + trajs
+        except PointError as exc:
+            return [exc.line(plan.source)]
     return [m for tr in trajs for m in trajectory_problems(tr, limits, model)]
 
 
@@ -1647,7 +1656,7 @@ def preflight_check(plan: Plan, offsets=((-1.0, 0.0, 0.0),), capture_volume: Box
     """
     vol = capture_volume or plan.volume
     fence = geofence or plan.fence
-    problems: list[str] = _plan_problems(plan, limits, model)
+    problems: list[str] = plan_problems(plan, limits, model)
     for i, wp in enumerate(plan.waypoints):
         for box, what in ((fence, "geofence"), (vol, "capture volume")):
             v = box.violations(wp.pos)
@@ -1713,7 +1722,7 @@ def preflight_fleet(fleet: Fleet, plan: Plan | None = None, dt: float = 0.02, li
             if p is None:
                 problems.append(f"{fleet.source}: vehicle '{v.name}': leader has no plan")
                 continue
-            problems += _plan_problems(p, limits, model)
+            problems += plan_problems(p, limits, model)
             for i, wp in enumerate(p.waypoints):
                 viol = fence.violations(wp.pos)
                 if viol:

@@ -534,16 +534,10 @@ def plan_from_dict(d: Mapping[str, Any], source: str = "<plan>",
         p0 = traj.start
         wps.append(Waypoint(p0.pos, hold=head.get("hold", 1.0),
                             yaw=None if traj.relative_yaw else p0.yaw))
-    plan = Plan(waypoints=tuple(wps), source=source, **kw)
-    if any(plan.passes(i) for i in range(len(plan.waypoints))):
-        from mavform.station.planning import WaypointPlanner
-        from mavform.station.trajectory import PointError
-
-        try:
-            WaypointPlanner(plan)        # the runs through waypoints: refused here, not later
-        except PointError as exc:
-            raise ValueError(f"{source}: waypoint[{exc.index}]: {exc}") from None
-    return plan
+    # The runs through waypoints flown through are built (and refused: a radius over
+    # half a segment, a heading too fast) by the planner, in the preflight check
+    # (mavform.station.planning.plan_problems): this module only reads the file.
+    return Plan(waypoints=tuple(wps), source=source, **kw)
 
 
 _TRAJECTORY_KEYS = ("csv", "origin", "timescale", "repeat", "shape", "center", "radius", "size",

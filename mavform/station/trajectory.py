@@ -502,6 +502,10 @@ class PointError(ValueError):
         super().__init__(message)
         self.index = index
 
+    def line(self, source: str) -> str:
+        """The one-line refusal, naming the plan file and the waypoint."""
+        return f"{source}: waypoint[{self.index}]: {self}"
+
 
 def _blend_unit(uin: np.ndarray, uout: np.ndarray) -> tuple[float, float, float]:
     """The corner blend of unit radius at unit speed between directions ``uin`` and
