@@ -6,12 +6,15 @@ import socket
 import sys
 
 import pytest
-from broker import mosquitto_path
 from netns import Loopback
-from procs import finish, free_udp_port, spawn, stop
+
+from mavform.testing.broker import mosquitto_path
+from mavform.testing.procs import finish, free_udp_port, spawn, stop
 
 FLEET = os.path.join("examples", "fleet-v5.toml")
 CONF = os.path.join("examples", "mosquitto.conf")
+
+pytestmark = pytest.mark.realtime       # wall-clock processes: one at a time (conftest)
 
 
 def mavform(*args, net=None):

@@ -16,15 +16,16 @@ import sys
 from pathlib import Path
 
 import pytest
-from broker import mosquitto_path
 from netns import Loopback, kill_group
-from procs import ROOT
 
 from mavform.analysis.metrics import analyse_folder
+from mavform.testing.broker import mosquitto_path
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository
 DOC = Path(ROOT) / "docs" / "real-time.md"
 
-pytestmark = pytest.mark.skipif(mosquitto_path() is None, reason="needs mosquitto")
+pytestmark = [pytest.mark.skipif(mosquitto_path() is None, reason="needs mosquitto"),
+              pytest.mark.realtime]      # wall-clock processes: one at a time (conftest)
 
 
 def recipe(name: str) -> str:
