@@ -45,8 +45,9 @@ def mosquitto_path() -> str | None:
     return None
 
 
-#: The broker configuration users run (``mosquitto -c examples/mosquitto.conf``).
-SHIPPED_CONF = Path(__file__).resolve().parent.parent / "examples" / "mosquitto.conf"
+#: The broker configuration users run (``mosquitto -c examples/mosquitto.conf``: a link
+#: to this package's copy, so an installed wheel has it too).
+SHIPPED_CONF = Path(__file__).resolve().parent / "mosquitto.conf"
 
 
 def mosquitto_conf(port: int) -> str:
