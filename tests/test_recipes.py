@@ -99,6 +99,7 @@ def test_pair_recipe_holds_50_hz_mocap(tmp_path):
 
 
 @pytest.mark.timeout(180)
+@pytest.mark.exclusive      # seven processes on the machine: nothing beside them
 def test_v5_recipe_seven_processes_hold_50_hz_mocap_and_the_slots(tmp_path):
     names = ["lead", "left1", "right1", "left2", "right2"]
     text = run_recipe("v5", tmp_path, timeout=150,
