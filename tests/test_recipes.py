@@ -15,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from netns import Loopback, kill_group
 
@@ -67,6 +68,16 @@ def run_recipe(name: str, folder: Path, timeout: float, tcp=(1883,), udp=()) -> 
     return text
 
 
+def flight_rate(s) -> float:
+    """Distinct MOCAP frames a station used per second while its vehicle flew (takeoff
+    to touchdown): the rate the formation flies on, without the processes' start-up."""
+    air = s.airborne & np.isfinite(s.mocap_t)
+    if air.sum() < 2:
+        return 0.0
+    t = s.t[air]
+    return (len(np.unique(s.mocap_t[air])) - 1) / (t[-1] - t[0])
+
+
 def check_flight(folder: Path, text: str, names: list[str]) -> dict:
     """The figures of the flight in ``folder/mavform-logs``; fails on a station that
     did not finish its flight or saw MOCAP below 49 Hz."""
@@ -74,9 +85,9 @@ def check_flight(folder: Path, text: str, names: list[str]) -> dict:
     res = analyse_folder(folder / "mavform-logs")
     assert sorted(res.per_vehicle) == sorted(names), text[-3000:]
     mocap = {n: res.per_vehicle[n]["mocap"] for n in names}
-    rates = {n: m["rate_hz"] for n, m in mocap.items()}
-    print("\nMOCAP at the stations: " + ", ".join(
-        f"{n} {m['rate_hz']:.2f} Hz ({m['dropouts']} gaps > 1.5 periods, longest "
+    rates = {n: flight_rate(res.series[n]) for n in names}
+    print("\nMOCAP at the stations, in flight: " + ", ".join(
+        f"{n} {rates[n]:.2f} Hz (whole log {m['rate_hz']:.2f} Hz, {m['dropouts']} gaps > 1.5 periods, longest "
         f"{m['longest_gap_s'] * 1e3:.0f} ms)" for n, m in mocap.items()))
     for n in names:
         assert f"{n}: done;" in text, f"{n} did not finish:\n{text[-3000:]}"
@@ -85,6 +96,7 @@ def check_flight(folder: Path, text: str, names: list[str]) -> dict:
 
 
 @pytest.mark.timeout(150)
+@pytest.mark.exclusive      # the rate it checks is the machine's: nothing beside it
 def test_pair_recipe_holds_50_hz_mocap(tmp_path):
     text = run_recipe("pair", tmp_path, timeout=120, udp=(14540, 14541, 14580, 14581))
     # Each station found its vehicle on its PX4 port without --connect.
