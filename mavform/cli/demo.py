@@ -139,7 +139,6 @@ def _radio_table(out, radio: dict) -> None:
 def run(args) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-    from rich.table import Table
 
     from mavform.sim.demo import DemoOptions, run_demo
 
@@ -211,7 +210,17 @@ def run(args) -> int:
     rc = 0 if s["collisions"] == 0 and not s["station_errors"] else 1
     if args.json:
         print(json.dumps(s, default=float))
-        return rc
+    else:
+        _flight_report(s, args, profile)
+    return rc
+
+
+def _flight_report(s: dict, args, profile) -> None:
+    """Print one flight's tables: its figures beside the paper's, the radio, the faults
+    and failsafes, and what did not end well."""
+    from rich.console import Console
+    from rich.table import Table
+
     out = Console(file=sys.stdout)
     t = Table(title=f"mavform demo: {s['vehicles']} vehicles, plan {args.fleet or args.plan}, "
                     f"world {profile.name}"
@@ -257,4 +266,3 @@ def run(args) -> int:
     if not s["all_landed"]:
         out.print(f"[yellow]not every vehicle landed: {s['stations']}[/]")
     out.print(f"flight log, figures and results.json in {s['out']}/")
-    return rc

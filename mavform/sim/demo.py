@@ -133,6 +133,27 @@ def fault_specs(opts: DemoOptions) -> list:
     return parse_faults(texts + list(opts.inject))
 
 
+def _manifest(opts: DemoOptions, fleet, world, cfgs, specs, key, radio, plan_name) -> dict:
+    """The flight log's manifest of a demo flight (mavform.core.flightlog)."""
+    return {
+        "source": "sim", "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "fleet": fleet.name, "plan": plan_name, "seed": opts.seed,
+        "profile": load_profile(opts.profile).name,
+        "faults": [str(s) for s in specs], "signing": key is not None,
+        "radio": dataclasses.asdict(radio) if radio is not None else None,
+        "integral": opts.integral, "mass_error": opts.mass_error,
+        "geofence": fleet.fence.to_dict(), "capture_volume": fleet.volume.to_dict(),
+        "mocap": {"rate_hz": world.cfg.mocap.rate_hz, "latency_s": world.cfg.mocap.latency,
+                  "pos_noise_m": world.cfg.mocap.pos_noise},
+        "vehicles": [
+            {"name": c.name, "role": c.role, "sysid": c.sysid, "body": c.own_body,
+             "leader": getattr(c, "leader_name", None), "offset": list(c.offset),
+             "offset_frame": c.offset_frame, "csv": f"{c.name}.csv",
+             **({"slots": c.slots.rows()} if getattr(c, "slots", None) is not None else {}),
+             "events": f"{c.name}-events.csv"} for c in cfgs],
+    }
+
+
 def run_demo(opts: DemoOptions, progress: Callable[[float, float], None] | None = None,
              observe: Callable | None = None) -> dict:
     """Fly, log, analyse and draw; returns the results dictionary.
@@ -182,24 +203,7 @@ def run_demo(opts: DemoOptions, progress: Callable[[float, float], None] | None 
         injector = FaultInjector(specs, world, sim, seed=opts.seed)
     plan_name = None if opts.fleet else (opts.plan.name if isinstance(opts.plan, Plan)
                                          else opts.plan)
-    manifest = {
-        "source": "sim", "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        "fleet": fleet.name, "plan": plan_name, "seed": opts.seed,
-        "profile": load_profile(opts.profile).name,
-        "faults": [str(s) for s in specs], "signing": key is not None,
-        "radio": dataclasses.asdict(radio) if radio is not None else None,
-        "integral": opts.integral, "mass_error": opts.mass_error,
-        "geofence": fleet.fence.to_dict(), "capture_volume": fleet.volume.to_dict(),
-        "mocap": {"rate_hz": world.cfg.mocap.rate_hz, "latency_s": world.cfg.mocap.latency,
-                  "pos_noise_m": world.cfg.mocap.pos_noise},
-        "vehicles": [
-            {"name": c.name, "role": c.role, "sysid": c.sysid, "body": c.own_body,
-             "leader": getattr(c, "leader_name", None), "offset": list(c.offset),
-             "offset_frame": c.offset_frame, "csv": f"{c.name}.csv",
-             **({"slots": c.slots.rows()} if getattr(c, "slots", None) is not None else {}),
-             "events": f"{c.name}-events.csv"} for c in cfgs],
-    }
-    write_manifest(out, manifest)
+    write_manifest(out, _manifest(opts, fleet, world, cfgs, specs, key, radio, plan_name))
     hooks = injector.step if injector is not None else None
     watch = observe(sim) if observe is not None else None
     if watch is not None:
