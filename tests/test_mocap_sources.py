@@ -424,7 +424,8 @@ def test_simulated_source_in_real_time_is_on_the_clock():
 # ----------------------------------------------------------------------------------------
 
 # only this sub-command is registered, so these tests do not depend on the others
-RUN = ("import sys; import mavform.cli as c; c.COMMAND_MODULES = ('mavform.cli.mocap',); "
+RUN = ("import sys; import mavform.cli as c; "
+       "c.COMMANDS = tuple(x for x in c.COMMANDS if x.name == 'mocap'); "
        "sys.exit(c.main(sys.argv[1:]))")
 
 

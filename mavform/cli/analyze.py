@@ -16,7 +16,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from mavform.cli import CliError, add_command
+from mavform.cli import CliError
 
 
 def _add_logs(p, nargs: str, help: str) -> None:
@@ -29,19 +29,7 @@ def _add_logs(p, nargs: str, help: str) -> None:
     p.add_argument("--json", action="store_true", help="print only one JSON object on stdout")
 
 
-def register(sub) -> None:
-    p = add_command(
-        sub, "analyze", func=run_analyze,
-        aliases=["analyse"],
-        help="numbers and the paper's figures from flight logs (sim or real); MCAP export",
-        description=(
-            "Read flight logs (folders written by 'mavform demo' or by the ground stations "
-            "of a real flight) and print, per vehicle, the tracking error (RMS, mean and std "
-            "per axis, p95, max, steady-state z error), the lag behind the leader, the "
-            "minimum separation, the MOCAP rate, latency and dropouts; write the paper's "
-            "figures (squared-error histogram, error vs time, position vs desired) and the "
-            "tracks and separation of every vehicle as PNG into --out. A follower's error is "
-            "against its leader + offset, a leader's against its own desired point."))
+def add_analyze_arguments(p) -> None:
     p.add_argument("--compare", nargs=2, metavar=("A", "B"),
                    help="overlay two flights and print every number's difference B - A")
     p.add_argument("--out", default="mavform-analysis", metavar="DIR", help="folder for the PNGs")
@@ -54,15 +42,10 @@ def register(sub) -> None:
     p.add_argument("--mcap", metavar="FILE", help="also export the flight to this MCAP file")
     _add_logs(p, "*", "flight-log folder(s); several = several flights, overlaid")
 
-    e = add_command(
-        sub, "export", func=run_export,
-        help="export a flight log to MCAP (open it in Foxglove)",
-        description=(
-            "Write one flight as an MCAP file through the Foxglove SDK, with the live "
-            "view's topics (docs/live.md): per vehicle its 3-D scene, poses, tracking "
-            "error, status (phase, mode, latency) and events; /tf and the room."))
-    e.add_argument("-o", "--out", metavar="FILE", help="the .mcap file (default LOG/flight.mcap)")
-    _add_logs(e, "+", "flight-log folder (several only with --join)")
+
+def add_export_arguments(p) -> None:
+    p.add_argument("-o", "--out", metavar="FILE", help="the .mcap file (default LOG/flight.mcap)")
+    _add_logs(p, "+", "flight-log folder (several only with --join)")
 
 
 # -- loading ---------------------------------------------------------------------------------

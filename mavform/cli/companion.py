@@ -46,7 +46,7 @@ from array import array
 from dataclasses import dataclass, field, fields
 
 from mavform import cli
-from mavform.cli import CliError, add_command, floats, ints
+from mavform.cli import CliError, floats, ints
 
 #: MAVLink ids used here.
 _HEARTBEAT, _ATTITUDE, _LOCAL_POSITION_NED, _PARAM_VALUE = 0, 30, 32, 22
@@ -1098,21 +1098,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument("--json", action="store_true",
                    help="print the summary (loop stats, link, hover/step errors) as JSON on stdout")
-
-
-def register(sub) -> None:
-    p = add_command(
-        sub, "companion", func=run,
-        help="run the paper's LQR at 1 kHz on a companion computer against a MAVLink autopilot",
-        description=(
-            "The paper's LQR (plain or with integral action) at 1 kHz beside a MAVLink "
-            "autopilot: state from ODOMETRY/HIGHRES_IMU, predicted between samples; reference "
-            "from --hold or from the POSITION_TARGET_LOCAL_NED the autopilot echoes; output "
-            "motor commands (--output motors, the simulator's external-control mode) or body "
-            "rates + thrust (--output rates, stock PX4 >= 1.14 in OFFBOARD). On exit, Ctrl-C or "
-            "a fault the vehicle is told to LAND (--on-exit) before the commands stop."),
-    )
-    add_arguments(p)
 
 
 def config_from_args(args) -> CompanionConfig:

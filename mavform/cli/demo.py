@@ -8,22 +8,10 @@ import math
 import sys
 
 from mavform import cli
-from mavform.cli import CliError, add_command
+from mavform.cli import CliError
 
 
-def register(sub) -> None:
-    p = add_command(
-        sub, "demo", func=run,
-        help="fly the paper's leader/follower experiment in the fast co-simulation",
-        description=(
-            "Run the paper's experiment end to end, faster than real time: two simulated "
-            "PX4-like quadrotors with MOCAP-only positioning, one ground station each over "
-            "MAVLink, the leader on the standard flight plan (the box) and the follower 1 m "
-            "behind, in an indoor MOCAP room's disturbances (--profile lab; ideal for none). "
-            "Prints the results next to the paper's and writes the flight log and the "
-            "figures into --out."
-        ),
-    )
+def add_arguments(p) -> None:
     p.add_argument("--plan", default="box", help="leader plan: hover, box, or a plan file (TOML)")
     cli.add_profile(p, default="lab")
     p.add_argument("--budget", action="store_true",

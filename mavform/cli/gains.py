@@ -5,19 +5,10 @@ from __future__ import annotations
 import json
 import sys
 
-from mavform.cli import CliError, add_command, floats
+from mavform.cli import CliError, floats
 
 
-def register(sub) -> None:
-    p = add_command(
-        sub, "gains", func=run,
-        help="design the LQR gains (the paper's Q and R by default) and print or save them",
-        description=(
-            "Design the LQR about hover for the paper's quadrotor and print the gain "
-            "matrix K (u = u_e - K x_c) with state and input names, in SI units. "
-            "The defaults reproduce the paper's Eq. 10."
-        ),
-    )
+def add_arguments(p) -> None:
     p.add_argument("--integral", action="store_true",
                    help="15-state design with integral action on the x, y, z position errors")
     p.add_argument("--q", type=floats, metavar="W,W,...",

@@ -24,7 +24,7 @@ import math
 import time
 
 from mavform import cli
-from mavform.cli import CliError, add_command, ints
+from mavform.cli import CliError, ints
 
 
 def _body_map(text: str) -> dict[str, int]:
@@ -42,17 +42,7 @@ def _body_map(text: str) -> dict[str, int]:
     return out
 
 
-def register(sub) -> None:
-    p = add_command(
-        sub, "mocap", func=run,
-        help="publish MOCAP frames (a real system or a recorded log) on the bus",
-        description=(
-            "Read a MOCAP source and publish its frames, converted to NED, on the bus. "
-            "SPEC is motioncapture:SYSTEM:HOST (optitrack, vicon, qualisys, vrpn, ...; needs "
-            "pip install 'mavform[mocap]'), replay:FILE (a log written with --record), or sim "
-            "(mavform sitl publishes its simulated MOCAP itself)."
-        ),
-    )
+def add_arguments(p) -> None:
     p.add_argument("--source", required=True, metavar="SPEC",
                    help="motioncapture:SYSTEM:HOST | replay:FILE | sim")
     p.add_argument("--bus", default="mqtt://127.0.0.1:1883", metavar="URL",

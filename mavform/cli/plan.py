@@ -9,29 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from mavform.cli import CliError, add_command, floats
+from mavform.cli import CliError, floats
 
 
-def register(sub) -> None:
-    p = add_command(
-        sub, "plan", func=run,
-        help="make a trajectory file: minimum snap through waypoints, or a plan's shape",
-        description=(
-            "Write a trajectory as Crazyswarm's piecewise-polynomial CSV (Duration, x^0..x^7, "
-            "y^0..y^7, z^0..z^7, yaw^0..yaw^7; one row per piece, coefficients in ascending "
-            "powers of the time since the piece's start, Crazyswarm's z-up frame), which a "
-            "plan flies with [trajectory] csv = FILE or `mavform demo --plan FILE.csv`. "
-            "--minsnap WAYPOINTS.toml: the minimum-snap trajectory (7th order, from rest to "
-            "rest) through the points of a [minsnap] table: points = [[x, y, z], ...] (NED m, "
-            "relative to the trajectory's origin), and speed = M/S (mean speed: each leg "
-            "takes its length / speed) or times = [s, ...]; optional yaw = [deg, ...]. "
-            "PLAN: the trajectory of a plan file with a [trajectory] (a circle, figure8 or "
-            "helix), or its run through waypoints flown through (pass = true: the blended "
-            "corners and the speed profile the leader flies), written relative to --origin. The trajectory is checked as the preflight "
-            "does (the station's speed, acceleration and tilt limits, the motors' thrust): "
-            "problems are printed and make the exit status 1, the file is written anyway."
-        ),
-    )
+def add_arguments(p) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--minsnap", metavar="WAYPOINTS.toml",
                      help="plan the minimum-snap trajectory through these waypoints")

@@ -11,7 +11,7 @@ import sys
 import time
 
 from mavform import cli
-from mavform.cli import CliError, add_command
+from mavform.cli import CliError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -59,20 +59,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     live.add_arguments(p)
     p.add_argument("--json", action="store_true", help="print the exit summary as JSON on stdout")
-
-
-def register(sub) -> None:
-    p = add_command(
-        sub, "sitl", func=run,
-        help="run N simulated PX4-like quadrotors that MAVSDK, pymavlink and QGC can fly",
-        description=(
-            "Simulate N quadrotors that speak MAVLink 2 like PX4 SITL: system id i+1, "
-            "API link to 127.0.0.1:14540+i (connect MAVSDK with udpin://0.0.0.0:14540), "
-            "GCS link to 127.0.0.1:14550 (QGroundControl). Each flies the paper's LQR at 1 kHz "
-            "on its own estimate (IMU + position source)."
-        ),
-    )
-    add_arguments(p)
 
 
 def parse_params(items: list[str]) -> dict:

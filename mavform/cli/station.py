@@ -33,28 +33,7 @@ import time
 from pathlib import Path
 
 from mavform import cli
-from mavform.cli import CliError, add_command, floats
-
-#: The two station commands: role (the command's name), its line in ``mavform --help``
-#: and its description.
-STATIONS = (
-    ("leader", "ground station of the leader: MOCAP -> vision, waypoint plan -> setpoints",
-     "Ground station of the leader drone (the paper's 'UAV' = body 1, 'obstacle' = body 2). "
-     "Forwards its rigid body from MOCAP to the vehicle as VISION_POSITION_ESTIMATE, arms, "
-     "takes off in OFFBOARD, flies the plan with shaped setpoints (position, velocity and "
-     "acceleration feed-forward), lands and disarms."),
-    ("follower", "ground station of a follower: leader's body + offset -> setpoints",
-     "Ground station of a follower drone (own body 2, leader body 1 by default): flies the "
-     "leader's filtered MOCAP track plus an offset (default 1 m behind), with the leader's "
-     "velocity fed forward, a separation filter and a geofence; lands when the leader lands "
-     "and holds its place if the leader is lost."),
-)
-
-
-def register(sub) -> None:
-    for role, help, description in STATIONS:
-        p = add_command(sub, role, func=run, role=role, help=help, description=description)
-        add_arguments(p, role)
+from mavform.cli import CliError, floats
 
 
 def add_arguments(p: argparse.ArgumentParser, role: str) -> None:
