@@ -25,10 +25,13 @@ def _used_fields(m, tm: int, fields) -> tuple:
 class Offboard:
     """Setpoints from an offboard computer (a part of :class:`sitl.autopilot.Autopilot`)."""
 
+    def _takes_setpoint(self, m) -> bool:
+        """A SET_POSITION_TARGET_* or SET_ATTITUDE_TARGET is taken when PX4 would forward
+        it (MAV_FWDEXTSP = 1) and it is addressed to this vehicle."""
+        return self._param("MAV_FWDEXTSP", 1) == 1 and self._for_us(m)
+
     def _h_set_position_target_local_ned(self, t, L, m):
-        if self._param("MAV_FWDEXTSP", 1) != 1:
-            return
-        if not self._for_us(m):
+        if not self._takes_setpoint(m):
             return
         tm = m.type_mask
         frame = m.coordinate_frame
@@ -71,9 +74,8 @@ class Offboard:
                 vel = (c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2])
             if acc[0] == acc[0]:
                 acc = rotations.rotate(q, acc)
-        self._offboard_position(
-            t, PositionSetpoint(pos=pos, vel=vel, acc=acc, yaw=yaw, yaw_rate=yaw_rate)
-        )
+        self._to_vehicle(self.vehicle.offboard_position, t,
+                         PositionSetpoint(pos=pos, vel=vel, acc=acc, yaw=yaw, yaw_rate=yaw_rate))
 
     @staticmethod
     def _unmasked_local(tm, frame, m) -> tuple:
@@ -128,17 +130,8 @@ class Offboard:
             return None
         return pos, vel, acc, yaw, yaw_rate
 
-    def _offboard_position(self, t, sp: PositionSetpoint) -> None:
-        try:
-            self._inputs += 1
-            self.vehicle.offboard_position(t, sp)
-        except Exception as exc:
-            self._error(exc)
-
     def _h_set_position_target_global_int(self, t, L, m):
-        if self._param("MAV_FWDEXTSP", 1) != 1:
-            return
-        if not self._for_us(m):
+        if not self._takes_setpoint(m):
             return
         name = "SET_POSITION_TARGET_GLOBAL_INT"
         tm = m.type_mask
@@ -166,14 +159,11 @@ class Offboard:
         if checked is None:
             return
         pos, vel, acc, yaw, yaw_rate = checked
-        self._offboard_position(
-            t, PositionSetpoint(pos=pos, vel=vel, acc=acc, yaw=yaw, yaw_rate=yaw_rate)
-        )
+        self._to_vehicle(self.vehicle.offboard_position, t,
+                         PositionSetpoint(pos=pos, vel=vel, acc=acc, yaw=yaw, yaw_rate=yaw_rate))
 
     def _h_set_attitude_target(self, t, L, m):
-        if self._param("MAV_FWDEXTSP", 1) != 1:
-            return
-        if not self._for_us(m):
+        if not self._takes_setpoint(m):
             return
         tm = m.type_mask
         attitude = not tm & 128
@@ -206,11 +196,7 @@ class Offboard:
             self._refuse(t, "att_absurd", "SET_ATTITUDE_TARGET: thrust must be in [0, 1]")
             return
         thr = 0.0 if thr < 0.0 else min(thr, 1.0)
-        try:
-            self._inputs += 1
-            self.vehicle.offboard_rates(t, RateSetpoint(rates=(r, p, y), thrust=thr))
-        except Exception as exc:
-            self._error(exc)
+        self._to_vehicle(self.vehicle.offboard_rates, t, RateSetpoint(rates=(r, p, y), thrust=thr))
 
     def _h_set_actuator_control_target(self, t, L, m):
         if self._param("MFM_EXT_CTRL", 0) != 1:
@@ -236,8 +222,4 @@ class Offboard:
                 )
                 return
             out.append(0.0 if v < 0.0 else 1.0 if v > 1.0 else float(v))
-        try:
-            self._inputs += 1
-            self.vehicle.offboard_actuators(t, ActuatorSetpoint(motors=tuple(out)))
-        except Exception as exc:
-            self._error(exc)
+        self._to_vehicle(self.vehicle.offboard_actuators, t, ActuatorSetpoint(motors=tuple(out)))

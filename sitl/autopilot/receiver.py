@@ -316,6 +316,15 @@ class Receiver:
         self.ignored += 1
         return False
 
+    def _to_vehicle(self, give, t: float, value) -> None:
+        """Hand the vehicle a setpoint or a vision pose, ``give(t, value)``, counted as an
+        input; an error it raises is counted and kept (:meth:`_error`)."""
+        try:
+            self._inputs += 1
+            give(t, value)
+        except Exception as exc:
+            self._error(exc)
+
     def _h_heartbeat(self, t, L, m):
         pass
 

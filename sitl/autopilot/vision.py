@@ -58,13 +58,6 @@ class Vision:
         ok = _var_ok
         return (ok(cov[0]), ok(cov[6]), ok(cov[11])), (ok(cov[15]), ok(cov[18]), ok(cov[20]))
 
-    def _vision(self, t, meas: VisionMeasurement) -> None:
-        try:
-            self._inputs += 1
-            self.vehicle.vision(t, meas)
-        except Exception as exc:
-            self._error(exc)
-
     def _check_vision_pos(self, t, name, x, y, z) -> bool:
         if not (_isfinite(x) and _isfinite(y) and _isfinite(z)):
             self._refuse(t, "ev_nonfinite", f"{name}: non-finite position ignored")
@@ -95,7 +88,8 @@ class Vision:
         ):
             quat = rotations.quat_from_euler(yw, p, r)
         pv, av = self._variances(m.covariance)
-        self._vision(
+        self._to_vehicle(
+            self.vehicle.vision,
             t,
             VisionMeasurement(
                 self._t_sample(t, L, m.usec), (x, y, z), quat, pv, av, int(m.reset_counter)
@@ -140,7 +134,8 @@ class Vision:
         pv, av = self._variances(m.pose_covariance, naive=est == _M.MAV_ESTIMATOR_TYPE_NAIVE)
         if quat is None:
             av = _NAN3
-        self._vision(
+        self._to_vehicle(
+            self.vehicle.vision,
             t,
             VisionMeasurement(
                 t_sample=self._t_sample(t, L, m.time_usec),
