@@ -150,6 +150,12 @@ class VehicleState:
         Active failsafe and why (``"mocap lost 0.6 s"``), or None.
     t_received : float
         When the state reached the consumer (s, consumer's clock); NaN unknown.
+    plan_t : float or None
+        The fleet's plan time at ``t`` (s, >= 0): a leader's mission time (s since its
+        mission started, paused while it holds), a follower's the time it flies its
+        keyframed slots at (its leader's, passed on down a chain); the clock of
+        keyframed slots (:meth:`~mavform.station.planning.FollowerPlanner.sync_slots`).
+        None: not known (before the mission; a station that publishes none).
     """
 
     name: str
@@ -163,6 +169,7 @@ class VehicleState:
     phase: str = ""
     failsafe: str | None = None
     t_received: float = _NAN
+    plan_t: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -658,6 +665,16 @@ def _text(d: dict, key: str, maxlen: int, default: Any = ..., *, nullable: bool 
     return v
 
 
+def _plan_time(d: dict) -> float | None:
+    """A state's optional plan time ``pt`` (s, >= 0; absent or null: None)."""
+    if d.get("pt") is None:
+        return None
+    pt = _num(d, "pt")
+    if pt < 0.0:
+        raise PayloadError("bad_field", "pt < 0")
+    return pt
+
+
 def _seq(d: dict) -> int:
     v = _get(d, "seq", (int,))
     if v < 0 or v >= 2**63:
@@ -695,6 +712,8 @@ def encode(msg: Message, t_published: float) -> bytes:
              "t": float(msg.t), "tp": t_published, "pos": [float(x) for x in msg.pos],
              "vel": [float(x) for x in msg.vel], "yaw": float(msg.yaw), "armed": bool(msg.armed),
              "mode": msg.mode, "phase": msg.phase, "failsafe": msg.failsafe}
+        if msg.plan_t is not None:
+            d["pt"] = float(msg.plan_t)
     elif type(msg) is FleetCommand:
         d = {"v": SCHEMA_VERSION, "k": "command", "cmd": msg.command.value, "seq": int(msg.seq),
              "t": float(msg.t), "tp": t_published, "src": msg.issuer, "reason": msg.reason}
@@ -829,7 +848,7 @@ def decode(kind: Kind, payload: bytes | str | dict, *, t_received: float = _NAN,
         return VehicleState(name, sysid, _num(d, "t"), _vec3(d, "pos"), _vec3(d, "vel"),
                             _num(d, "yaw"), _get(d, "armed", (bool,)), _text(d, "mode", 64),
                             _text(d, "phase", 64), _text(d, "failsafe", 200, None, nullable=True),
-                            t_received)
+                            t_received, _plan_time(d))
     if kind is Kind.COMMAND:
         c = _text(d, "cmd", 32)
         try:
@@ -918,6 +937,8 @@ def check_message(kind: Kind, msg: object) -> str | None:
             r = _numbers_reason(msg.t, msg.yaw, *msg.pos, *msg.vel)
         except TypeError:
             return "bad_field"
+        if r is None and msg.plan_t is not None:
+            r = _numbers_reason(msg.plan_t) or ("bad_field" if msg.plan_t < 0 else None)
         if r is not None:
             return r
         if not isinstance(msg.mode, str) or not isinstance(msg.phase, str):
