@@ -37,6 +37,7 @@ import bisect
 import dataclasses
 import itertools
 import math
+import numbers
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -353,7 +354,16 @@ class WaypointPlanner:
     start_yaw : float, optional
         Heading at the start (rad); default the first waypoint's.
     t0 : float, optional
-        Time (s) the plan starts; default the time of the first :meth:`step`.
+        Time (s) the plan starts; default the time of the first :meth:`step`. A caller
+        that pauses the plan (a ground station's fleet hold) shifts it by the pause.
+
+    Attributes
+    ----------
+    plan_t : float or None
+        The plan time (s, ``t - t0`` >= 0) of the last :meth:`step`: the leader's
+        mission time, which stands still while it is not stepped (a hold). It is the
+        clock of its followers' keyframed slots (:meth:`FollowerPlanner.sync_slots`),
+        the ``t`` of :meth:`sample`. None before the first step.
     """
 
     def __init__(self, plan: Plan, start: Sequence[float] | None = None,
@@ -367,6 +377,7 @@ class WaypointPlanner:
             raise ValueError(f"start_yaw must be finite, got {start_yaw!r}")
         self.start = p
         self.t0 = None if t0 is None else float(t0)
+        self.plan_t: float | None = None
         segs: list[_Segment] = []
         t = 0.0
         traj = plan.trajectory
@@ -481,6 +492,7 @@ class WaypointPlanner:
             raise ValueError(f"t must be finite, got {t!r}")
         if self.t0 is None:
             self.t0 = float(t)
+        self.plan_t = max(t - self.t0, 0.0)
         return self._eval(t - self.t0)
 
     def waypoint_index(self, t: float) -> int:
@@ -628,9 +640,12 @@ class FollowerPlanner:
     start : (3,) floats, optional
         Where to hold before anything is known (m).
     slots : Slots, optional
-        Keyframed offsets (s since the leader's mission start, which
-        :meth:`start_slots` gives): the slot moves between keyframes and its rate is
-        fed forward; ``offset`` is then ignored.
+        Keyframed offsets at the leader's plan time (s since its mission start, paused
+        while it holds: the clock :meth:`sync_slots` gives): the slot moves between
+        keyframes and its rate is fed forward; ``offset`` is then ignored.
+    slot_horizon : float
+        Longest extrapolation (s) of the leader's plan time past its last state; the
+        slot then stands still until the next (a leader gone quiet).
     """
 
     def __init__(self, offset: Sequence[float] = (-1.0, 0.0, 0.0), offset_frame: str = "world",
@@ -640,12 +655,17 @@ class FollowerPlanner:
                  gate_sigma: float = 5.0, max_rejects: int = 3, rejoin_speed: float = 0.5,
                  max_speed: float = 2.0, max_accel: float = 3.0, max_yaw_rate: float = math.pi / 2,
                  max_predict: float = 0.2, start: Sequence[float] | None = None,
-                 slots: Slots | None = None):
+                 slots: Slots | None = None, slot_horizon: float = 0.5):
         if slots is not None and not isinstance(slots, Slots):
             raise ValueError(f"slots must be Slots, got {type(slots).__name__}")
-        #: Keyframed slots (then ``offset`` is their first) and their clock's start (s).
+        #: Keyframed slots (then ``offset`` is their first).
         self.slots = slots
-        self.slot_t0: float | None = None
+        self.slot_horizon = _check_pos(slot_horizon, "slot_horizon", "s", strict=False)
+        # The slots' clock: (t, the leader's plan time at t, how far it may run on from
+        # t (s): slot_horizon, 0 while the leader holds, inf for start_slots); and
+        # whether a plan time was heard (start_slots then changes nothing).
+        self._slot_clock: tuple[float, float, float] | None = None
+        self._plan_heard = False
         self.offset = _vec3(offset if slots is None else slots.first, "offset")
         if offset_frame not in OFFSET_FRAMES:
             raise ValueError(f"offset_frame must be 'world' or 'heading', got {offset_frame!r}")
@@ -838,21 +858,59 @@ class FollowerPlanner:
             yaw, yaw_rate = self._own_yaw(), 0.0
         return Setpoint(pos, vel, acc, yaw, yaw_rate)
 
+    def sync_slots(self, t: float, plan_t: float, running: bool = True) -> bool:
+        """The leader's plan time ``plan_t`` (s, >= 0) at ``t`` (s: its state's time
+        stamp), and whether its plan runs (it flies its mission) or stands still (it
+        holds, lands, ...). From here the slots' clock (:meth:`slot_time`) runs on
+        from ``plan_t`` for at most ``slot_horizon`` while the plan runs, and stands
+        still while it does not. False (nothing changed) for a state older than the
+        last one taken.
+
+        Raises
+        ------
+        ValueError
+            ``t`` not a finite number, ``plan_t`` not a finite number >= 0.
+        """
+        for x, what in ((t, "time"), (plan_t, "plan time")):
+            if isinstance(x, bool) or not isinstance(x, numbers.Real) or not math.isfinite(x):
+                raise ValueError(f"the leader's {what} must be a finite number (s), got {x!r}")
+        if plan_t < 0.0:
+            raise ValueError(f"the leader's plan time must be >= 0 s, got {plan_t!r}")
+        if self._plan_heard and t < self._slot_clock[0]:  # type: ignore[index]
+            return False
+        self._slot_clock = (float(t), float(plan_t), self.slot_horizon if running else 0.0)
+        self._plan_heard = True
+        return True
+
     def start_slots(self, t: float) -> None:
-        """Start the keyframed slots' clock: ``t`` (s) is the leader's mission start
-        (the first call counts)."""
-        if self.slot_t0 is None and math.isfinite(t):
-            self.slot_t0 = float(t)
+        """Start the slots' clock at the leader's mission start ``t`` (s), to run on
+        this clock from there: for a leader that publishes no plan time (the first
+        call counts; nothing once :meth:`sync_slots` was called)."""
+        if self._slot_clock is None and math.isfinite(t):
+            self._slot_clock = (float(t), 0.0, math.inf)
+
+    def slot_time(self, t: float) -> float | None:
+        """The leader's plan time (s) the slots are at at ``t`` (s): its last plan
+        time, run on by the time since its state (in ``[0, slot_horizon]``) while
+        its plan runs; None before any (the slots at their first keyframe)."""
+        c = self._slot_clock
+        if c is None:
+            return None
+        return c[1] + min(max(t - c[0], 0.0), c[2])
 
     def slot_offset(self, t: float) -> tuple[Vec3, Vec3, Vec3]:
         """The offset (m), its rate (m/s) and acceleration (m/s^2) at ``t`` (s): fixed,
-        or the keyframed slots at ``t`` since :meth:`start_slots` (their first keyframe
-        before)."""
+        or the keyframed slots at :meth:`slot_time` (at rest while the clock stands
+        still; their first keyframe before it starts)."""
         if self.slots is None:
             return self.offset, ZERO3, ZERO3
-        if self.slot_t0 is None:
+        tau = self.slot_time(t)
+        if tau is None:
             return self.slots.first, ZERO3, ZERO3
-        o, r, q = self.slots.at(t - self.slot_t0)
+        o, r, q = self.slots.at(tau)
+        t_ref, _, horizon = self._slot_clock  # type: ignore[misc]
+        if not 0.0 <= t - t_ref < horizon:
+            return tuple(o.tolist()), ZERO3, ZERO3
         return tuple(o.tolist()), tuple(r.tolist()), tuple(q.tolist())
 
     def _own_yaw(self) -> float:
