@@ -412,7 +412,7 @@ class CoSim:
                         name=s["name"], sysid=s["sysid"], t=t, pos=tuple(s["pos"]),
                         vel=(0.0, 0.0, 0.0), yaw=s["yaw"] if math.isfinite(s["yaw"]) else 0.0,
                         armed=s["armed"], mode=s["mode"], phase=s["phase"],
-                        failsafe=s["failsafe"]))
+                        failsafe=s["failsafe"], plan_t=s.get("plan_t")))
                 pending_bus = True
             if gs_cycle:
                 self._sample(t)

@@ -99,9 +99,9 @@ class StationConfig:
     offset_frame : str
         "world" or "heading" (rotate the offset with the leader's yaw).
     slots : mavform.station.plans.Slots or None
-        Follower: keyframed offsets (s since the leader's mission start, which the
-        station takes as when the leader's bus state first says ``mission``), instead
-        of ``offset``.
+        Follower: keyframed offsets at the leader's plan time (s since its mission
+        start, paused while it holds: the ``plan_t`` of its bus state, see
+        :meth:`GroundStation.on_bus_state`), instead of ``offset``.
     takeoff_height : float
         Height of the takeoff point above the floor (m).
     min_separation : float
@@ -363,6 +363,7 @@ class GroundStation:
         self.bus_hb_t = None
         self.fleet_cmd_seq = -1
         self.bus_states: dict = {}
+        self._plan_t_refused = False
         self.events: list[tuple[float, str, str]] = []
         self._avoid_t = -math.inf
         # MOCAP consistency and failsafe bookkeeping.
@@ -567,12 +568,33 @@ class GroundStation:
                 self._vehicle_fs_text = text     # acted on in the next step: land
 
     def on_bus_state(self, state) -> None:
-        """Another station's vehicle state (used by followers to land with the leader,
-        and to start their keyframed slots' clock with the leader's mission)."""
+        """Another station's vehicle state: a follower lands with its leader by it, and
+        its keyframed slots' clock is the leader's plan time in it (``plan_t``, run on
+        from the state's time stamp while the leader's phase is ``mission``; a leader
+        that publishes none: from its first ``mission`` state on, on this clock)."""
         self.bus_states[getattr(state, "name", "?")] = state
-        if (self.cfg.slots is not None and getattr(state, "name", None) == self.cfg.leader_name
-                and getattr(state, "phase", "") == "mission"):
-            self.planner.start_slots(self.t)
+        if self.cfg.role != "follower" or getattr(state, "name", None) != self.cfg.leader_name:
+            return
+        pt = getattr(state, "plan_t", None)
+        if pt is None:
+            if getattr(state, "phase", "") == "mission":
+                self.planner.start_slots(self.t)
+            return
+        try:
+            self.planner.sync_slots(state.t, pt, running=state.phase == "mission")
+            self._plan_t_refused = False
+        except (TypeError, ValueError) as exc:
+            if not self._plan_t_refused:      # once, until a good one comes
+                self.event("warning", f"refused the plan time in {state.name}'s state: {exc}")
+            self._plan_t_refused = True
+
+    def plan_time(self) -> float | None:
+        """The fleet's plan time (s) this station flies at, for its bus state: a
+        leader's mission time (paused while it holds), a follower's the time it flies
+        its keyframed slots at (its leader's: passed on down a chain); None before."""
+        if self.cfg.role == "leader":
+            return getattr(self.planner, "plan_t", None)
+        return self.planner.slot_time(self.t)
 
     def on_bus_command(self, t: float, command: str, seq: int = 0) -> None:
         """Fleet command: "land_all", "hold_all" or "resume"."""
@@ -1079,5 +1101,5 @@ class GroundStation:
                 "phase": self.phase, "mode": self.mode, "armed": self.armed,
                 "pos": self.own.pos, "yaw": self.own.yaw, "failsafe": self.failsafe,
                 "vision_sent": self.vision_sent, "setpoints_sent": self.setpoints_sent,
-                "latency_ms": self.last_latency * 1e3,
+                "latency_ms": self.last_latency * 1e3, "plan_t": self.plan_time(),
                 "failsafes": [f"{t:.2f} {cause}: {action}" for t, cause, action in self.failsafes]}
