@@ -122,15 +122,15 @@ def test_plan_time_on_the_wire_round_trips_and_is_optional():
     assert decode(Kind.STATE, json.dumps(d)).plan_t is None
 
 
-@pytest.mark.parametrize("pt, reason", [("3.0", "bad_field"), (True, "bad_field"), (-1.0, "bad_field"),
-                                        ([1.0], "bad_field"), (1e999, "nan")])
+@pytest.mark.parametrize("pt, reason", [('"3.0"', "bad_field"), ("true", "bad_field"),
+                                        ("-1.0", "bad_field"), ("[1.0]", "bad_field"),
+                                        ("1e999", "nan")])
 def test_a_bad_plan_time_on_the_wire_is_refused(pt, reason):
     """(c) the receiving bus refuses the state (counted and logged once, see
     Bus._drop), the consumer never sees an exception."""
-    d = json.loads(encode(leader_state(12.0, plan_t=1.0), 12.0))
-    d["pt"] = pt
+    text = encode(leader_state(12.0, plan_t=1.0), 12.0).decode().replace('"pt":1.0', f'"pt":{pt}')
     with pytest.raises(PayloadError) as e:
-        decode(Kind.STATE, json.dumps(d).encode(), vehicle="lead")
+        decode(Kind.STATE, text.encode(), vehicle="lead")
     assert e.value.reason == reason and "pt" in e.value.detail
 
 
@@ -204,11 +204,14 @@ def test_a_fleet_hold_mid_transition_keeps_the_slots_in_step_with_the_leaders_pl
     the resume each follower's slot is the slot at the leader's plan time.
 
     Measured (ideal world, seed 0): the slot error (follower_slot at the follower's
-    slot time against follower_slot at the leader's plan time) is 0 to float precision
-    once the leader's first state after the resume arrives; in the 0.1 s (one state
-    period) after the hold starts and after the resume it is at most ~3 cm (the slot
-    moves at up to 0.31 m/s). The old clock (its own, from the leader's first mission
-    state) would be 5 s ahead after the hold: up to ~0.5 m off the leader's plan."""
+    slot time against follower_slot at the leader's plan time) is 0.0000 cm during
+    the hold and after the resume, but for the follower's first step after each (the
+    leader's next state came 19 ms later): 0.56 cm. That edge lasts until the
+    leader's next state, at most one state period (0.1 s, up to 3 cm at the slots'
+    0.31 m/s). The old clock (the follower's own, from the leader's first mission
+    state) is 5 s ahead after the hold: 67 cm off the leader's plan at worst. The
+    followers' true positions, from 3 s after the resume, are within 5.5 cm (2.3 cm
+    rms) of their slot at the leader's plan time."""
     from mavform.sim.cosim import CoSim
     from mavform.sim.demo import DemoOptions, build
 
