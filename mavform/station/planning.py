@@ -16,7 +16,9 @@ in. NED world frame, SI units, radians.
   consistent outliers), predicts it to the setpoint time plus a known latency, and
   feeds the leader's velocity and acceleration forward. A leader unseen for longer
   than a timeout makes it hold its own place (``leader_lost``); it rejoins the slot at
-  a bounded speed when the leader comes back.
+  a bounded speed when the leader comes back. Keyframed slots run on one clock, the
+  leader's plan time (its mission time, paused while it holds), which the station
+  hands over from the leader's bus state (:meth:`FollowerPlanner.sync_slots`).
 * :func:`follower_slot` is the one definition of a follower's slot: the leader's
   position plus the offset, in the world frame or in the leader's heading frame.
 * :class:`SeparationFilter` keeps a setpoint out of a sphere around every other body.
@@ -99,8 +101,9 @@ def follower_slot(leader_pos, offset, frame: str = "world", leader_yaw=0.0, t=No
         The leader's heading (rad, NED: 0 north, pi/2 east); used with
         ``frame="heading"`` only.
     t : float, or (K,) array, optional
-        Keyframed slots: the time (s since the leader's mission start); None: before
-        the mission (the first keyframe's offset).
+        Keyframed slots: the leader's plan time (s since its mission start, paused
+        while it holds: :meth:`FollowerPlanner.slot_time`); None: before the mission
+        (the first keyframe's offset).
 
     Returns
     -------
@@ -1748,8 +1751,9 @@ def _paths_check(t: np.ndarray, paths: list[tuple[str, np.ndarray]], vol: Box, f
 
 #: Tracking lag (s) the fleet preflight gives a leader behind its reference, and each
 #: follower behind the vehicle it follows (its filter and loop, ~0.06-0.1 s measured in
-#: the demo's ideal world, plus up to one bus state period, 0.1 s, before it learns
-#: that its leader's mission started: the clock of keyframed slots).
+#: the demo's ideal world, plus up to one bus state period, 0.1 s, by which the clock of
+#: keyframed slots, the leader's plan time in its bus state, can be late: at the
+#: mission's start, and at the start and end of a hold).
 LEADER_LAG = 0.1
 FOLLOWER_LAG = 0.2
 
@@ -1761,8 +1765,8 @@ def preflight_fleet(fleet: Fleet, plan: Plan | None = None, dt: float = 0.02, li
 
     Each leader flies its plan (``plan`` overrides every leader's) from its start; each
     follower's path is the path of the vehicle it follows plus its slot
-    (:func:`follower_slot`: a fixed offset, or keyframed slots at the time since the
-    leader's mission start), sampled every ``dt`` over the whole flight. Every path is
+    (:func:`follower_slot`: a fixed offset, or keyframed slots at the leader's plan time,
+    the ``t`` of :meth:`WaypointPlanner.sample`; a chain's at its root's), sampled every ``dt`` over the whole flight. Every path is
     checked against the fleet's capture volume and geofence, and every pair of
     vehicles against the fleet's ``min_distance``, both on their references and with
     each vehicle's tracking lag (``lag``: a leader's behind its reference, and each

@@ -83,8 +83,9 @@ trajectory, and the plan ends where the trajectory ends. A plan spec ending in
     offset = [-1.0, 0.0, 0.0]   # NED m from that vehicle
     offset_frame = "world"      # or "heading": rotates with the followed vehicle's yaw
     # or, instead of offset, keyframed slots (examples/fleet-v-to-line.toml):
-    # slots = [[0.0, -1.0, 0.0, 0.0], [5.0, 0.0, 1.0, 0.0]]  # [t s since the leader's
-    #                             # mission start, dx, dy, dz m], smoothly interpolated
+    # slots = [[0.0, -1.0, 0.0, 0.0], [5.0, 0.0, 1.0, 0.0]]  # [t s of the leader's
+    #                             # plan time (since its mission start, paused while
+    #                             # it holds), dx, dy, dz m], smoothly interpolated
 
 Angles are degrees in the files and radians in the loaded objects. Built-in plans
 (:data:`BUILTIN_PLANS`: ``hover`` and ``box``, the definitions of ``PAPER.md``) are
@@ -720,7 +721,8 @@ OFFSET_FRAMES = ("world", "heading")
 
 class Slots:
     """A follower's keyframed slot: offsets ``(dx, dy, dz)`` (m, in the follower's
-    offset frame) at times ``t`` (s since the leader's mission start), strictly
+    offset frame) at times ``t`` (s of the leader's plan time: since its mission
+    start, paused while it holds; its bus state carries it to the follower), strictly
     increasing; between two keyframes the offset moves as a smootherstep (continuous
     to the acceleration: at rest at every keyframe), before the first and after the
     last it stays there.
