@@ -198,7 +198,7 @@ def test_a_station_refuses_a_malformed_plan_time_with_a_log_line(bad):
 # ----------------------------------------------------------------- a fleet hold in flight
 
 
-def test_a_fleet_hold_mid_transition_keeps_the_slots_in_step_with_the_leaders_plan():
+def test_a_fleet_hold_mid_transition_keeps_the_slots_in_step_with_the_leaders_plan(tmp_path):
     """(a) fleet-v-to-line in the fast co-simulation: a fleet hold_all 6.5 s into the
     leader's plan (half way from the V into the line), 5 s long, then resume. After
     the resume each follower's slot is the slot at the leader's plan time.
@@ -211,84 +211,78 @@ def test_a_fleet_hold_mid_transition_keeps_the_slots_in_step_with_the_leaders_pl
     0.31 m/s). The old clock (the follower's own, from the leader's first mission
     state) is 5 s ahead after the hold: 67 cm off the leader's plan at worst. The
     followers' true positions, from 3 s after the resume, are within 5.5 cm (2.3 cm
-    rms) of their slot at the leader's plan time."""
-    from mavform.sim.cosim import CoSim
-    from mavform.sim.demo import DemoOptions, build
+    rms) of their slot at the leader's plan time, and the flight log's analysis
+    (the slots at the leader's logged plan_t) gives the wings' formation RMS
+    2.8 / 3.0 cm over the whole mission (2.6 cm for both without a hold); at the
+    time since the leader's mission start, as it was, it would give 29 cm."""
+    from mavform.sim.demo import DemoOptions, run_demo
 
     fleet = load_fleet(V_LINE)
-    _, world, cfgs = build(DemoOptions(fleet=str(V_LINE), profile="ideal", plots=False))
-    sim = CoSim(world, cfgs, commander_period=0.2)
-    lead = sim.stations[sim.station_index("lead")]
-    wings = [sim.stations[sim.station_index(n)] for n in ("left", "right")]
-    slots = {gs.cfg.name: fleet.vehicle(gs.cfg.name).slots for gs in wings}
     HOLD_AT, HOLD_FOR = 6.5, 5.0
-    m = {"t0": None, "hold": None, "resume": None, "first": {}, "err": [], "old": [], "pos": []}
+    m = {"hold": None, "resume": None, "first": {}, "err": [], "old": [], "pos": [],
+         "held_pt": set()}
 
-    def leader_plan_time(t):
-        p = lead.planner
-        return t - p.t0 if lead.phase == "mission" else p.plan_t
+    def observe(sim):
+        lead = sim.stations[sim.station_index("lead")]
+        wings = [sim.stations[sim.station_index(n)] for n in ("left", "right")]
+        m["stations"] = [lead, *wings]
 
-    def hook(t):
-        if lead.phase == "mission" and m["t0"] is None:
-            m["t0"] = t
-        if m["t0"] is None:
-            return
-        for gs in wings:
-            st = gs.bus_states.get("lead")
-            if st is not None and st.phase == "mission":
-                m["first"].setdefault(gs.cfg.name, t)
-        if m["hold"] is None and lead.phase == "mission" and t - lead.planner.t0 >= HOLD_AT:
-            m["hold"] = t
-            assert sim.fleet_command("hold_all", "test")
-        elif m["hold"] is not None and m["resume"] is None and t >= m["hold"] + HOLD_FOR:
-            m["resume"] = t
-            assert sim.fleet_command("resume", "test")
-        if lead.phase not in ("mission", "hold") or int(round(t * 1000)) % 20:
-            return
-        tl = leader_plan_time(t)
-        for gs in wings:
-            s, fr = slots[gs.cfg.name], gs.cfg.offset_frame
-            ts = gs.planner.slot_time(t)
-            if ts is None or gs.phase not in ("mission", "hold"):
-                continue
-            want = follower_slot(lead.own.pos, s, fr, lead.own.yaw, t=tl)
-            err = math.dist(follower_slot(lead.own.pos, s, fr, lead.own.yaw, t=ts), want)
-            old = math.dist(follower_slot(lead.own.pos, s, fr, lead.own.yaw,
-                                          t=t - m["first"][gs.cfg.name]), want)
-            m["err"].append((t, gs.cfg.name, err))
-            m["old"].append((t, old))
-            if gs.phase == "mission" and lead.phase == "mission":
-                m["pos"].append((t, math.dist(gs.truth(), follower_slot(
-                    lead.truth(), s, fr, lead.own.yaw, t=tl))))
+        def leader_plan_time(t):
+            p = lead.planner
+            return t - p.t0 if lead.phase == "mission" else p.plan_t
 
-    stop = {}
+        def hook(t):
+            if lead.phase not in ("mission", "hold"):
+                return
+            for gs in wings:
+                st = gs.bus_states.get("lead")
+                if st is not None and st.phase == "mission":
+                    m["first"].setdefault(gs.cfg.name, t)
+            if m["hold"] is None and lead.phase == "mission" and t - lead.planner.t0 >= HOLD_AT:
+                m["hold"] = t
+                assert sim.fleet_command("hold_all", "test")
+            elif m["hold"] is not None and m["resume"] is None and t >= m["hold"] + HOLD_FOR:
+                m["resume"] = t
+                assert sim.fleet_command("resume", "test")
+            if int(round(t * 1000)) % 20:
+                return
+            tl = leader_plan_time(t)
+            if lead.phase == "hold":
+                m["held_pt"].add(lead.plan_time())
+            for gs in wings:
+                ts = gs.planner.slot_time(t)
+                if ts is None or gs.phase not in ("mission", "hold"):
+                    continue
+                s, fr = fleet.vehicle(gs.cfg.name).slots, gs.cfg.offset_frame
+                at = lambda tau: follower_slot(lead.own.pos, s, fr, lead.own.yaw, t=tau)  # noqa: E731
+                m["err"].append((t, math.dist(at(ts), at(tl))))
+                m["old"].append(math.dist(at(t - m["first"][gs.cfg.name]), at(tl)))
+                if gs.phase == "mission" and lead.phase == "mission":
+                    m["pos"].append((t, math.dist(gs.truth(), follower_slot(
+                        lead.truth(), s, fr, lead.own.yaw, t=tl))))
+        return hook
 
-    def run_hook(t):
-        hook(t)
-        if m["resume"] is not None and t > m["resume"] + 9.0:
-            stop["now"] = True
-
-    step = 0.5
-    t_end = 0.0
-    while not stop and t_end < 60.0:
-        sim.run(step, hooks=run_hook, stop_when_done=False)
-        t_end += step
+    res = run_demo(DemoOptions(fleet=str(V_LINE), profile="ideal", out=str(tmp_path),
+                               plots=False, workers=1), observe=observe)
     assert m["hold"] is not None and m["resume"] is not None, m
-    assert not sim.station_errors and not world.crashes
-    assert all(gs.phase == "mission" for gs in [lead, *wings]), [gs.phase for gs in [lead, *wings]]
-    err = np.array([(t, e) for t, _, e in m["err"]])
+    assert res["all_landed"] and res["collisions"] == 0 and not res["station_errors"]
+    assert len(m["held_pt"]) == 1                           # the leader's plan time paused
+    err = np.array(m["err"])
     settled = err[:, 0] >= m["resume"] + 0.1 + 0.02       # the leader's first state after it
     during = (err[:, 0] >= m["hold"] + 0.12) & (err[:, 0] < m["resume"])
     print(f"slot error: after the resume {err[settled, 1].max() * 100:.4f} cm, during the "
           f"hold {err[during, 1].max() * 100:.4f} cm, worst anywhere {err[:, 1].max() * 100:.2f} cm; "
-          f"the old clock's worst {max(o for _, o in m['old']) * 100:.1f} cm")
+          f"the old clock's worst {max(m['old']) * 100:.1f} cm")
     assert err[settled, 1].max() < 0.01                      # < 1 cm: in step
     assert err[during, 1].max() < 0.01                       # the slot held with the plan
     assert err[:, 1].max() < 0.05                            # one state period at the edges
-    assert max(o for _, o in m["old"]) > 0.3                 # the defect this measures
+    assert max(m["old"]) > 0.3                               # the defect this measures
     pos = np.array([e for t, e in m["pos"] if t > m["resume"] + 3.0])
     print(f"followers from their slot at the leader's plan time, from 3 s after the "
           f"resume: worst {pos.max() * 100:.1f} cm, rms {np.sqrt(np.mean(pos ** 2)) * 100:.1f} cm")
     assert len(pos) > 100 and pos.max() < 0.1
-    # Each follower republishes the plan time it flies (a chain's next follower's clock).
-    assert wings[0].plan_time() == pytest.approx(leader_plan_time(world.t), abs=0.11)
+    # The flight log's analysis takes the slots at the leader's logged plan time.
+    per = json.loads((tmp_path / "results.json").read_text())["per_vehicle"]
+    rms = {n: per[n]["formation"]["rms_m"] for n in ("left", "right")}
+    print(f"formation RMS from the log: {rms}")
+    assert max(rms.values()) < 0.04

@@ -39,6 +39,7 @@ class Series:
     meta: dict = field(default_factory=dict)
     mocap_t: np.ndarray | None = None   # (K,) capture time of the last MOCAP frame used (s)
     own_ok: np.ndarray | None = None    # (K,) 1 when the own body was tracked, 0 lost, NaN unknown
+    plan_t: np.ndarray | None = None    # (K,) the fleet's plan time (s), NaN unknown
 
     @property
     def flying(self) -> np.ndarray:
@@ -63,7 +64,7 @@ def series_from_log(vl: VehicleLog) -> Series:
                   yaw=d.get("own_yaw", np.full(len(vl), np.nan)), phase=vl.text.get("phase", []),
                   latency=d.get("mocap_lat", np.full(len(vl), np.nan)), meta=vl.meta,
                   mocap_t=d.get("mocap_t", np.full(len(vl), np.nan)),
-                  own_ok=d.get("own_ok", np.full(len(vl), np.nan)))
+                  own_ok=d.get("own_ok", np.full(len(vl), np.nan)), plan_t=d.get("plan_t"))
 
 
 def _on_grid(src: Series, t: np.ndarray) -> np.ndarray:
@@ -83,16 +84,22 @@ def _on_grid(src: Series, t: np.ndarray) -> np.ndarray:
 def _slot(meta: dict, lead: Series, lp: np.ndarray, lyaw: np.ndarray,
           t: np.ndarray) -> np.ndarray:
     """A follower's slot (K, 3) at times ``t``: its leader's positions ``lp`` plus its
-    offset, or its keyframed slots (``meta["slots"]``) at the time since the leader's
-    mission started (its first ``mission`` phase in the log)."""
+    offset, or its keyframed slots (``meta["slots"]``) at the leader's plan time (its
+    ``plan_t`` column, paused while it held; a log without one: the time since its
+    first ``mission`` phase in the log)."""
     off = meta.get("offset", (-1, 0, 0))
     ts = None
     if meta.get("slots"):
         from mavform.station.plans import Slots
 
         off = Slots(meta["slots"])
+        pt = lead.plan_t
+        ok = np.isfinite(pt) if pt is not None else np.zeros(len(lead.t), bool)
         started = [tt for tt, ph in zip(lead.t, lead.phase) if ph == "mission"]
-        ts = t - started[0] if started else np.full(len(t), -1.0)
+        if ok.any():
+            ts = np.interp(t, lead.t[ok], pt[ok], left=-1.0)
+        else:
+            ts = t - started[0] if started else np.full(len(t), -1.0)
     return follower_slot(lp, off, meta.get("offset_frame", "world"), lyaw, t=ts)
 
 

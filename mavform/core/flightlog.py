@@ -21,6 +21,8 @@ des_x..z        desired point from the planner, before safety filters
 sp_x..sp_yaw    the setpoint sent (position, velocity, acceleration, yaw)
 tel_x..tel_vz   LOCAL_POSITION_NED from the vehicle
 true_x..z       true position (simulator only)
+plan_t          the fleet's plan time (s): a leader's mission time (paused while it
+                holds), a follower's the time it flies its keyframed slots at
 =============== ============================================================
 """
 
@@ -54,6 +56,7 @@ COLUMNS = (
     "sp_x", "sp_y", "sp_z", "sp_vx", "sp_vy", "sp_vz", "sp_ax", "sp_ay", "sp_az", "sp_yaw",
     "tel_x", "tel_y", "tel_z", "tel_vx", "tel_vy", "tel_vz",
     "true_x", "true_y", "true_z",
+    "plan_t",
 )
 TEXT_COLUMNS = ("phase", "mode")
 EVENT_COLUMNS = ("t", "kind", "text")

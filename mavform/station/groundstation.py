@@ -1073,6 +1073,7 @@ class GroundStation:
                "own_ok": self.own.fresh(t, self.cfg.mocap_timeout)}
         row.update(zip(("own_x", "own_y", "own_z"), self.own.pos))
         row["own_yaw"] = self.own.yaw
+        row["plan_t"] = self.plan_time()
         other = self.others.get(self.cfg.leader_body) if self.cfg.role == "follower" else None
         if other is None and self.others:
             other = next(iter(self.others.values()))
