@@ -195,6 +195,22 @@ def test_a_station_refuses_a_malformed_plan_time_with_a_log_line(bad):
     assert gs.planner.slot_time(100.3) == pytest.approx(5.3)
 
 
+def test_a_chain_passes_the_plan_time_on():
+    """B follows the leader at a fixed offset, C follows B with keyframed slots (at
+    the root's plan time, as preflight_fleet checks them): B's state carries the
+    plan time it has from the leader, extrapolated to its own state's time."""
+    cfg = StationConfig(name="B", role="follower", sysid=2, own_body=2, other_bodies=(1, 3),
+                        leader_body=1, leader_name="lead", offset=(-1.0, 0.0, 0.0))
+    b = GroundStation(cfg, mav=None)
+    b.on_bus_state(leader_state(100.0, plan_t=4.0))
+    b.t = 100.05
+    assert b.state_summary()["plan_t"] == pytest.approx(4.05)
+    c = follower_station()
+    c.cfg.leader_name = "B"
+    c.on_bus_state(VehicleState("B", 2, b.t, LEAD, phase="mission", plan_t=b.plan_time()))
+    assert c.planner.slot_time(100.1) == pytest.approx(4.1)
+
+
 # ----------------------------------------------------------------- a fleet hold in flight
 
 
