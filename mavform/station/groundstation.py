@@ -581,7 +581,8 @@ class GroundStation:
                 self.planner.start_slots(self.t)
             return
         try:
-            self.planner.sync_slots(state.t, pt, running=state.phase == "mission")
+            self.planner.sync_slots(getattr(state, "t", math.nan), pt,
+                                    running=getattr(state, "phase", "") == "mission")
             self._plan_t_refused = False
         except (TypeError, ValueError) as exc:
             if not self._plan_t_refused:      # once, until a good one comes
