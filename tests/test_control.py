@@ -237,3 +237,26 @@ def test_commands_always_integers_in_range(x, pos, yaw):
     c = LQRController(design_gains(P))
     mu = c.step(x, Reference(pos=pos, yaw=yaw))
     assert all(isinstance(m, int) and 0 <= m <= 200 for m in mu)
+
+
+def test_a_steady_acceleration_holds_height_and_its_jerk_sets_the_body_rates(gains):
+    """At the trim of a steady horizontal acceleration the vertical force is the weight
+    (the trim thrust m |g - a| is not divided by the tilt a second time: that climbed
+    in every turn), and the jerk's body rates are the rates the controller expects:
+    flying them takes no correcting torque."""
+    c = LQRController(gains)
+    a, j = 1.5, 0.8                                   # m/s^2 north, m/s^3 north
+    pitch = math.atan2(-a, P.g)
+    x = [*HOVER, 0.0, pitch, 0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0]
+    ref = Reference(pos=HOVER, vel=(0.3, 0.0, 0.0), acc=(a, 0.0, 0.0))
+    u = c.control(x, ref)
+    assert u[3] * math.cos(pitch) == pytest.approx(P.m * P.g, rel=1e-9)
+    assert u[:3] == pytest.approx([0.0, 0.0, 0.0], abs=1e-12)
+    # d/dt atan2(-a, g) = -j g / (a^2 + g^2): the pitch rate (body y) of the trim.
+    w2 = -j * P.g / (a * a + P.g * P.g)
+    ref.jerk = (j, 0.0, 0.0)
+    x[10] = w2
+    assert c.control(x, ref)[:3] == pytest.approx([0.0, 0.0, 0.0], abs=1e-12)
+    x[10] = 0.0                                       # not turning yet: torque to pitch
+    t2 = c.control(x, ref)[1]
+    assert t2 == pytest.approx(-gains.K[1, 10] * (0.0 - w2), rel=1e-9) and t2 < 0.0

@@ -80,3 +80,58 @@ def test_lqr_flies_a_shaped_5m_jump_with_180_yaw():
         worst_tilt = max(worst_tilt, abs(q.state[4]), abs(q.state[5]))
     assert np.abs(np.array(q.state[:3]) - [5, 0, -1.5]).max() < 0.01
     assert worst_tilt < math.radians(35)
+
+
+def test_a_station_rate_stream_passes_on_time():
+    """A ground station shapes at its own 50 Hz (set the target, then step 20 ms):
+    a consistent trajectory comes out at the station's time, not one cycle early or
+    late (the target is taken at the start of the step, where the state is)."""
+    s = ReferenceShaper()
+    w = 0.8
+    s.reset((1.0, 0.0, -1.0), (0.0, w, 0.0))
+    errs = []
+    for k in range(1, 500):
+        t = k * 0.02
+        c, sn = math.cos(w * t), math.sin(w * t)
+        s.set_target(t, (c, sn, -1.0), (-w * sn, w * c, 0.0), (-w * w * c, -w * w * sn, 0.0),
+                     0.0, None)
+        r = s.step(t, 0.02)
+        errs.append(math.hypot(r.pos[0] - c, r.pos[1] - sn))
+    # Measured 0.38 mm at 0.8 m/s; with the target taken at the step's end it was
+    # 16 mm: the reference one cycle (v dt) ahead.
+    assert max(errs[50:]) < 1e-3, max(errs[50:])
+
+
+def test_the_jerk_of_a_smooth_stream_is_fed_forward_and_noise_is_not():
+    """MAVLink setpoints carry no jerk: the shaper takes it from the acceleration
+    stream, limited (minmod over the last differences) so that a smooth trajectory's
+    jerk passes and a filtered estimate's white acceleration noise does not."""
+    w = 1.0
+    s = ReferenceShaper()
+    s.reset((1.0, 0.0, -1.0), (0.0, w, 0.0))
+    err, jerks = [], []
+    for k in range(1, 800):
+        t = k * 0.02
+        c, sn = math.cos(w * t), math.sin(w * t)
+        s.set_target(t, (c, sn, -1.0), (-w * sn, w * c, 0.0), (-w * w * c, -w * w * sn, 0.0),
+                     0.0, None)
+        r = s.step(t, 0.02)
+        if k > 10:
+            true = np.array([w ** 3 * sn, -w ** 3 * c, 0.0])
+            err.append(np.linalg.norm(np.array(r.jerk) - true))
+            jerks.append(np.linalg.norm(true))
+    # The limiter takes the smallest of the last five differences: up to four periods
+    # (0.08 s) of lag where the jerk grows, 8 % of it on a 1 rad/s curve.
+    assert np.median(err) < 0.08 * np.median(jerks) and np.percentile(err, 90) < 0.1
+    rng = np.random.default_rng(1)
+    s = ReferenceShaper()
+    s.reset((0.0, 0.0, -1.0))
+    noisy = []
+    for k in range(1, 3000):
+        t = k * 0.02
+        s.set_target(t, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0), tuple(rng.normal(0.0, 0.07, 3)),
+                     0.0, None)
+        noisy.append(np.array(s.step(t, 0.02).jerk))
+    raw = 0.07 * math.sqrt(2) / 0.02                     # 4.9 m/s^3: the plain difference
+    rms = float(np.sqrt(np.mean(np.square(noisy))))
+    assert rms < 0.1 * raw, rms

@@ -38,11 +38,13 @@ def test_figure8_at_1_mps_flies_round_without_stopping(tmp_path):
     s = run_demo(DemoOptions(plan=str(EXAMPLES / "figure8.toml"), profile="ideal",
                              out=str(tmp_path), plots=False))
     assert s["all_landed"] and s["collisions"] == 0
-    # Measured (ideal, seed 0): leader 0.032 m, follower 0.043 m, least speed ratio 0.63.
-    # The targets (1.5 cm, 3 cm) are not met yet: see the note.
-    assert s["leader_rms_m"] <= 0.04
-    assert s["follower_rms_m"] <= 0.05
-    assert s["leader_speed_ratio_min"] >= 0.5
+    # Measured (ideal, seed 0): leader 0.0042 m, follower 0.031 m, least speed ratio
+    # 0.97 (before the jerk feed-forward and the shaper's timing: 0.032 m, 0.043 m,
+    # 0.63). The leader target is 1.5 cm; its follower target, 3 cm, is not
+    # met: the follower's estimate of its leader is too noisy to give it a jerk.
+    assert s["leader_rms_m"] <= 0.015
+    assert s["follower_rms_m"] <= 0.035
+    assert s["leader_speed_ratio_min"] >= 0.9
     t, des, true = _mission_des(tmp_path)
     traj = load_plan(str(EXAMPLES / "figure8.toml")).trajectory
     ts = np.linspace(0.0, traj.duration, 2001)

@@ -290,24 +290,26 @@ class IntegralConfig:
 
 
 class Reference:
-    """What the controller tracks: NED position (m), velocity (m/s) and acceleration
-    (m/s^2) feed-forward, yaw (rad) and yaw rate (rad/s)."""
+    """What the controller tracks: NED position (m), velocity (m/s), acceleration
+    (m/s^2) and jerk (m/s^3) feed-forward, yaw (rad) and yaw rate (rad/s)."""
 
-    __slots__ = ("pos", "vel", "acc", "yaw", "yaw_rate")
+    __slots__ = ("pos", "vel", "acc", "yaw", "yaw_rate", "jerk")
+    _VECTORS = ("pos", "vel", "acc", "jerk")
 
     def __init__(self, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), acc=(0.0, 0.0, 0.0),
-                 yaw=0.0, yaw_rate=0.0):
+                 yaw=0.0, yaw_rate=0.0, jerk=(0.0, 0.0, 0.0)):
         self.pos = (float(pos[0]), float(pos[1]), float(pos[2]))
         self.vel = (float(vel[0]), float(vel[1]), float(vel[2]))
         self.acc = (float(acc[0]), float(acc[1]), float(acc[2]))
         self.yaw = float(yaw)
         self.yaw_rate = float(yaw_rate)
+        self.jerk = (float(jerk[0]), float(jerk[1]), float(jerk[2]))
 
     def check(self) -> None:
         """Raise ValueError naming the first non-finite field."""
         for name in self.__slots__:
             v = getattr(self, name)
-            if not all(math.isfinite(x) for x in (v if name in ("pos", "vel", "acc") else (v,))):
+            if not all(math.isfinite(x) for x in (v if name in self._VECTORS else (v,))):
                 raise ValueError(f"reference.{name} must be finite, got {v}")
 
     def __repr__(self) -> str:
@@ -398,7 +400,8 @@ class LQRController(jit.Row):
             bad = [i for i, v in enumerate(x) if not math.isfinite(v)]
             raise ValueError(f"estimate.{STATE_NAMES[bad[0]] if bad else '?'} must be finite")
         ref.check()
-        return (self._arg, self._i, x, ref.pos, ref.vel, ref.acc, ref.yaw, ref.yaw_rate)
+        return (self._arg, self._i, x, ref.pos, ref.vel, ref.acc, ref.yaw, ref.yaw_rate,
+                ref.jerk)
 
     def control(self, x: Sequence[float], ref: Reference) -> list[float]:
         """Torques and thrust ``u = u_e - K x_c`` (before the mixer), list of 4."""

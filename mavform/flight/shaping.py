@@ -44,6 +44,7 @@ class ShapingLimits:
     tilt_max: float = math.radians(35.0)  # rad
     yaw_rate: float = math.radians(60.0)  # rad/s
     gain: float = 1.5         # 1/s: linear region of the approach law
+    jerk: float = flight.JERK_MAX  # m/s^3: bound of the jerk fed forward
 
     @classmethod
     def from_params(cls, params) -> "ShapingLimits":
@@ -59,7 +60,7 @@ class ShapingLimits:
 #: :class:`ShapingLimits` field -> :data:`mavform.flight.stages.SHAPER` field.
 _LIMITS = {"vel_xy": "vel_xy", "vel_up": "vel_up", "vel_down": "vel_dn", "acc_xy": "acc_xy",
            "acc_up": "acc_up", "acc_down": "acc_dn", "tilt_max": "tilt_max",
-           "yaw_rate": "yaw_rate_max", "gain": "gain"}
+           "yaw_rate": "yaw_rate_max", "gain": "gain", "jerk": "jerk_max"}
 
 
 #: The limits a ground station shapes its setpoints with (``StationConfig.shaping``):
@@ -88,7 +89,7 @@ class ReferenceShaper(jit.Row):
         self.limits = limits or ShapingLimits()
         jit.call(flight.shaper_reset, self._arg, self._i, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         self.ref = Reference()
-        self._refv = self._span("ref_pos", 11)       # ref_pos vel acc yaw yaw_rate
+        self._refv = self._span("ref_pos", 14)  # ref_pos vel acc yaw yaw_rate jerk
 
     @property
     def limits(self) -> ShapingLimits:
@@ -133,6 +134,7 @@ class ReferenceShaper(jit.Row):
         ref = self.ref
         ref.pos, ref.vel, ref.acc = (v[0], v[1], v[2]), (v[3], v[4], v[5]), (v[6], v[7], v[8])
         ref.yaw, ref.yaw_rate = v[9], v[10]
+        ref.jerk = (v[11], v[12], v[13])
         return ref
 
 

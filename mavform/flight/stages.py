@@ -25,16 +25,25 @@ JIT = ("fill", "copy1", "copy2", "limit_xy_z", "shaper_reset", "shaper_move_to",
        "lqr_control", "integrate", "spin_squared", "mixer_commands", "lqr_step", "rate_control")
 
 G = 9.81
+#: Jerk feed-forward (:func:`shaper_target`): the last JERK_N differences of the
+#: acceleration stream are taken, only between setpoints at most JERK_GAP s apart, and
+#: the jerk is bounded by ``jerk_max`` (default JERK_MAX, m/s^3).
+JERK_N = 5
+JERK_GAP = 0.1
+JERK_MAX = 10.0
 V3 = ("f8", 3)
 
 SHAPER = np.dtype([
     ("t_last", "f8"), ("p", V3), ("v", V3), ("a", V3), ("yaw", "f8"), ("yaw_rate", "f8"),
     ("sp_t", "f8"), ("has_sp_p", "i8"), ("sp_p", V3), ("sp_v", V3), ("sp_a", V3),
+    ("has_sp_a", "i8"), ("n_dj", "i8"), ("dj", "f8", (JERK_N - 1, 3)), ("sp_j", V3),
+    ("jerk_max", "f8"),
     ("has_sp_yaw", "i8"), ("sp_yaw", "f8"), ("sp_yaw_rate", "f8"),
     ("vel_xy", "f8"), ("vel_up", "f8"), ("vel_dn", "f8"), ("acc_xy", "f8"), ("acc_up", "f8"),
     ("acc_dn", "f8"), ("tilt_max", "f8"), ("yaw_rate_max", "f8"), ("gain", "f8"),
     ("period", "f8"),
     ("ref_pos", V3), ("ref_vel", V3), ("ref_acc", V3), ("ref_yaw", "f8"), ("ref_yaw_rate", "f8"),
+    ("ref_jerk", V3),
 ], align=True)
 
 CTRL = np.dtype([
@@ -110,7 +119,10 @@ def shaper_reset(S, i, px, py, pz, vx, vy, vz, yaw):
         s.sp_p[k] = s.p[k]
         s.sp_v[k] = 0.0
         s.sp_a[k] = 0.0
+        s.sp_j[k] = 0.0
+    s.n_dj = 0
     s.has_sp_p = 1
+    s.has_sp_a = 0
     s.yaw = yaw
     s.yaw_rate = 0.0
     s.has_sp_yaw = 1
@@ -141,8 +153,49 @@ def shaper_wants_climb(S, i, z, margin):
 def shaper_target(S, i, t, px, py, pz, vx, vy, vz, ax, ay, az, yaw, yaw_rate):
     """A new setpoint at ``t``: NaN position = velocity control; NaN velocity or
     acceleration components = no feed-forward; NaN yaw = keep the heading (or follow
-    ``yaw_rate``, NaN = 0)."""
+    ``yaw_rate``, NaN = 0).
+
+    A MAVLink setpoint has no jerk field, so the jerk fed forward (``sp_j``) comes
+    from the stream: per axis, the difference quotient of this setpoint's acceleration
+    and the last one's, limited by the last :data:`JERK_N` of them (minmod, the slope
+    limiter of numerical schemes: the smallest in magnitude if all share a sign, else
+    0), bounded by ``jerk_max``; 0 unless the setpoints carried accelerations and came
+    at most :data:`JERK_GAP` apart. A smooth trajectory's stream (a leader's plan)
+    passes with at most two periods of lag; a follower's filtered estimate of its
+    leader, whose acceleration noise would come out as ~6 m/s^3 of jerk noise at
+    50 Hz, mostly does not (differences of white noise change sign). Measured on the
+    figure-8 at 1 m/s (ideal): the leader's RMS error 2.3 cm without, 0.42 cm with;
+    a plain difference quotient passed the follower's noise to the motors (their lag
+    turns attitude jitter into lost thrust: 6 mm of sag in hover)."""
     s = S[i]
+    dtp = t - s.sp_t
+    has_a = ax == ax and ay == ay and az == az
+    if has_a and s.has_sp_a and 1e-4 < dtp <= JERK_GAP:
+        a = (ax, ay, az)
+        full = s.n_dj >= JERK_N - 1
+        for k in range(3):
+            d = (a[k] - s.sp_a[k]) / dtp
+            lo = d
+            for m in range(JERK_N - 1):
+                e = s.dj[m, k]
+                if not full or e * d <= 0.0:
+                    lo = 0.0
+                elif abs(e) < abs(lo):
+                    lo = e
+            s.sp_j[k] = lo
+            for m in range(JERK_N - 2, 0, -1):
+                s.dj[m, k] = s.dj[m - 1, k]
+            s.dj[0, k] = d
+        s.n_dj += 1
+        j0, j1, j2 = s.sp_j[0], s.sp_j[1], s.sp_j[2]
+        n = math.sqrt(j0 * j0 + j1 * j1 + j2 * j2)
+        if n > s.jerk_max:
+            k = s.jerk_max / n
+            s.sp_j[0], s.sp_j[1], s.sp_j[2] = j0 * k, j1 * k, j2 * k
+    else:
+        fill(s.sp_j, 0.0)
+        s.n_dj = 0
+    s.has_sp_a = 1 if has_a else 0
     s.sp_t = t
     if px != px or py != py or pz != pz:
         s.has_sp_p = 0
@@ -178,20 +231,25 @@ def shaper_step(S, i, t, dt):
     if last == last:
         dt = t - last
     s.t_last = t
-    h = t - dt - s.sp_t
-    if h < 0.0:
-        h = 0.0
+    h = t - dt - s.sp_t      # the target at the start of the step, where the state is
+    if h < -dt:
+        h = -dt
     elif h > 0.5:
         h = 0.5          # don't extrapolate a stale setpoint far
-    tv0 = s.sp_v[0] + s.sp_a[0] * h
-    tv1 = s.sp_v[1] + s.sp_a[1] * h
-    tv2 = s.sp_v[2] + s.sp_a[2] * h
-    w0, w1, w2 = tv0, tv1, tv2
+    hh = 0.5 * h * h
+    jh = h if h <= JERK_GAP else 0.0          # the jerk only across the stream's gaps
+    j0, j1, j2 = (s.sp_j[0], s.sp_j[1], s.sp_j[2]) if jh == h else (0.0, 0.0, 0.0)
+    ta0 = s.sp_a[0] + j0 * jh
+    ta1 = s.sp_a[1] + j1 * jh
+    ta2 = s.sp_a[2] + j2 * jh
+    w0 = s.sp_v[0] + s.sp_a[0] * h + j0 * hh
+    w1 = s.sp_v[1] + s.sp_a[1] * h + j1 * hh
+    w2 = s.sp_v[2] + s.sp_a[2] * h + j2 * hh
     if s.has_sp_p:
-        hh = 0.5 * h * h
-        ex = s.sp_p[0] + s.sp_v[0] * h + s.sp_a[0] * hh - s.p[0]
-        ey = s.sp_p[1] + s.sp_v[1] * h + s.sp_a[1] * hh - s.p[1]
-        ez = s.sp_p[2] + s.sp_v[2] * h + s.sp_a[2] * hh - s.p[2]
+        h3 = hh * h / 3.0
+        ex = s.sp_p[0] + s.sp_v[0] * h + s.sp_a[0] * hh + j0 * h3 - s.p[0]
+        ey = s.sp_p[1] + s.sp_v[1] * h + s.sp_a[1] * hh + j1 * h3 - s.p[1]
+        ez = s.sp_p[2] + s.sp_v[2] * h + s.sp_a[2] * hh + j2 * h3 - s.p[2]
         exy = math.sqrt(ex * ex + ey * ey)
         if exy > 1e-9:
             k = approach(exy, s.vel_xy, s.acc_xy * 0.7, s.gain) / exy
@@ -206,8 +264,8 @@ def shaper_step(S, i, t, dt):
     amax = G * math.tan(s.tilt_max)
     if s.acc_xy < amax:
         amax = s.acc_xy
-    a0, a1, a2 = limit_xy_z(s.sp_a[0] + kv * (w0 - s.v[0]), s.sp_a[1] + kv * (w1 - s.v[1]),
-                            s.sp_a[2] + kv * (w2 - s.v[2]), amax, s.acc_up, s.acc_dn)
+    a0, a1, a2 = limit_xy_z(ta0 + kv * (w0 - s.v[0]), ta1 + kv * (w1 - s.v[1]),
+                            ta2 + kv * (w2 - s.v[2]), amax, s.acc_up, s.acc_dn)
     hd = 0.5 * dt * dt
     acc = (a0, a1, a2)
     for k in range(3):
@@ -230,6 +288,7 @@ def shaper_step(S, i, t, dt):
         s.ref_pos[k] = s.p[k]
         s.ref_vel[k] = s.v[k]
         s.ref_acc[k] = s.a[k]
+    s.ref_jerk[0], s.ref_jerk[1], s.ref_jerk[2] = j0, j1, j2
     s.ref_yaw = s.yaw
     s.ref_yaw_rate = r
 
@@ -280,10 +339,15 @@ def integrate(C, i, ex, ey, ez):
         c.integ[k] = lim if v > lim else (-lim if v < -lim else v)
 
 
-def lqr_control(C, i, x, rp, rv, ra, ryaw, ryr):
+def lqr_control(C, i, x, rp, rv, ra, ryaw, ryr, rj):
     """``u = u_e - K x_c`` into ``u`` (torques N m, thrust N): errors in the heading
     frame, yaw error wrapped, attitude and thrust trim from the acceleration
-    feed-forward, thrust divided by the tilt. ``x`` is the 12-state estimate (Eq. 6)."""
+    feed-forward, body-rate references from the jerk (the derivative of that trim
+    attitude, mapped through the ZYX Euler-rate relation), thrust divided by the tilt.
+    ``x`` is the 12-state estimate (Eq. 6).
+
+    Without the rate references the LQR's rate damping (w1, w2 columns) brakes every
+    change of the trim attitude: on a curve at 1 m/s it was most of the leader's 2 cm."""
     c = C[i]
     g = c.g
     yaw = x[3]
@@ -295,11 +359,25 @@ def lqr_control(C, i, x, rp, rv, ra, ryaw, ryr):
     if gz < 0.2 * g:
         gz = 0.2 * g          # never ask for a downward thrust
     pitch_ff = math.atan2(-hax, gz)
-    roll_ff = math.atan2(hay, math.sqrt(hax * hax + gz * gz))
-    thrust_ff = c.m * math.sqrt(hax * hax + hay * hay + gz * gz)
+    rr = hax * hax + gz * gz
+    r = math.sqrt(rr)
+    roll_ff = math.atan2(hay, r)
+    thrust_ff = c.m * math.sqrt(rr + hay * hay)
+    # d/dt of the heading-frame acceleration (the frame turns at the yaw rate) and of
+    # the trim angles.
+    hjx = cy * rj[0] + sy * rj[1] + ryr * hay
+    hjy = -sy * rj[0] + cy * rj[1] - ryr * hax
+    gzd = 0.0 if gz == 0.2 * g else -rj[2]
+    pitch_d = (hax * gzd - hjx * gz) / rr
+    roll_d = (hjy * r - hay * (hax * hjx + gz * gzd) / r) / (rr + hay * hay)
+    sp_, cp_ = math.sin(pitch_ff), math.cos(pitch_ff)
+    sr_, cr_ = math.sin(roll_ff), math.cos(roll_ff)
+    w1 = roll_d - sp_ * ryr
+    w2 = cr_ * pitch_d + sr_ * cp_ * ryr
+    w3 = -sr_ * pitch_d + cr_ * cp_ * ryr
     xc = (cy * ex + sy * ey, -sy * ex + cy * ey, ez, rotations.wrap_pi(yaw - ryaw),
           x[4] - pitch_ff, x[5] - roll_ff, cy * evx + sy * evy, -sy * evx + cy * evy, evz,
-          x[9], x[10], x[11] - ryr, 0.0, 0.0, 0.0)
+          x[9] - w1, x[10] - w2, x[11] - w3, 0.0, 0.0, 0.0)
     n = 12
     if c.has_int:
         integrate(C, i, ex, ey, ez)
@@ -313,12 +391,17 @@ def lqr_control(C, i, x, rp, rv, ra, ryaw, ryr):
             if k != 0.0:
                 acc += k * xc[j]
         c.u[r] = -acc
-    c.u[3] += thrust_ff
     if c.tilt_comp:
+        # The vertical force m (g - a_z) + u_z, whatever the actual tilt: the thrust
+        # along the body axis divided by cos(roll) cos(pitch). (The trim m |g - a| is
+        # already that division at the feed-forward's own tilt: adding it and then
+        # dividing again would climb in every turn.)
         ct = math.cos(x[4]) * math.cos(x[5])
         if ct < 0.5:
             ct = 0.5
-        c.u[3] /= ct
+        c.u[3] = (c.u[3] + c.m * gz) / ct
+    else:
+        c.u[3] += thrust_ff
 
 
 def spin_squared(C, i, t1, t2, t3, T):
@@ -403,9 +486,9 @@ def mixer_commands(C, i, t1, t2, t3, T):
             c.mu[m] = mu
 
 
-def lqr_step(C, i, x, rp, rv, ra, ryaw, ryr):
+def lqr_step(C, i, x, rp, rv, ra, ryaw, ryr, rj):
     """One control step: LQR, then the mixer; motor commands in ``mu``."""
-    lqr_control(C, i, x, rp, rv, ra, ryaw, ryr)
+    lqr_control(C, i, x, rp, rv, ra, ryaw, ryr, rj)
     c = C[i]
     mixer_commands(C, i, c.u[0], c.u[1], c.u[2], c.u[3])
     sat = c.mix_sat
@@ -440,8 +523,8 @@ def warm_up():
     x = (0.0,) * 12
     z = (0.0, 0.0, 0.0)
     ctrl_reset(kc, 0)
-    lqr_control(kc, 0, x, z, z, z, 0.0, 0.0)
-    lqr_step(kc, 0, x, z, z, z, 0.0, 0.0)
+    lqr_control(kc, 0, x, z, z, z, 0.0, 0.0, z)
+    lqr_step(kc, 0, x, z, z, z, 0.0, 0.0, z)
     mixer_commands(kc, 0, 0.0, 0.0, 0.0, 1.0)
     spin_squared(kc, 0, 0.0, 0.0, 0.0, 1.0)
     rate_control(kc, 0, x, 0.0, 0.0, 0.0, 0.5)

@@ -247,7 +247,7 @@ class Vehicle:
         """The reference the controller flew last."""
         c = self._c
         return Reference(c["ref_pos"].tolist(), c["ref_vel"].tolist(), c["ref_acc"].tolist(),
-                         float(c["ref_yaw"]), float(c["ref_yaw_rate"]))
+                         float(c["ref_yaw"]), float(c["ref_yaw_rate"]), c["ref_jerk"].tolist())
 
     def _configure_ctrl(self) -> None:
         if self.params["MFM_CTRL_INT"]:

@@ -36,6 +36,7 @@ CMD = np.dtype([
     ("t_pos", "f8"), ("of_loss_t", "f8"),
     ("land_xy", "f8", 2), ("home_z", "f8"), ("land_speed", "f8"), ("vel_dn_max", "f8"),
     ("ref_pos", V3), ("ref_vel", V3), ("ref_acc", V3), ("ref_yaw", "f8"), ("ref_yaw_rate", "f8"),
+    ("ref_jerk", V3),
 ], align=True)
 
 
@@ -69,6 +70,7 @@ def control(C, SH, K, E, i):
         c.ref_pos[0], c.ref_pos[1], c.ref_pos[2] = x[0], x[1], x[2]
         c.ref_vel[0], c.ref_vel[1], c.ref_vel[2] = 0.0, 0.0, c.land_speed
         flight.fill(c.ref_acc, 0.0)
+        flight.fill(c.ref_jerk, 0.0)
         c.ref_yaw_rate = 0.0
         if c.landed:
             flight.fill(c.mu, 0)
@@ -92,11 +94,13 @@ def control(C, SH, K, E, i):
         flight.copy1(c.ref_pos, s.ref_pos)
         flight.copy1(c.ref_vel, s.ref_vel)
         flight.copy1(c.ref_acc, s.ref_acc)
+        flight.copy1(c.ref_jerk, s.ref_jerk)
         c.ref_yaw = s.ref_yaw
         c.ref_yaw_rate = s.ref_yaw_rate
     flight.lqr_step(K, i, x, (c.ref_pos[0], c.ref_pos[1], c.ref_pos[2]),
                     (c.ref_vel[0], c.ref_vel[1], c.ref_vel[2]),
-                    (c.ref_acc[0], c.ref_acc[1], c.ref_acc[2]), c.ref_yaw, c.ref_yaw_rate)
+                    (c.ref_acc[0], c.ref_acc[1], c.ref_acc[2]), c.ref_yaw, c.ref_yaw_rate,
+                    (c.ref_jerk[0], c.ref_jerk[1], c.ref_jerk[2]))
     flight.copy1(c.mu, K[i].mu)
 
 
