@@ -302,3 +302,26 @@ def test_a_fleet_hold_mid_transition_keeps_the_slots_in_step_with_the_leaders_pl
     rms = {n: per[n]["formation"]["rms_m"] for n in ("left", "right")}
     print(f"formation RMS from the log: {rms}")
     assert max(rms.values()) < 0.04
+
+
+def test_the_real_time_station_publishes_the_plan_time_it_flies():
+    """The real-time runner (``mavform follower``) publishes the station's own bus state,
+    plan time included, at 10 Hz once MOCAP has seen the vehicle: the clock reaches the
+    next follower of a chain between processes too."""
+    from types import SimpleNamespace
+
+    from mavform.cli.station import _StationLoop
+
+    gs = follower_station()
+    gs.on_bus_state(leader_state(100.0, plan_t=7.3))
+    got = []
+    runner = SimpleNamespace(gs=gs, last_state=-math.inf,
+                             bus=SimpleNamespace(publish_state=got.append))
+    _StationLoop._publish_state(runner, 100.0)            # the vehicle not seen yet: nothing
+    assert got == []
+    gs.own.pos = (0.0, 1.0, -1.0)
+    gs.t = 100.04
+    _StationLoop._publish_state(runner, 100.04)
+    _StationLoop._publish_state(runner, 100.08)          # within 0.1 s: not again
+    assert len(got) == 1 and got[0].plan_t == pytest.approx(7.34)
+    assert got[0] == gs.bus_state(100.04)

@@ -375,16 +375,12 @@ class _StationLoop:
 
     def _publish_state(self, now: float) -> None:
         """The vehicle's state on the bus, at 10 Hz once its position is known."""
-        from mavform.bus import VehicleState
-
-        s = self.gs.state_summary()
-        if now - self.last_state >= 0.1 and all(math.isfinite(v) for v in s["pos"]):
+        if now - self.last_state < 0.1:
+            return
+        st = self.gs.bus_state(now)
+        if all(math.isfinite(v) for v in st.pos):
             self.last_state = now
-            cfg = self.cfg
-            self.bus.publish_state(VehicleState(
-                name=cfg.name, sysid=cfg.sysid, t=now, pos=tuple(s["pos"]),
-                yaw=s["yaw"] if math.isfinite(s["yaw"]) else 0.0, armed=s["armed"],
-                mode=s["mode"], phase=s["phase"], failsafe=s["failsafe"]))
+            self.bus.publish_state(st)
 
     def _check_start(self, now: float, age: float) -> None:
         """Bad input caught before anything arms: no vehicle, no MOCAP body, not armable."""

@@ -404,15 +404,10 @@ class CoSim:
                 for k, gs in stations:
                     if not self._alive(k):
                         continue
-                    s = gs.state_summary()
                     if not self.bus_up:
                         self.bus_dropped += 1
                         continue
-                    bus.publish_state(VehicleState(
-                        name=s["name"], sysid=s["sysid"], t=t, pos=tuple(s["pos"]),
-                        vel=(0.0, 0.0, 0.0), yaw=s["yaw"] if math.isfinite(s["yaw"]) else 0.0,
-                        armed=s["armed"], mode=s["mode"], phase=s["phase"],
-                        failsafe=s["failsafe"], plan_t=s.get("plan_t")))
+                    bus.publish_state(gs.bus_state(t))
                 pending_bus = True
             if gs_cycle:
                 self._sample(t)

@@ -1097,8 +1097,21 @@ class GroundStation:
             row.update(zip(("true_x", "true_y", "true_z"), self.truth()))
         self.log.row(row)
 
+    def bus_state(self, t: float):
+        """This station's :class:`~mavform.bus.VehicleState` at ``t`` (its clock), for the
+        fleet's bus: what every runner (the real-time station, the co-simulation)
+        publishes. Its position is NaN until MOCAP has seen the vehicle (the bus refuses
+        such a state)."""
+        from mavform.bus import VehicleState
+
+        yaw = self.own.yaw
+        return VehicleState(
+            name=self.cfg.name, sysid=self.cfg.sysid, t=t, pos=tuple(self.own.pos),
+            yaw=yaw if math.isfinite(yaw) else 0.0, armed=self.armed, mode=self.mode,
+            phase=self.phase, failsafe=self.failsafe, plan_t=self.plan_time())
+
     def state_summary(self) -> dict:
-        """For the bus and the terminal."""
+        """For the terminal and the logs."""
         return {"name": self.cfg.name, "sysid": self.cfg.sysid, "role": self.cfg.role,
                 "phase": self.phase, "mode": self.mode, "armed": self.armed,
                 "pos": self.own.pos, "yaw": self.own.yaw, "failsafe": self.failsafe,
