@@ -142,6 +142,27 @@ def test_mocap_quality_counts_gaps_and_losses():
     assert q3["frames"] == 0 and math.isnan(q3["rate_hz"])
 
 
+def test_mocap_quality_counts_the_frames_that_came_two_to_a_cycle():
+    """A row shows the last frame of its cycle; the log's frame count (``mocap_n``)
+    tells two frames in one cycle (no gap) from a frame missed (a gap)."""
+    t = np.arange(1, 201) * 0.02
+    cap = t - 0.01
+    n = np.arange(1, 201, dtype=float)
+    # Rows 50 and 120: the frame came late, into the next cycle, with the next one.
+    for k in (50, 120):
+        cap[k] = cap[k - 1]
+        n[k] = n[k - 1]
+    # Row 160: a frame really missed (the count does not grow over it).
+    cap[160] = cap[159]
+    n[160:] -= 1
+    old = mocap_quality(t, cap, None, np.full_like(t, 0.01), rate_hz=50.0)
+    assert old["dropouts"] == 3 and old["frames"] == 197
+    q = mocap_quality(t, cap, None, np.full_like(t, 0.01), rate_hz=50.0, mocap_n=n)
+    assert q["frames"] == 199                       # all but the one missed
+    assert q["dropouts"] == 1 and q["longest_gap_s"] == pytest.approx(0.04)
+    assert q["rate_hz"] == pytest.approx(198 / (cap[-1] - cap[0]))
+
+
 # -- the figures -----------------------------------------------------------------------------
 
 

@@ -79,13 +79,14 @@ MIN_RATE_HZ = 45.0
 
 
 def flight_rate(s) -> float:
-    """Distinct MOCAP frames a station used per second while its vehicle flew (takeoff
-    to touchdown): the rate the formation flies on, without the processes' start-up."""
-    air = s.airborne & np.isfinite(s.mocap_t)
+    """MOCAP frames a station took per second while its vehicle flew (takeoff to
+    touchdown; the log's frame count ``mocap_n``, which counts two frames that came in
+    one cycle as two): the rate the formation flies on, without the start-up."""
+    air = s.airborne & np.isfinite(s.mocap_t) & np.isfinite(s.mocap_n)
     if air.sum() < 2:
         return 0.0
-    t = s.t[air]
-    return (len(np.unique(s.mocap_t[air])) - 1) / (t[-1] - t[0])
+    t, n = s.t[air], s.mocap_n[air]
+    return (n[-1] - n[0]) / (t[-1] - t[0])
 
 
 def check_flight(folder: Path, text: str, names: list[str]) -> dict:

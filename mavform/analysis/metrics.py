@@ -40,6 +40,7 @@ class Series:
     mocap_t: np.ndarray | None = None   # (K,) capture time of the last MOCAP frame used (s)
     own_ok: np.ndarray | None = None    # (K,) 1 when the own body was tracked, 0 lost, NaN unknown
     plan_t: np.ndarray | None = None    # (K,) the fleet's plan time (s), NaN unknown
+    mocap_n: np.ndarray | None = None   # (K,) frames of the own body taken so far
 
     @property
     def flying(self) -> np.ndarray:
@@ -64,7 +65,8 @@ def series_from_log(vl: VehicleLog) -> Series:
                   yaw=d.get("own_yaw", np.full(len(vl), np.nan)), phase=vl.text.get("phase", []),
                   latency=d.get("mocap_lat", np.full(len(vl), np.nan)), meta=vl.meta,
                   mocap_t=d.get("mocap_t", np.full(len(vl), np.nan)),
-                  own_ok=d.get("own_ok", np.full(len(vl), np.nan)), plan_t=d.get("plan_t"))
+                  own_ok=d.get("own_ok", np.full(len(vl), np.nan)), plan_t=d.get("plan_t"),
+                  mocap_n=d.get("mocap_n"))
 
 
 def _on_grid(src: Series, t: np.ndarray) -> np.ndarray:
@@ -169,7 +171,8 @@ def _z_after(t: np.ndarray, err: np.ndarray, after_s: float = 10.0) -> float:
 
 
 def mocap_quality(t: np.ndarray, mocap_t: np.ndarray, own_ok: np.ndarray | None = None,
-                  latency: np.ndarray | None = None, rate_hz: float | None = None) -> dict:
+                  latency: np.ndarray | None = None, rate_hz: float | None = None,
+                  mocap_n: np.ndarray | None = None) -> dict:
     """MOCAP as one ground station saw it: frame rate and dropouts.
 
     Parameters
@@ -186,6 +189,11 @@ def mocap_quality(t: np.ndarray, mocap_t: np.ndarray, own_ok: np.ndarray | None 
     rate_hz : float, optional
         Nominal MOCAP rate (the manifest's ``mocap.rate_hz``); default the median
         interval between distinct capture times.
+    mocap_n : (K,) array, optional
+        Frames the station had taken at each row (the log's ``mocap_n``). A row shows
+        only the last of the frames that came within one cycle; with the count, frames
+        that came two to a cycle are counted, and a jump in ``mocap_t`` over which
+        frames were taken is no gap. Without it (older logs) every jump is one.
 
     Returns
     -------
@@ -206,13 +214,24 @@ def mocap_quality(t: np.ndarray, mocap_t: np.ndarray, own_ok: np.ndarray | None 
     if len(cap) < 2:
         return out
     span = float(cap[-1] - cap[0])
-    out["rate_hz"] = (len(cap) - 1) / span if span > 0 else math.nan
     d = np.diff(cap)
-    period = 1.0 / rate_hz if rate_hz and rate_hz > 0 else float(np.median(d))
+    taken = np.ones(len(d))          # frames taken from one distinct capture to the next
+    if mocap_n is not None and len(mocap_n) == len(mt):
+        n = np.asarray(mocap_n, dtype=float)
+        ok = np.isfinite(mt) & np.isfinite(n)
+        if ok.sum() >= 2:
+            first = np.unique(mt[ok], return_index=True)[1]
+            nc = n[ok][first]
+            if len(nc) == len(cap) and np.all(np.diff(nc) >= 1):
+                taken = np.diff(nc)
+                out["frames"] = int(nc[-1] - nc[0]) + 1
+    out["rate_hz"] = (out["frames"] - 1) / span if span > 0 else math.nan
+    step = d / taken                 # the interval between frames over each stretch
+    period = 1.0 / rate_hz if rate_hz and rate_hz > 0 else float(np.median(step))
     out["period_s"] = period
     limit = 1.5 * period
-    gaps = [(float(cap[i]), float(cap[i + 1])) for i in np.flatnonzero(d > limit)]
-    longest = float(d.max())
+    gaps = [(float(cap[i]), float(cap[i + 1])) for i in np.flatnonzero(step > limit)]
+    longest = float(step.max())
     # Station times to the capture clock (receive - latency), then a frame that never
     # came back before the log ended.
     lat = latency[np.isfinite(latency)] if latency is not None else np.array([])
@@ -342,7 +361,8 @@ def analyse(manifest: dict, logs: list[VehicleLog], settle_s: float = 0.0) -> Fo
         mc = manifest.get("mocap")
         rate = mc.get("rate_hz") if isinstance(mc, dict) else None
         rate = float(rate) if _num(rate) else None
-        entry["mocap"].update(mocap_quality(s.t, s.mocap_t, s.own_ok, s.latency, rate))
+        entry["mocap"].update(mocap_quality(s.t, s.mocap_t, s.own_ok, s.latency, rate,
+                                            s.mocap_n))
         per[name] = entry
     pairs = {}
     names = list(series)

@@ -17,6 +17,8 @@ mode, armed     vehicle flight mode and armed flag from its HEARTBEAT
 own_x..own_yaw  own rigid body from MOCAP (m, rad); own_ok = 1 when tracked
 other_x..z      the other body (leader for a follower, nearest for a leader)
 mocap_t         capture time of the last frame used; mocap_lat = receive - capture (s)
+mocap_n         frames of the own body taken so far (a row shows only the last of the
+                frames that came within one cycle; this counts them all)
 des_x..z        desired point from the planner, before safety filters
 sp_x..sp_yaw    the setpoint sent (position, velocity, acceleration, yaw)
 tel_x..tel_vz   LOCAL_POSITION_NED from the vehicle
@@ -51,7 +53,7 @@ COLUMNS = (
     "t", "phase", "mode", "armed",
     "own_x", "own_y", "own_z", "own_yaw", "own_ok",
     "other_x", "other_y", "other_z", "other_ok",
-    "mocap_t", "mocap_lat",
+    "mocap_t", "mocap_lat", "mocap_n",
     "des_x", "des_y", "des_z",
     "sp_x", "sp_y", "sp_z", "sp_vx", "sp_vy", "sp_vz", "sp_ax", "sp_ay", "sp_az", "sp_yaw",
     "tel_x", "tel_y", "tel_z", "tel_vx", "tel_vy", "tel_vz",

@@ -295,6 +295,9 @@ class GroundStation:
         self.others: dict[int, Track] = {b: Track() for b in cfg.other_bodies}
         self.frames_seen = 0
         self.vision_sent = 0
+        #: Frames of the own body taken (the MOCAP rate at this station: a log row
+        #: shows only the last of the frames that came within one cycle).
+        self.mocap_frames = 0
         self.setpoints_sent = 0
         self.last_latency = math.nan
         # Vehicle telemetry.
@@ -456,6 +459,7 @@ class GroundStation:
             tr.pos, tr.quat, tr.yaw = b.pos, quat, byaw
             tr.t_capture = tc
             tr.t_received = t
+            self.mocap_frames += 1
             self.last_latency = t - tc
             # At most vision_rate Hz (a faster MOCAP is decimated). The time stamp is
             # the send time on this station's clock: PX4 maps it through timesync (or
@@ -1070,7 +1074,7 @@ class GroundStation:
             return
         row = {"t": t, "phase": self.phase, "mode": self.mode, "armed": self.armed,
                "mocap_t": self.own.t_capture if math.isfinite(self.own.t_capture) else None,
-               "mocap_lat": self.last_latency,
+               "mocap_lat": self.last_latency, "mocap_n": self.mocap_frames,
                "own_ok": self.own.fresh(t, self.cfg.mocap_timeout)}
         row.update(zip(("own_x", "own_y", "own_z"), self.own.pos))
         row["own_yaw"] = self.own.yaw
