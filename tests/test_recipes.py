@@ -8,11 +8,12 @@ interpreter's ``python -m mavform``. The flight log the stations write is then
 checked: MOCAP at every station in flight at >= MIN_RATE_HZ, every station done, the
 followers in their slots.
 
-The rate is the machine's as much as the recipe's: on this project's 2-core VM the
-stations saw 49.75-50.0 Hz with the recipe alone and 48.2-48.9 Hz inside the suite, so
-the test asserts 45 Hz, which still fails the bug it guards against (a broker without
-``set_tcp_nodelay`` delivers 31 Hz); the measured figures are printed and quoted in
-docs/real-time.md.
+The rate is the frames a station took per second in flight (the log's ``mocap_n``):
+the issue's 49 Hz. (Counted as distinct frames in the station's log, as before the
+count existed, two frames that came in one cycle read as one, and the same flights
+read 48.2-48.9 Hz inside the suite.) A broker without ``set_tcp_nodelay`` delivers
+31 Hz. The measured figures are printed, recorded as the test's properties (in a
+``--junitxml`` report) and quoted in docs/real-time.md.
 """
 
 import os
@@ -75,7 +76,7 @@ def run_recipe(name: str, folder: Path, timeout: float, tcp=(1883,), udp=()) -> 
 
 
 #: The least MOCAP rate (Hz) a station may see in flight (see the module docstring).
-MIN_RATE_HZ = 45.0
+MIN_RATE_HZ = 49.0
 
 
 def flight_rate(s) -> float:
@@ -89,7 +90,7 @@ def flight_rate(s) -> float:
     return (n[-1] - n[0]) / (t[-1] - t[0])
 
 
-def check_flight(folder: Path, text: str, names: list[str]) -> dict:
+def check_flight(folder: Path, text: str, names: list[str], record=None) -> dict:
     """The figures of the flight in ``folder/mavform-logs``; fails on a station that
     did not finish its flight or saw MOCAP below :data:`MIN_RATE_HZ`."""
     assert "Traceback" not in text, text[-3000:]
@@ -100,6 +101,9 @@ def check_flight(folder: Path, text: str, names: list[str]) -> dict:
     print("\nMOCAP at the stations, in flight: " + ", ".join(
         f"{n} {rates[n]:.2f} Hz (whole log {m['rate_hz']:.2f} Hz, {m['dropouts']} gaps > 1.5 periods, longest "
         f"{m['longest_gap_s'] * 1e3:.0f} ms)" for n, m in mocap.items()))
+    if record is not None:
+        record("mocap_hz_in_flight", {n: round(float(r), 2) for n, r in rates.items()})
+        record("mocap_longest_gap_ms", {n: round(float(m["longest_gap_s"]) * 1e3) for n, m in mocap.items()})
     for n in names:
         assert f"{n}: done;" in text, f"{n} did not finish:\n{text[-3000:]}"
         assert rates[n] >= MIN_RATE_HZ, f"{n}: MOCAP at {rates[n]:.1f} Hz (< {MIN_RATE_HZ:g})"
@@ -108,12 +112,12 @@ def check_flight(folder: Path, text: str, names: list[str]) -> dict:
 
 @pytest.mark.timeout(150)
 @pytest.mark.exclusive      # the rate it checks is the machine's: nothing beside it
-def test_pair_recipe_holds_50_hz_mocap(tmp_path):
+def test_pair_recipe_holds_50_hz_mocap(tmp_path, record_property):
     text = run_recipe("pair", tmp_path, timeout=120, udp=(14540, 14541, 14580, 14581))
     # Each station found its vehicle on its PX4 port without --connect.
     assert "leader: vehicle sysid 1 on udpin://127.0.0.1:14540" in text, text[-3000:]
     assert "follower: vehicle sysid 2 on udpin://127.0.0.1:14541" in text, text[-3000:]
-    fig = check_flight(tmp_path, text, ["leader", "follower"])
+    fig = check_flight(tmp_path, text, ["leader", "follower"], record_property)
     s = fig["res"].summary
     print(f"follower RMS {s['follower_rms_m'] * 100:.2f} cm, min separation "
           f"{s['min_separation_m']:.2f} m")
@@ -123,13 +127,13 @@ def test_pair_recipe_holds_50_hz_mocap(tmp_path):
 
 @pytest.mark.timeout(180)
 @pytest.mark.exclusive      # seven processes on the machine: nothing beside them
-def test_v5_recipe_seven_processes_hold_50_hz_mocap_and_the_slots(tmp_path):
+def test_v5_recipe_seven_processes_hold_50_hz_mocap_and_the_slots(tmp_path, record_property):
     names = ["lead", "left1", "right1", "left2", "right2"]
     text = run_recipe("v5", tmp_path, timeout=150,
                       udp=[*range(14540, 14545), *range(14580, 14585)])
     for i, n in enumerate(names):
         assert f"{n}: vehicle sysid {i + 1} on udpin://127.0.0.1:{14540 + i}" in text, text[-3000:]
-    fig = check_flight(tmp_path, text, names)
+    fig = check_flight(tmp_path, text, names, record_property)
     res = fig["res"]
     rms = {n: res.per_vehicle[n]["formation"]["rms_m"] for n in names[1:]}
     print("follower RMS (cm): " + ", ".join(f"{n} {v * 100:.2f}" for n, v in rms.items())
