@@ -138,6 +138,8 @@ def main() -> int:
     ap.add_argument("--cpu", help="pin the companion's loop to these CPUs")
     ap.add_argument("--no-rt", action="store_true",
                     help="the companion's --no-rt: normal scheduling, not pinned")
+    ap.add_argument("--busy-wait", type=float, metavar="US",
+                    help="the companion's --busy-wait: spin before each deadline (us)")
     ap.add_argument("--micro", action="store_true", help="only the per-tick cost")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
@@ -148,6 +150,8 @@ def main() -> int:
         extra += ["--cpu", a.cpu]
     if a.no_rt:
         extra += ["--no-rt"]
+    if a.busy_wait is not None:
+        extra += ["--busy-wait", str(a.busy_wait)]
     res = {"machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python "
                       f"{platform.python_version()}",
            "load_before": round(os.getloadavg()[0], 2), "micro_tick_us": micro(),

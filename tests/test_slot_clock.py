@@ -325,3 +325,4 @@ def test_the_real_time_station_publishes_the_plan_time_it_flies():
     _StationLoop._publish_state(runner, 100.08)          # within 0.1 s: not again
     assert len(got) == 1 and got[0].plan_t == pytest.approx(7.34)
     assert got[0] == gs.bus_state(100.04)
+

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -162,3 +163,41 @@ def test_demo_refuses_slots_that_collide_in_one_line_before_flying(tmp_path, cap
     assert rc != 0 and not (tmp_path / "o").exists()
     assert "vehicle 'lead' and vehicle 'right' come within" in err and "at t=" in err
     assert len(err.splitlines()) == 1
+
+
+def test_a_station_aims_its_setpoints_half_its_round_trip_ahead():
+    from mavform.station.groundstation import GroundStation, StationConfig
+
+    gs = GroundStation(StationConfig(plan=load_plan(str(EXAMPLES / "figure8.toml"))), mav=None)
+    assert gs.link_lead() == 0.0                      # nothing measured yet
+    gs.link_rtt = 0.062
+    assert gs.link_lead() == pytest.approx(0.031)
+    gs.link_rtt = 10.0                                # beyond max_link_rtt: capped there
+    assert gs.link_lead() == pytest.approx(0.5 * gs.cfg.max_link_rtt)
+    gs.link_rtt = math.nan
+    assert gs.link_lead() == 0.0
+
+
+def test_behind_a_30_ms_radio_the_leader_aims_its_setpoints_ahead(tmp_path):
+    """PX4 flies an offboard setpoint when it arrives: a station that sent the plan's
+    point of now had its vehicle 30 ms behind the plan on a 30 ms radio (the leader's
+    RMS 2.3 cm on the figure-8). It aims ahead by half its measured round trip."""
+    prof = tmp_path / "radio30.toml"
+    prof.write_text('name = "radio30"\ndescription = "ideal behind a 30 ms radio"\n'
+                    "[radio]\nlatency = 0.030\n[params]\nEKF2_EV_DELAY = 40\n")
+    s = run_demo(DemoOptions(plan=str(EXAMPLES / "figure8.toml"), profile=str(prof),
+                             out=str(tmp_path / "out"), plots=False))
+    assert s["all_landed"] and not s["station_errors"]
+    assert s["leader_rms_m"] < 0.01, s["leader_rms_m"]             # measured 0.46 cm
+    _, logs = read_log(tmp_path / "out")
+    d = next(v for v in logs if v.name == "leader")
+    m = np.array(d.text["phase"]) == "mission"
+    t = d.data["t"][m]
+    des, sp = (np.stack([d.data[f"{k}_{a}"][m] for a in "xyz"], axis=1) for k in ("des", "sp"))
+
+    def off(shift):        # the setpoints against the plan's point ``shift`` s later
+        later = np.stack([np.interp(t + shift, t, des[:, j]) for j in range(3)], axis=1)
+        return np.sqrt(np.nanmean(np.sum((sp - later) ** 2, axis=1)))
+
+    shifts = np.arange(0.0, 0.061, 0.01)
+    assert shifts[int(np.argmin([off(h) for h in shifts]))] == pytest.approx(0.03, abs=0.011)

@@ -994,15 +994,20 @@ class GroundStation:
 
     def _mission(self, t: float) -> None:
         cfg = self.cfg
+        lead = self.link_lead()
         if cfg.role == "leader":
-            sp = self.planner.step(t)
-            self.desired = sp.pos
+            now = self.planner.step(t)
+            self.desired = now.pos
+            # What the vehicle should fly when this setpoint reaches it: PX4 takes an
+            # offboard setpoint when it arrives (mavlink_receiver.cpp stamps it then).
+            sp = self.planner.at(t + lead) if lead > 0.0 else now
             self.shaper.set_target(t, sp.pos, sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
             self._fly_shaped(t)
-            if sp.done:
+            if now.done:
                 self._land("plan complete")
             return
-        # Follower.
+        # Follower: the leader predicted to when the setpoint is flown.
+        self.planner.latency = lead
         sp = self.planner.step(t)
         if sp.leader_lost:
             if self.failsafe is None:
@@ -1016,6 +1021,16 @@ class GroundStation:
             self.shaper.set_target(t, sp.pos, sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
             self._fly_shaped(t)
         self._watch_leader(t)
+
+    def link_lead(self) -> float:
+        """How far ahead (s) the setpoints are aimed: the link's one-way delay, half
+        the measured MAVLink round trip (:attr:`link_rtt`; 0 until one is measured),
+        at most half of ``max_link_rtt`` (beyond it the station lands anyway). A
+        radio's latency would otherwise be a lag of the whole formation."""
+        r = self.link_rtt
+        if not math.isfinite(r) or r <= 0.0:
+            return 0.0
+        return 0.5 * min(r, self.cfg.max_link_rtt)
 
     def _watch_leader(self, t: float) -> None:
         """Land with the leader: by its bus state, or when MOCAP shows it back on the floor."""

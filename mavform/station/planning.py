@@ -498,6 +498,14 @@ class WaypointPlanner:
         self.plan_t = max(t - self.t0, 0.0)
         return self._eval(t - self.t0)
 
+    def at(self, t: float) -> Setpoint:
+        """The reference at time ``t`` (s) without moving the planner's clock
+        (:attr:`plan_t`): e.g. ahead by the link's delay, for the setpoint that will
+        be flown then. Before the first :meth:`step`, the start."""
+        if not math.isfinite(t):
+            raise ValueError(f"t must be finite, got {t!r}")
+        return self._eval(0.0 if self.t0 is None else t - self.t0)
+
     def waypoint_index(self, t: float) -> int:
         """Index of the waypoint being flown to or held at time ``t`` (s); in a run
         through waypoints flown through, the stop it ends at."""
