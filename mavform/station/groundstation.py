@@ -35,7 +35,9 @@ leader lost / jumped / frozen       follower holds its place, then lands
 other body lost (leader's view)     hold, then land (``on_other_lost``)
 vehicle telemetry silent            hold, then land; landed = MOCAP on the floor
 MAVLink round trip > max_link_rtt   land (the vehicle's vision would be too late)
-vehicle left OFFBOARD, failsafe     land (the vehicle's own failsafe acted and said so)
+vehicle left OFFBOARD, failsafe     land (the vehicle's own failsafe acted and said so);
+                                    above another vehicle: taken back into OFFBOARD and
+                                    landed at a clear spot (it needs its position)
 vehicle left OFFBOARD, no failsafe  stop commanding: a pilot (RC) or another station took
                                     over (phase ``pilot``; MOCAP still forwarded)
 fleet heartbeat silent (dead-man)   hold, then land (``bus_timeout``)
@@ -380,6 +382,7 @@ class GroundStation:
         self._floor_t: float | None = None
         self._land_spot = None
         self._land_spot_t = 0.0
+        self._takeback_t: float | None = None     # taking the vehicle back since (s)
         self.killed = False
         self._lat_window = _WindowMin(5.0)
         self.stale_frames = 0
@@ -666,22 +669,77 @@ class GroundStation:
             self._goto("aborted", why)
             return
         spot = None
-        if self.phase in FLYING and self.mode == "OFFBOARD" and self.own_fault is None and \
-                self.own.fresh(self.t, self.cfg.mocap_timeout) and not self.killed:
+        if self.phase in FLYING and self.own_fault is None and not self.killed and \
+                self.own.fresh(self.t, self.cfg.mocap_timeout) and \
+                (self.mode == "OFFBOARD" or self._failsafe_said(self.t) is not None):
             spot = self._clear_spot()
         if spot is None:
             self._goto("landing", why)
             self._send_land()
             return
-        # Another vehicle sits below: slide to a clear spot first, then land.
+        # Another vehicle sits below: slide to a clear spot first, then land (out of the
+        # vehicle's own failsafe, once _landing has taken it back into OFFBOARD).
         self._land_spot = spot
         self._land_spot_t = self.t
-        self.shaper.set_target(self.t, spot, None, None, self.shaper.yaw)
+        if self.mode == "OFFBOARD":
+            self.shaper.set_target(self.t, spot, None, None, self.shaper.yaw)
         self._goto("landing", f"{why}; moving to a clear landing spot "
                               f"({spot[0]:+.2f}, {spot[1]:+.2f}) first")
 
+    def _failsafe_said(self, t: float) -> str | None:
+        """The vehicle's last STATUSTEXT of the last 3 s saying one of its failsafes
+        acted (:func:`mavform.link.vehicle_failsafe`), or None."""
+        said = [x for tt, x in self.statustext[-5:]
+                if t - tt < 3.0 and ml.vehicle_failsafe(x) == "acted"]
+        return said[-1] if said else None
+
+    def _take_back(self, t: float) -> bool:
+        """Landing at a clear spot while the vehicle's own failsafe flies it (Hold, or
+        Land where it is, above another vehicle): take it back into OFFBOARD, as a
+        ground station may. PX4 (release/1.15, ``src/modules/commander/failsafe/
+        framework.cpp``, ``FailsafeBase::getSelectedAction``) lets a change of the
+        user's mode take over from a failsafe's Hold, Return, Land or Descend
+        (``actionAllowsUserTakeover``; offboard loss is ``failsafe.cpp``'s mode fallback,
+        ``UserTakeoverAllowed::Always``, and clears by itself once setpoints stream
+        again); the switch is accepted only if OFFBOARD can run (``modeCanRun``): the
+        setpoints stream (COM_OF_LOSS_T) and, for position setpoints, the vehicle has a
+        local position. So: stream a hold at the MOCAP position and ask for
+        OFFBOARD (retried); once in, slide from here. True while taking it back;
+        False when there is nothing to take back, or it was refused (a vehicle with
+        no position, in Descend, cannot be flown anywhere) or took more than 5 s."""
+        if self._takeback_t is not None and (self.mode == "OFFBOARD" or self._acks.get(176) == 0):
+            # In (PX4 acknowledges DO_SET_MODE once switched; its HEARTBEAT follows).
+            self._takeback_t, self.mode = None, "OFFBOARD"
+            p = self.own.pos
+            self._land_spot = (self._land_spot[0], self._land_spot[1], p[2])
+            self._land_spot_t = t
+            self.shaper.reset(p, yaw=self.own.yaw)
+            self.shaper.set_target(t, self._land_spot, None, None, self.own.yaw)
+            self.event("failsafe", "vehicle back in OFFBOARD: to the clear spot, then land")
+            return False
+        if self.mode == "OFFBOARD":
+            return False
+        if self._takeback_t is None:
+            if not (self.armed and self._watch_link(t) and self._failsafe_said(t)):
+                return False
+            self._takeback_t = t
+            self._acks.pop(176, None)
+            self.event("failsafe", f"vehicle in {self.mode} (its own failsafe) above another "
+                                   "vehicle: taking it back into OFFBOARD to land clear")
+        refused = self._acks.get(176, 0) != 0
+        if refused or t - self._takeback_t > 5.0:
+            self._takeback_t = None
+            self.event("warning", "could not take the vehicle back into OFFBOARD ("
+                       + ("refused: no local position?" if refused else "no answer in 5 s")
+                       + f"): its {self.mode} goes on")
+            return False
+        self._stream_hold()
+        if t - self._takeback_t >= 0.1 and (self._pending is None or self._pending[0] != 176):
+            self._command(176, lambda: ml.set_mode(self.mav, self.cfg.sysid, "OFFBOARD"))
+        return True
+
     def _send_land(self) -> None:
-        self._land_spot = None
+        self._land_spot = self._takeback_t = None
         self._command(21, lambda: ml.land(self.mav, self.cfg.sysid))
 
     def _clear_spot(self):
@@ -852,15 +910,14 @@ class GroundStation:
         # The vehicle left OFFBOARD: its own failsafe acted (it said so) -> land; else a
         # pilot or another ground station switched its mode: theirs now, no LAND over them.
         elif ph in FLYING and self.mode != "OFFBOARD" and not self.killed:
-            said = [x for tt, x in self.statustext[-5:]
-                    if t - tt < 3.0 and ml.vehicle_failsafe(x) == "acted"]
-            if not said:
+            said = self._failsafe_said(t)
+            if said is None:
                 self.event("pilot", f"vehicle switched to {self.mode} by a pilot or another "
                                     "ground station: this station stops commanding (MOCAP is "
                                     "still forwarded)")
                 self._goto("pilot", f"vehicle in {self.mode}")
                 return
-            self._failsafe("vehicle_mode", f"vehicle left OFFBOARD ({self.mode}: {said[-1]})",
+            self._failsafe("vehicle_mode", f"vehicle left OFFBOARD ({self.mode}: {said})",
                            "land")
             return
         self._check_bus(t)
@@ -906,13 +963,18 @@ class GroundStation:
                                   "(dead-man)", "hold")
 
     def _landing(self, t: float) -> None:
-        """Done once the vehicle says it is disarmed; with its telemetry lost, once MOCAP
-        shows the body on the floor and still for 3 s."""
+        """First to a clear spot, if one was chosen (the vehicle taken back from its own
+        failsafe if need be); then done once the vehicle says it is disarmed; with its
+        telemetry lost, once MOCAP shows the body on the floor and still for 3 s."""
         if self._land_spot is not None:
             own_ok = self.own.fresh(t, self.cfg.mocap_timeout) and self.own_fault is None
+            if own_ok and self._take_back(t):
+                return
             if not own_ok or self.mode != "OFFBOARD" or t - self._land_spot_t > 15.0:
                 self.event("warning", "landing where it is (could not reach a clear spot)")
-                self._send_land()
+                if self.mode != "LAND":     # (the vehicle's own Land or Descend goes on)
+                    self._send_land()
+                self._land_spot = None
             else:
                 self._fly_shaped(t)
                 sp = self._land_spot
