@@ -140,7 +140,9 @@ class StationConfig:
         separation filter would be blind; a follower's own leader is handled by its
         planner) or "ignore".
     landing_timeout : float
-        Landing with no telemetry for this long (s) and no MOCAP either -> aborted.
+        Landing with no HEARTBEAT from the vehicle for this long (s, counted from the
+        landing's start at the earliest) and MOCAP not showing the body still on the
+        floor -> aborted (a dead or vanished vehicle; the CLI exits with 1).
     streams : str
         "station": ask the vehicle for what the station uses and silence the rest
         (default); "default": leave every stream at the vehicle's own rate.
@@ -981,7 +983,9 @@ class GroundStation:
                 if math.hypot(self.own.pos[0] - sp[0], self.own.pos[1] - sp[1]) < 0.08:
                     self._send_land()
             return
-        if self._watch_link(t):
+        # The vehicle is alive while its HEARTBEAT comes (any other message is no proof:
+        # its last HEARTBEAT's "armed" would stand for ever).
+        if self._watch_link(t) and t - self.hb_t <= max(self.cfg.telemetry_timeout, 3.0):
             self._floor_t = None
             if not self.armed and t - self.phase_t > 0.5:
                 self._goto("done", "landed and disarmed")
@@ -993,10 +997,13 @@ class GroundStation:
                 self._floor_t, self._floor_pos = t, tr.pos
             elif t - self._floor_t > 3.0:
                 self._goto("done", "on the floor and still in MOCAP (vehicle telemetry lost)")
-            return
-        if t - self.phase_t > self.cfg.landing_timeout:
-            self._goto("aborted", f"landing: no vehicle telemetry nor MOCAP for "
-                                  f"{self.cfg.landing_timeout:g} s (vehicle state unknown)")
+                return
+        # Dead or gone (no HEARTBEAT) and not seen to rest on the floor: the landing ends.
+        silent = t - max(self.hb_t, self.phase_t)
+        if silent > self.cfg.landing_timeout:
+            self._goto("aborted", f"landing: no HEARTBEAT from vehicle {self.cfg.sysid} for "
+                                  f"{silent:.1f} s and MOCAP does not show it still on the "
+                                  "floor (vehicle state unknown)")
 
     def _settled(self, t: float) -> bool:
         """Own height steady (within 1 cm) for the last 2 s."""
