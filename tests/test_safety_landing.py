@@ -1,13 +1,19 @@
 """Failsafe landings keep clear of vehicles on the floor, and a landing ends (issue 14).
 
 * A vehicle's own failsafe landing (offboard loss: Hold for COM_FAIL_ACT_T, then
-  COM_OBL_RC_ACT = 4, Land, where it is) above a vehicle already on the floor: its
-  station, its link back, takes it back into OFFBOARD (PX4 lets a mode switch take over
-  from a failsafe's Hold or Land) and lands it at a clear spot. The co-simulation
-  flies it on a harsh link: a 2 s outage of the follower's uplink lands the follower
-  (0.26 m from the leader's last waypoint), then a 2 s outage of the leader's uplink
-  while it hovers there. Without the takeover the leader landed on the follower
-  (contact at 18.95 s, 0.25 m apart horizontally, minimum separation 0.48 m).
+  COM_OBL_RC_ACT = 4, Land, where it is) must not come down on a vehicle already on the
+  floor. The co-simulation flies it on a harsh link: a 2 s outage of the follower's
+  uplink lands the follower (0.26 m from the leader's last waypoint), then a 2 s outage
+  of the leader's uplink while it hovers there. On main the leader landed on the
+  follower (contact at 18.95 s, 0.25 m apart horizontally, minimum separation 0.48 m).
+  Now the station keeps every hover clear of a body on the floor (the separation
+  filter holds it off horizontally too), so a landing straight down is clear; and a
+  vehicle that still comes down within the clearance in its own failsafe is taken back
+  into OFFBOARD and landed at a clear spot (PX4 lets a mode switch take over from a
+  failsafe's Hold or Land, if OFFBOARD can run: it needs the vehicle's position).
+* Without its uplink for 7 s the vehicle has no position left (EKF2_NOAID_TOUT 5 s,
+  COM_POS_FS_DELAY 1 s): Descend, which nobody can steer. Its descent starts clear; what
+  brings it closer is its own dead-reckoning drift only.
 * A station in ``landing`` whose vehicle died (no HEARTBEAT) ends ``aborted`` (the CLI's
   exit code 1) after ``landing_timeout``, with one event line, whatever MOCAP shows,
   unless MOCAP shows the body on the floor and still (then ``done``, as before).
@@ -37,21 +43,32 @@ HARSH = ("link_cut:vehicle=2,dir=up,at=9.5,for=2", "link_cut:vehicle=1,dir=up,at
 
 
 def fly(inject, out) -> tuple[dict, dict]:
-    """The flight's summary, and the leader's landing: the least horizontal distance to
-    the follower on the floor while the leader descends (LAND or DESCEND) in the air."""
-    fig = {"landing_clearance_m": math.inf}
+    """The flight's summary, and the leader's landing near the follower on the floor:
+    ``landing_clearance_m``, their least horizontal distance while the leader descends
+    (LAND or DESCEND) in the air; ``failsafe_clearance_m`` that distance when the
+    leader's vehicle left OFFBOARD by itself after the follower landed (its failsafe),
+    and ``drift_m`` how far the leader then moved horizontally until touchdown."""
+    fig = {"landing_clearance_m": math.inf, "failsafe_clearance_m": None, "drift_m": None}
 
     def observe(sim):
         w = sim.world
+        start = []
 
         def hook(t):
             if w.ticks % 10:
                 return
             lead, fol = w.vehicles
-            if fol.quad.on_ground and not lead.quad.on_ground and lead.nav in ("LAND", "DESCEND"):
-                a, b = lead.quad.pos, fol.quad.pos
-                h = math.hypot(a[0] - b[0], a[1] - b[1])
+            a, b = lead.quad.pos, fol.quad.pos
+            h = math.hypot(a[0] - b[0], a[1] - b[1])
+            if not fol.quad.on_ground or lead.quad.on_ground:
+                if start and fig["drift_m"] is None and lead.quad.on_ground:
+                    fig["drift_m"] = math.hypot(a[0] - start[0][0], a[1] - start[0][1])
+                return
+            if lead.nav in ("LAND", "DESCEND"):
                 fig["landing_clearance_m"] = min(fig["landing_clearance_m"], h)
+            if not start and lead.nav != "OFFBOARD":
+                start.append((float(a[0]), float(a[1])))
+                fig["failsafe_clearance_m"] = h
         return hook
 
     s = run_demo(DemoOptions(plan=OVER, out=str(out), plots=False, seed=1, inject=list(inject),
@@ -71,9 +88,20 @@ def test_a_vehicle_failsafe_landing_keeps_clear_of_a_vehicle_on_the_floor(tmp_pa
     assert fig["landing_clearance_m"] >= 0.5, fig
     lead = station_events(s, "leader")
     assert any("no offboard signal" in x for x in lead), lead        # the vehicle's own
-    assert any("taking it back into OFFBOARD" in x for x in lead), lead
-    assert any("back in OFFBOARD" in x for x in lead), lead
     assert s["all_landed"] and set(s["stations"].values()) == {"done"}, s["stations"]
+
+
+def test_a_blind_descent_starts_clear_and_only_its_drift_closes_in(tmp_path):
+    """The leader's uplink out for 7 s: its position runs out, it descends blind. Its
+    station kept the hover clear, so the vehicle's failsafe began >= 0.75 m (the
+    filter's radius) from the follower; the descent's approach is the vehicle's own
+    drift (dead reckoning, then the estimate's reset when vision returns)."""
+    s, fig = fly((HARSH[0], "link_cut:vehicle=1,dir=up,at=16,for=7"), tmp_path / "blind")
+    lead = station_events(s, "leader")
+    assert any("switching to Descend" in x for x in lead), lead
+    assert fig["failsafe_clearance_m"] >= 0.75, fig
+    assert fig["drift_m"] >= fig["failsafe_clearance_m"] - fig["landing_clearance_m"], fig
+    assert set(s["stations"].values()) <= {"done", "aborted"}, s["stations"]
 
 
 # ------------------------------------------------------------ a landing, its vehicle dead
@@ -150,3 +178,78 @@ def test_a_silent_vehicle_on_the_floor_and_still_is_done():
         if gs.phase == "done":
             break
     assert gs.phase == "done" and t < 5.0, (t, gs.events)
+
+
+# -------------------------------------------- taken back from its failsafe, to a clear spot
+class _Capture:
+    """What a station sends, parsed back."""
+
+    def __init__(self):
+        self.parser = mavlink2.MAVLink(None)
+        self.msgs = []
+
+    def write(self, data):
+        self.msgs.extend(self.parser.parse_buffer(bytes(data)) or [])
+
+
+def _frame(k, t, own, other):
+    return MocapFrame(k, t - 0.01, {1: RigidBody(1, own, (1.0, 0.0, 0.0, 0.0), True),
+                                    2: RigidBody(2, other, (1.0, 0.0, 0.0, 0.0), True)})
+
+
+@pytest.mark.parametrize("answer, text, fs_mode", [
+    (0, "Failsafe activated: no offboard signal, entering Hold for 5 seconds", (4, 3)),
+    (1, "Failsafe activated: no valid local position estimate, switching to Descend", (4, 6)),
+])
+def test_a_vehicle_in_its_own_failsafe_above_another_is_taken_back_to_a_clear_spot(
+        answer, text, fs_mode):
+    """A leader hovering beside a vehicle on the floor (kept 0.75 m off it, less than
+    the 0.85 m a landing wants); its vehicle says a failsafe acted. The station streams
+    a hold at the MOCAP position and asks for OFFBOARD. Accepted (Hold, position
+    valid): it flies to the clear spot and lands there. Refused (Descend, no
+    position): it leaves the vehicle's own descent be (no LAND over it)."""
+    out = _Capture()
+    gs = GroundStation(StationConfig(plan=OVER), mavlink2.MAVLink(out, 255, 190))
+    veh = mavlink2.MAVLink(_Sink(), srcSystem=1, srcComponent=1)
+    own, other = (0.2, 0.0, -1.0), (0.0, 0.0, 0.0)
+    gs.phase, gs.armed, gs.mode, gs._hold_until = "hold", True, "OFFBOARD", math.inf
+    gs.shaper.reset(own, yaw=0.0)
+    asked = px4 = None
+    for k in range(1, 600):
+        t = k * 0.02
+        # OFFBOARD; from its failsafe on the failsafe's mode; then what it answered.
+        mode = (6, 0) if k < 100 else fs_mode if px4 is None else px4
+        if k % 25 == 1 or k == 101:
+            gs.on_mavlink(t, _from(veh, veh.heartbeat_encode(2, 12, 128 | 1, (mode[1] << 24)
+                                                             | (mode[0] << 16), 4, 3)))
+        gs.on_mavlink(t, _from(veh, veh.sys_status_encode(0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)))
+        if k == 100:
+            gs.on_mavlink(t, _from(veh, veh.statustext_encode(2, text.encode())))
+        asks = [m for m in out.msgs if m.get_type() == "COMMAND_LONG" and m.command == 176]
+        if asks and asked is None:
+            asked = t
+            gs.on_mavlink(t + 0.01, _from(veh, veh.command_ack_encode(176, answer)))
+            px4 = (6, 0) if answer == 0 else fs_mode
+        sp = [m for m in out.msgs if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+        if mode == (6, 0) and sp:                  # in OFFBOARD it flies the setpoints
+            d = (sp[-1].x - own[0], sp[-1].y - own[1])
+            n = math.hypot(*d)
+            step = min(n, 0.02)                     # at up to 1 m/s
+            if n > 1e-9:
+                own = (own[0] + d[0] * step / n, own[1] + d[1] * step / n, own[2])
+        wobble = (own[0] + 1e-4 * (k % 3), own[1], own[2])     # MOCAP noise: not frozen
+        gs.on_frame(t, _frame(k, t, wobble, other))
+        gs.step(t)
+        if any(m.get_type() == "COMMAND_LONG" and m.command == 21 for m in out.msgs):
+            break
+    texts = [x for _, _, x in gs.events]
+    assert any("taking it back into OFFBOARD" in x for x in texts), texts
+    assert asked is not None and asked < 2.0 + 0.2         # asked within 0.2 s of the text
+    lands = [m for m in out.msgs if m.get_type() == "COMMAND_LONG" and m.command == 21]
+    if answer == 0:
+        assert any("back in OFFBOARD" in x for x in texts), texts
+        assert lands and math.hypot(own[0] - other[0], own[1] - other[1]) >= 0.85 - 0.08, own
+    else:
+        assert any("could not take the vehicle back" in x for x in texts), texts
+        assert not lands                 # its own Descend goes on: no LAND over it
+        assert gs.phase == "landing"
