@@ -288,14 +288,11 @@ def test_killed_station_leaves_a_readable_log(out_root):
 
 def test_leader_lands_clear_of_a_vehicle_on_the_floor(out_root):
     """The follower, cut off, lands where it is; the leader's landing point at the end
-    of the plan is right above it: the leader's station keeps its hover clear of a body
-    on the floor (and would slide to a clear spot before landing), so it lands clear."""
+    of the plan is right above it: the leader slides to a clear spot first."""
     res = run_scenario("link_cut", out_root)
     _, logs = read_log(res.out)
     lead = next(v for v in logs if v.name == "leader")
-    fol = next(v for v in logs if v.name == "follower")
-    apart = math.hypot(lead["true_x"][-1] - fol["true_x"][-1], lead["true_y"][-1] - fol["true_y"][-1])
-    assert apart >= MIN_SEP, apart
+    assert any("clear landing spot" in x for _, k, x in lead.events if k == "phase")
     assert res.summary["min_separation_m"] >= MIN_SEP
 
 

@@ -5,15 +5,14 @@
   floor. The co-simulation flies it on a harsh link: a 2 s outage of the follower's
   uplink lands the follower (0.26 m from the leader's last waypoint), then a 2 s outage
   of the leader's uplink while it hovers there. On main the leader landed on the
-  follower (contact at 18.95 s, 0.25 m apart horizontally, minimum separation 0.48 m).
-  Now the station keeps every hover clear of a body on the floor (the separation
-  filter holds it off horizontally too), so a landing straight down is clear; and a
-  vehicle that still comes down within the clearance in its own failsafe is taken back
-  into OFFBOARD and landed at a clear spot (PX4 lets a mode switch take over from a
-  failsafe's Hold or Land, if OFFBOARD can run: it needs the vehicle's position).
+  follower (contact at 18.95 s, 0.25 m apart horizontally, minimum separation 0.49 m).
+  Now its station, its link back, takes the vehicle back into OFFBOARD and lands it at
+  a clear spot (PX4 lets a mode switch take over from a failsafe's Hold or Land, if
+  OFFBOARD can run: it needs the setpoints and the vehicle's position).
 * Without its uplink for 7 s the vehicle has no position left (EKF2_NOAID_TOUT 5 s,
-  COM_POS_FS_DELAY 1 s): Descend, which nobody can steer. Its descent starts clear; what
-  brings it closer is its own dead-reckoning drift only.
+  COM_POS_FS_DELAY 1 s): Descend, which nobody can steer, and no link to steer it
+  with. The station tries for 5 s, says it could not, and sends nothing over the
+  vehicle's own descent: the known limit (docs/safety.md), measured here.
 * A station in ``landing`` whose vehicle died (no HEARTBEAT) ends ``aborted`` (the CLI's
   exit code 1) after ``landing_timeout``, with one event line, whatever MOCAP shows,
   unless MOCAP shows the body on the floor and still (then ``done``, as before).
@@ -26,6 +25,7 @@ import math
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mavform.core.flightlog import read_log
 from mavform.core.frames import MocapFrame, RigidBody
 from mavform.sim.demo import DemoOptions, run_demo
 from mavform.station.groundstation import GroundStation, StationConfig
@@ -88,20 +88,25 @@ def test_a_vehicle_failsafe_landing_keeps_clear_of_a_vehicle_on_the_floor(tmp_pa
     assert fig["landing_clearance_m"] >= 0.5, fig
     lead = station_events(s, "leader")
     assert any("no offboard signal" in x for x in lead), lead        # the vehicle's own
+    assert any("taking it back into OFFBOARD" in x for x in lead), lead
+    assert any("back in OFFBOARD" in x for x in lead), lead
     assert s["all_landed"] and set(s["stations"].values()) == {"done"}, s["stations"]
 
 
-def test_a_blind_descent_starts_clear_and_only_its_drift_closes_in(tmp_path):
-    """The leader's uplink out for 7 s: its position runs out, it descends blind. Its
-    station kept the hover clear, so the vehicle's failsafe began >= 0.75 m (the
-    filter's radius) from the follower; the descent's approach is the vehicle's own
-    drift (dead reckoning, then the estimate's reset when vision returns)."""
+def test_a_blind_descent_is_the_vehicles_own(tmp_path):
+    """The leader's uplink out for 7 s over the landed follower: its vehicle holds on
+    dead reckoning, its position runs out, it descends blind (Descend). Its station
+    tries to take it back, cannot reach it, says so once, and sends no LAND over the
+    descent. Measured, not fixed: it comes down on the follower (docs/safety.md)."""
     s, fig = fly((HARSH[0], "link_cut:vehicle=1,dir=up,at=16,for=7"), tmp_path / "blind")
     lead = station_events(s, "leader")
     assert any("switching to Descend" in x for x in lead), lead
-    assert fig["failsafe_clearance_m"] >= 0.75, fig
-    assert fig["drift_m"] >= fig["failsafe_clearance_m"] - fig["landing_clearance_m"], fig
+    assert any("taking it back into OFFBOARD" in x for x in lead), lead
+    _, logs = read_log(tmp_path / "blind")
+    ev = next(v for v in logs if v.name == "leader").events
+    assert len([e for e in ev if "could not take the vehicle back" in e[2]]) == 1, ev
     assert set(s["stations"].values()) <= {"done", "aborted"}, s["stations"]
+    assert fig["failsafe_clearance_m"] < 0.5                 # it held above the follower
 
 
 # ------------------------------------------------------------ a landing, its vehicle dead
@@ -203,8 +208,8 @@ def _frame(k, t, own, other):
 ])
 def test_a_vehicle_in_its_own_failsafe_above_another_is_taken_back_to_a_clear_spot(
         answer, text, fs_mode):
-    """A leader hovering beside a vehicle on the floor (kept 0.75 m off it, less than
-    the 0.85 m a landing wants); its vehicle says a failsafe acted. The station streams
+    """A leader hovering near a vehicle on the floor (closer than the 0.85 m a landing
+    wants); its vehicle says a failsafe acted. The station streams
     a hold at the MOCAP position and asks for OFFBOARD. Accepted (Hold, position
     valid): it flies to the clear spot and lands there. Refused (Descend, no
     position): it leaves the vehicle's own descent be (no LAND over it)."""

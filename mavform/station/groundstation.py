@@ -1124,9 +1124,7 @@ class GroundStation:
                       if t - tr.t_received <= tmo and bid not in faults}
             own = self.own
             if t - own.t_received <= cfg.mocap_timeout:
-                floor = self._floor_bodies(own.pos, sp.pos, others)
-                sp = self.sep.apply(t, sp, own.pos, {**others, **floor} if floor else others,
-                                    dict.fromkeys(floor, _ZERO3) if floor else None)
+                sp = self.sep.apply(t, sp, own.pos, others)
                 if self.barrier is not None:
                     sp = self.barrier.apply(t, sp, own.pos, others)
             sp = self.fence.apply(sp)
@@ -1139,19 +1137,6 @@ class GroundStation:
         ml.position_target(self.mav, cfg.sysid, int((t + self.clock_offset) * 1000), pos, vel,
                            acc, yaw)
         self.setpoints_sent += 1
-
-    @staticmethod
-    def _floor_bodies(own_pos, sp_pos, others: dict) -> dict:
-        """While the vehicle flies (z < -0.3 m), each body on the floor (z > -0.15 m)
-        once more, at rest, at the setpoint's height: the separation filter then keeps
-        it clear horizontally too, so the vehicle never hovers above a landed one, and
-        a landing straight down from where it is -- a vehicle failsafe's Land, or
-        without a position Descend, which nobody can steer -- stays clear of it by the
-        filter's radius, less the vehicle's own drift."""
-        if not own_pos[2] < -0.3:
-            return {}
-        z = sp_pos[2]
-        return {("floor", bid): (q[0], q[1], z) for bid, q in others.items() if q[2] > -0.15}
 
     def _log_row(self, t: float) -> None:
         if self.log is None:
