@@ -698,8 +698,9 @@ class GroundStation:
     def _take_back(self, t: float) -> bool:
         """Landing at a clear spot while the vehicle's own failsafe flies it (Hold, or
         Land where it is, above another vehicle): take it back into OFFBOARD, as a
-        ground station may. PX4 (release/1.15, ``src/modules/commander/failsafe/
-        framework.cpp``, ``FailsafeBase::getSelectedAction``) lets a change of the
+        ground station may. PX4 (``src/modules/commander/failsafe/framework.cpp``,
+        ``FailsafeBase::getSelectedAction``; the stored copy read is of the 1.14-1.15
+        era, not dated to release/1.15 exactly) lets a change of the
         user's mode take over from a failsafe's Hold, Return, Land or Descend
         (``actionAllowsUserTakeover``; offboard loss is ``failsafe.cpp``'s mode fallback,
         ``UserTakeoverAllowed::Always``, and clears by itself once setpoints stream
