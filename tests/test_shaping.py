@@ -82,21 +82,26 @@ def test_lqr_flies_a_shaped_5m_jump_with_180_yaw():
     assert worst_tilt < math.radians(35)
 
 
-def test_a_station_rate_stream_passes_on_time():
-    """A ground station shapes at its own 50 Hz (set the target, then step 20 ms):
-    a consistent trajectory comes out at the station's time, not one cycle early or
-    late (the target is taken at the start of the step, where the state is)."""
+def station_circle(w: float, steps: int):
+    """A ground station shaping a 1 m circle at ``w`` rad/s at its own 50 Hz (set the
+    target, then step 20 ms): yields (t, the shaped reference)."""
     s = ReferenceShaper()
-    w = 0.8
     s.reset((1.0, 0.0, -1.0), (0.0, w, 0.0))
-    errs = []
-    for k in range(1, 500):
+    for k in range(1, steps):
         t = k * 0.02
         c, sn = math.cos(w * t), math.sin(w * t)
         s.set_target(t, (c, sn, -1.0), (-w * sn, w * c, 0.0), (-w * w * c, -w * w * sn, 0.0),
                      0.0, None)
-        r = s.step(t, 0.02)
-        errs.append(math.hypot(r.pos[0] - c, r.pos[1] - sn))
+        yield t, s.step(t, 0.02)
+
+
+def test_a_station_rate_stream_passes_on_time():
+    """A consistent trajectory shaped at the station's 50 Hz comes out at the station's
+    time, not one cycle early or late (the target is taken at the start of the step,
+    where the state is)."""
+    w = 0.8
+    errs = [math.hypot(r.pos[0] - math.cos(w * t), r.pos[1] - math.sin(w * t))
+            for t, r in station_circle(w, 500)]
     # Measured 0.38 mm at 0.8 m/s; with the target taken at the step's end it was
     # 16 mm: the reference one cycle (v dt) ahead.
     assert max(errs[50:]) < 1e-3, max(errs[50:])
@@ -107,17 +112,10 @@ def test_the_jerk_of_a_smooth_stream_is_fed_forward_and_noise_is_not():
     stream, limited (minmod over the last differences) so that a smooth trajectory's
     jerk passes and a filtered estimate's white acceleration noise does not."""
     w = 1.0
-    s = ReferenceShaper()
-    s.reset((1.0, 0.0, -1.0), (0.0, w, 0.0))
     err, jerks = [], []
-    for k in range(1, 800):
-        t = k * 0.02
-        c, sn = math.cos(w * t), math.sin(w * t)
-        s.set_target(t, (c, sn, -1.0), (-w * sn, w * c, 0.0), (-w * w * c, -w * w * sn, 0.0),
-                     0.0, None)
-        r = s.step(t, 0.02)
-        if k > 10:
-            true = np.array([w ** 3 * sn, -w ** 3 * c, 0.0])
+    for t, r in station_circle(w, 800):
+        if t > 0.2:
+            true = np.array([w ** 3 * math.sin(w * t), -w ** 3 * math.cos(w * t), 0.0])
             err.append(np.linalg.norm(np.array(r.jerk) - true))
             jerks.append(np.linalg.norm(true))
     # The limiter takes the smallest of the last five differences: up to four periods
