@@ -1071,8 +1071,8 @@ class GroundStation:
             # What the vehicle should fly when this setpoint reaches it: PX4 takes an
             # offboard setpoint when it arrives (src/modules/mavlink/mavlink_receiver.cpp
             # stamps setpoints with hrt_absolute_time(); only vision and odometry go
-            # through timesync; the copy read is older than release/1.15, see
-            # docs/px4-compat.md).
+            # through timesync; read in an older copy, not release/1.15's position
+            # handler: docs/px4-compat.md).
             sp = self.planner.at(t + lead) if lead > 0.0 else now
             self.shaper.set_target(t, sp.pos, sp.vel, sp.acc, sp.yaw, sp.yaw_rate)
             self._fly_shaped(t)
